@@ -1,0 +1,60 @@
+"""The `dualm` command line: one console script, one subcommand per step of Algorithm 1.
+
+Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``run(args) -> int``;
+the module is imported only when its command runs, so ``dualm --help`` stays fast.
+Errors a user can fix (bad config, missing file, corrupt bundle) end with one line, exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help). Order is the order of Algorithm 1.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "env-demo": ("dualm.common.env_demo", "run a few random episodes, print returns, save a PNG strip"),
+}
+
+
+class UserError(Exception):
+    """An error the user can fix; printed as one line without a traceback."""
+
+
+def _parser(selected: str | None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dualm", description="DualM-Control: dual models + CMA-ES, as a distributed service."
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == selected:
+            importlib.import_module(module).add_arguments(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    selected = next((a for a in argv if not a.startswith("-")), None)
+    args = _parser(selected if selected in COMMANDS else None).parse_args(argv)
+    module = importlib.import_module(COMMANDS[args.command][0])
+    try:
+        return int(module.run(args) or 0)
+    except (UserError, ValueError, FileNotFoundError) as exc:
+        # ValueError covers ConfigError and the bundle/message validation errors.
+        print(f"dualm {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"dualm {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``--preset`` / ``--config`` pair every entry point takes."""
+    parser.add_argument("--preset", default=None, help="embedded preset: fast (default) or paper")
+    parser.add_argument("--config", default=None, help="TOML config file (wins over --preset)")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,250 @@
+"""Typed, frozen configuration records and the named presets (`paper`, `fast`).
+
+A preset is a TOML file with one table per section (``[env]``, ``[vae]``, ...). Every entry point
+takes ``--preset NAME`` or ``--config FILE``; unknown sections or keys, wrong types and out-of-range
+values raise :class:`ConfigError` with a one-line message naming the offending entry.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, get_args, get_origin, get_type_hints
+
+import tomllib
+
+TERRAIN_KINDS = ("grass", "stairs_up", "stairs_down", "pit", "stump")
+"""Every terrain kind the course generator knows. The paper's set is all but ``stump``."""
+
+PAPER_TERRAIN = ("grass", "stairs_up", "stairs_down", "pit")
+
+
+class ConfigError(ValueError):
+    """A configuration value or file is wrong; the message names the entry."""
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The image-observation walker (section IV.A)."""
+
+    image_shape: tuple[int, int] = (250, 600)
+    """(height, width) of the grey observation; (250, 600) is the paper's lower crop of 400x600."""
+    terrain: tuple[str, ...] = PAPER_TERRAIN
+    """Terrain kinds the course may contain; grass is the filler between obstacles."""
+    stumps: bool = False
+    """Add gymnasium's stumps back to the paper's terrain set."""
+    max_episode_steps: int = 2000
+    """Episode limit in steps (truncation)."""
+
+    def __post_init__(self) -> None:
+        validate_env_args(self.image_shape, self.terrain, self.max_episode_steps)
+
+    @property
+    def terrain_kinds(self) -> tuple[str, ...]:
+        """The terrain set actually used: ``terrain`` plus ``stump`` when ``stumps`` is on."""
+        kinds = tuple(self.terrain)
+        return kinds + ("stump",) if self.stumps and "stump" not in kinds else kinds
+
+
+def validate_env_args(image_shape: Any, terrain: Any, max_episode_steps: Any) -> None:
+    """Raise ValueError with a clear message for bad walker arguments."""
+    if (
+        not isinstance(image_shape, tuple | list)
+        or len(image_shape) != 2
+        or not all(isinstance(v, int) and not isinstance(v, bool) for v in image_shape)
+    ):
+        raise ConfigError(f"image_shape must be two integers (height, width), got {image_shape!r}")
+    if min(image_shape) <= 0:
+        raise ConfigError(f"image_shape must be positive, got {tuple(image_shape)}")
+    if isinstance(terrain, str) or not terrain:
+        raise ConfigError(f"terrain must be a non-empty list of kinds from {TERRAIN_KINDS}")
+    unknown = [t for t in terrain if t not in TERRAIN_KINDS]
+    if unknown:
+        raise ConfigError(f"unknown terrain kind {unknown[0]!r}; known: {', '.join(TERRAIN_KINDS)}")
+    if "grass" not in terrain:
+        raise ConfigError("terrain must include 'grass' (the filler between obstacles)")
+    if not isinstance(max_episode_steps, int) or max_episode_steps <= 0:
+        raise ConfigError(f"max_episode_steps must be a positive integer, got {max_episode_steps!r}")
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    """The convolutional VAE, eq. (1)."""
+
+    n_z: int = 16
+    """Latent size N_z."""
+    base_channels: int = 32
+    """Channels of the first conv layer; doubled at each downsampling stage."""
+    kl_weight: float = 1.0
+    """Weight of the KL term of eq. (1) (1.0 is the paper's plain sum)."""
+
+
+@dataclass(frozen=True)
+class DualModelConfig:
+    """The two LSTM dual models, eqs. (2) and (3)."""
+
+    state_hidden: int = 28
+    """State-model hidden size N_hs (2 x N_s)."""
+    obs_hidden: int = 32
+    """Observation-model hidden size N_ho (2 x N_z; the paper's text says 28, see docs)."""
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """The evolved policy network (section III.B)."""
+
+    kind: str = "dualm"
+    """``dualm``: input (s, z, h_sm, h_om); ``so``: the "Control with S and O" ablation, (s, z)."""
+    hidden: int = 32
+    """Width of the first fully connected layer."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("dualm", "so"):
+            raise ConfigError(f"policy.kind must be 'dualm' or 'so', got {self.kind!r}")
+        if self.hidden <= 0:
+            raise ConfigError(f"policy.hidden must be positive, got {self.hidden}")
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Random-policy data collection (Algorithm 1, step 1)."""
+
+    episodes: int = 200
+    """Number of episodes to collect."""
+    max_steps: int = 400
+    """Steps per collected episode (shorter than the evaluation limit: coverage over length)."""
+    random_start_fraction: float = 0.5
+    """Share of episodes started at a random position along the course (coverage of obstacles)."""
+    episodes_per_shard: int = 8
+    """Episodes per compressed shard file."""
+    seed: int = 0
+    """Base seed; episode i uses seed + i."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Budgets for pretraining the VAE and the dual models (Algorithm 1, steps 2-3)."""
+
+    vae_epochs: int = 10
+    vae_batch_size: int = 64
+    vae_lr: float = 1e-3
+    model_epochs: int = 30
+    model_window: int = 32
+    """Truncated-BPTT window length for the LSTMs."""
+    model_batch_size: int = 64
+    model_lr: float = 3e-3
+    val_fraction: float = 0.1
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class EvolutionConfig:
+    """CMA-ES over the policy parameters (Algorithm 1, step 4)."""
+
+    popsize: int = 32
+    sigma0: float = 0.1
+    episodes: int = 2
+    """Episodes per candidate; fitness is their mean return."""
+    generations: int = 100
+    cma: str = "sep"
+    """``full`` covariance or ``sep`` (diagonal, linear cost in the parameter count)."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.cma not in ("full", "sep"):
+            raise ConfigError(f"evolution.cma must be 'full' or 'sep', got {self.cma!r}")
+        if self.popsize < 2 or self.episodes < 1 or self.sigma0 <= 0:
+            raise ConfigError("evolution: popsize >= 2, episodes >= 1 and sigma0 > 0 are required")
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Everything one run needs, loaded from a TOML preset."""
+
+    name: str = "custom"
+    env: EnvConfig = field(default_factory=EnvConfig)
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    models: DualModelConfig = field(default_factory=DualModelConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    evolution: EvolutionConfig = field(default_factory=EvolutionConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _coerce(section: str, key: str, value: Any, hint: Any) -> Any:
+    """Check a TOML value against a field's type hint; TOML arrays become tuples."""
+    origin = get_origin(hint)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"[{section}] {key} must be a list, got {value!r}")
+        return tuple(value)
+    expected = {int: int, float: (int, float), str: str, bool: bool}.get(hint)
+    if expected is not None:
+        ok = isinstance(value, expected) and not (hint is not bool and isinstance(value, bool))
+        if not ok:
+            raise ConfigError(f"[{section}] {key} must be {hint.__name__}, got {value!r}")
+        return float(value) if hint is float else value
+    if get_args(hint):
+        return value
+    return value
+
+
+def _build_section(section: str, cls: type, table: Any) -> Any:
+    if not isinstance(table, dict):
+        raise ConfigError(f"[{section}] must be a table")
+    hints = get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - names)
+    if unknown:
+        raise ConfigError(f"unknown key [{section}] {unknown[0]!r}; known: {', '.join(sorted(names))}")
+    kwargs = {k: _coerce(section, k, v, hints[k]) for k, v in table.items()}
+    try:
+        return cls(**kwargs)
+    except ConfigError as exc:
+        raise ConfigError(f"[{section}] {exc}") from None
+
+
+def preset_from_dict(data: dict[str, Any], name: str = "custom") -> Preset:
+    """Build a :class:`Preset` from a parsed TOML document (or a dict saved in a bundle)."""
+    sections = {f.name: f for f in dataclasses.fields(Preset) if f.name != "name"}
+    unknown = sorted(set(data) - set(sections) - {"name"})
+    if unknown:
+        raise ConfigError(f"unknown config section [{unknown[0]}]; known: {', '.join(sections)}")
+    hints = get_type_hints(Preset)
+    built = {k: _build_section(k, hints[k], data[k]) for k in sections if k in data}
+    return Preset(name=str(data.get("name", name)), **built)
+
+
+def preset_names() -> list[str]:
+    files = resources.files("dualm.common.presets").iterdir()
+    return sorted(p.name[:-5] for p in files if p.name.endswith(".toml"))
+
+
+def load_preset(name: str) -> Preset:
+    """Load an embedded preset by name (``paper``, ``fast``)."""
+    if name not in preset_names():
+        raise ConfigError(f"unknown preset {name!r}; known: {', '.join(preset_names())}")
+    text = resources.files("dualm.common.presets").joinpath(f"{name}.toml").read_text()
+    return preset_from_dict(tomllib.loads(text), name=name)
+
+
+def load_config(path: str | Path) -> Preset:
+    """Load a preset from a TOML file; a missing or unparsable file is a ConfigError."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+    return preset_from_dict(data, name=path.stem)
+
+
+def resolve(preset: str | None = None, config: str | Path | None = None) -> Preset:
+    """The entry points' rule: ``--config FILE`` wins over ``--preset NAME``; default ``fast``."""
+    return load_config(config) if config else load_preset(preset or "fast")

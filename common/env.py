@@ -1,0 +1,309 @@
+"""`DualMWalker-v0`: gymnasium's hardcore BipedalWalker seen through a third-person grey camera.
+
+Section IV.A of the paper: the 16 lidar values are replaced by an image of the walker and the
+terrain; the state keeps the 14 proprioceptive values. The physics is gymnasium's own walker, reused
+by subclassing; only its course generator's choice of obstacle is steered (see ``_CourseRandom``).
+
+Rendering is done with OpenCV straight into grey at the target size: the terrain is static within
+an episode, so it is drawn once per reset into a long strip that each step slices; only the walker
+(five polygons) is drawn per step.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import cv2
+import gymnasium as gym
+import numpy as np
+from dualm.common import ENV_ID  # noqa: F401  (registered on package import)
+from dualm.common.config import EnvConfig
+from gymnasium import spaces
+from gymnasium.envs.box2d import bipedal_walker as bw
+
+N_STATE = 14
+N_ACTION = 4
+FALL_PENALTY = -10.0
+"""The paper's fall reward: a fall gives -10 and ends the episode."""
+
+VIEW_H, VIEW_W = bw.VIEWPORT_H, bw.VIEWPORT_W  # gymnasium's 400x600 third-person view
+CROP_H = 250  # the paper keeps the lower 250 rows of the grey view (Fig. 4)
+START_X = bw.TERRAIN_STEP * bw.TERRAIN_STARTPAD / 2
+END_X = (bw.TERRAIN_LENGTH - bw.TERRAIN_GRASS) * bw.TERRAIN_STEP
+"""gymnasium ends an episode once the hull passes this x (world units)."""
+COURSE_LENGTH = bw.TERRAIN_LENGTH * bw.TERRAIN_STEP
+
+# gymnasium's obstacle codes in `_generate_terrain`; it picks one with integers(1, _STATES_).
+_GYM_CODE = {"stump": 1, "stairs_up": 2, "stairs_down": 2, "pit": 3}
+_N_GYM_STATES = 4  # gymnasium: GRASS, STUMP, STAIRS, PIT, _STATES_ = range(5)
+
+# gymnasium's colours (RGB); grey uses ITU-R BT.601 luma, the same weights as cv2.COLOR_RGB2GRAY.
+SKY = (215, 215, 255)
+GROUND = (102, 153, 76)
+OBSTACLE_FILL, OBSTACLE_EDGE = (255, 255, 255), (153, 153, 153)
+FLAG = (230, 51, 0)
+
+
+def _grey(rgb: tuple[int, int, int]) -> int:
+    r, g, b = rgb
+    return int(round(0.299 * r + 0.587 * g + 0.114 * b))
+
+
+class _CourseRandom:
+    """Stands in for the walker's `np_random` while gymnasium generates the course.
+
+    gymnasium picks the next obstacle with ``integers(1, 4)`` and the stair direction with
+    ``random() > 0.5``; those two draws are answered from the chosen terrain set, every other draw
+    goes to the real generator. This keeps gymnasium's generator instead of copying it.
+    """
+
+    def __init__(self, rng: np.random.Generator, obstacles: tuple[str, ...], walker: Any):
+        self._rng = rng
+        self._obstacles = obstacles
+        self._walker = walker
+        self._stairs_up: bool | None = None
+        self.course: list[tuple[str, float]] = []
+
+    def integers(self, low, high=None, *args, **kwargs):
+        if low == 1 and high == _N_GYM_STATES and not args and not kwargs:
+            kind = self._obstacles[int(self._rng.integers(len(self._obstacles)))]
+            if kind.startswith("stairs"):
+                self._stairs_up = kind == "stairs_up"
+            # The obstacle is laid from the next terrain index on.
+            self.course.append((kind, len(self._walker.terrain_x) * bw.TERRAIN_STEP))
+            return _GYM_CODE[kind]
+        return self._rng.integers(low, high, *args, **kwargs)
+
+    def random(self, *args, **kwargs):
+        if self._stairs_up is not None and not args and not kwargs:
+            up, self._stairs_up = self._stairs_up, None
+            self._rng.random()  # keep the stream's length the same as gymnasium's
+            return 0.75 if up else 0.25
+        return self._rng.random(*args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._rng, name)
+
+
+class _CourseWalker(bw.BipedalWalker):
+    """gymnasium's walker whose hardcore course draws obstacles only from ``obstacles``."""
+
+    def __init__(self, obstacles: tuple[str, ...]):
+        super().__init__(render_mode=None, hardcore=bool(obstacles))
+        self.obstacles = obstacles
+        self.course: list[tuple[str, float]] = []
+
+    def _generate_terrain(self, hardcore: bool) -> None:
+        real = self.np_random
+        steer = _CourseRandom(real, self.obstacles, self)
+        self._np_random = steer
+        try:
+            super()._generate_terrain(hardcore)
+        finally:
+            self._np_random = real
+        self.course = steer.course
+
+
+class _Camera:
+    """World units -> pixel coordinates of one rendering target (grey crop or colour view)."""
+
+    def __init__(self, height: int, width: int, top_px: int):
+        # top_px: the height in full-resolution pixels that the target shows (250 crop / 400 view).
+        self.height, self.width = height, width
+        self.sx = width / VIEW_W
+        self.sy = height / top_px
+        self.top_px = top_px
+        self.x0 = -VIEW_W / bw.SCALE  # the strip starts one view left of the origin
+        strip_world = COURSE_LENGTH + 2 * VIEW_W / bw.SCALE - self.x0
+        self.strip_width = int(math.ceil(strip_world * bw.SCALE * self.sx))
+        self.fine = self.sx >= 0.5  # outlines only where they are more than a pixel wide
+
+    def to_px(self, xy: np.ndarray, x_origin_px: float = 0.0) -> np.ndarray:
+        """(N, 2) world points -> (N, 2) int32 pixels in 1/16 pixel fixed point (shift 4)."""
+        col = (xy[:, 0] - self.x0) * bw.SCALE * self.sx - x_origin_px
+        row = (self.top_px - xy[:, 1] * bw.SCALE) * self.sy
+        return np.round(np.stack([col, row], axis=1) * 16).astype(np.int32)
+
+    def scroll_px(self, hull_x: float) -> int:
+        """Strip column at the view's left edge; gymnasium keeps the hull at 1/5 of the width."""
+        scroll = hull_x - VIEW_W / bw.SCALE / 5
+        px = int(round((scroll - self.x0) * bw.SCALE * self.sx))
+        return min(max(px, 0), self.strip_width - self.width)
+
+
+def _fill(img: np.ndarray, pts: np.ndarray, color, outline=None) -> None:
+    cv2.fillPoly(img, [pts], color, lineType=cv2.LINE_AA, shift=4)
+    if outline is not None:
+        cv2.polylines(img, [pts], True, outline, 1, lineType=cv2.LINE_AA, shift=4)
+
+
+class DualMWalker(gym.Env):
+    """The paper's image-observation walker.
+
+    Observation: ``{"state": float32[14], "image": uint8[H, W]}``. Action: Box(-1, 1, (4,)),
+    gymnasium's convention (the paper writes [0, 1]). Reward: the hull's forward progress in world
+    units; a fall (hull touches the ground, or x < 0) adds -10 and terminates, so an episode's
+    return is "metres walked" minus 10 on a fall. Reaching the far end terminates, and episodes are
+    truncated at ``max_episode_steps``.
+
+    ``reset(options={"start_x": x})`` starts the walker at world x instead of the start pad
+    (used for data collection coverage).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": bw.FPS}
+
+    def __init__(
+        self,
+        image_shape: tuple[int, int] = (250, 600),
+        terrain: tuple[str, ...] | list[str] = EnvConfig.terrain,
+        stumps: bool = False,
+        max_episode_steps: int = 2000,
+        render_mode: str | None = None,
+    ):
+        cfg = EnvConfig(
+            image_shape=tuple(image_shape) if isinstance(image_shape, list | tuple) else image_shape,
+            terrain=tuple(terrain) if isinstance(terrain, list | tuple) else terrain,
+            stumps=stumps,
+            max_episode_steps=max_episode_steps,
+        )
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.config = cfg
+        self.render_mode = render_mode
+        self.image_shape = cfg.image_shape
+        self.max_episode_steps = cfg.max_episode_steps
+        obstacles = tuple(k for k in cfg.terrain_kinds if k != "grass")
+        self.walker = _CourseWalker(obstacles)
+        self.action_space = spaces.Box(-1.0, 1.0, (N_ACTION,), np.float32)
+        self.observation_space = spaces.Dict(
+            {
+                "state": spaces.Box(-np.inf, np.inf, (N_STATE,), np.float32),
+                "image": spaces.Box(0, 255, cfg.image_shape, np.uint8),
+            }
+        )
+        self._grey_cam = _Camera(*cfg.image_shape, top_px=CROP_H)
+        self._colour_cam = _Camera(VIEW_H, VIEW_W, top_px=VIEW_H)
+        self._grey_strip: np.ndarray | None = None
+        self._colour_strip: np.ndarray | None = None
+        self._x = 0.0
+        self._steps = 0
+
+    # ----------------------------------------------------------------------------------- gym API
+    @classmethod
+    def from_config(cls, cfg: EnvConfig, render_mode: str | None = None) -> DualMWalker:
+        return cls(cfg.image_shape, cfg.terrain, cfg.stumps, cfg.max_episode_steps, render_mode)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        # The walker draws its course and initial push from its own generator, seeded from ours,
+        # so the same seed gives the same course and the same first image.
+        walker_seed = int(self.np_random.integers(2**31))
+        full, _ = self.walker.reset(seed=walker_seed)
+        if options and "start_x" in options:
+            full = self._move_to(float(options["start_x"]))
+        self._x = float(self.walker.hull.position.x)
+        self._steps = 0
+        self._grey_strip = self._draw_terrain(self._grey_cam, grey=True)
+        self._colour_strip = None
+        return self._observation(full), self._info(fell=False)
+
+    def step(self, action):
+        full, _, _, _, _ = self.walker.step(np.asarray(action, dtype=np.float32))
+        self._steps += 1
+        x = float(self.walker.hull.position.x)
+        reward, self._x = x - self._x, x  # forward progress, world units (section IV.A)
+        fell = bool(self.walker.game_over or x < 0)
+        if fell:
+            reward += FALL_PENALTY
+        terminated = fell or x > END_X
+        truncated = not terminated and self._steps >= self.max_episode_steps
+        return self._observation(full), float(reward), terminated, truncated, self._info(fell)
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._colour_strip is None:
+            self._colour_strip = self._draw_terrain(self._colour_cam, grey=False)
+        return self._frame(self._colour_cam, self._colour_strip, grey=False)
+
+    def close(self) -> None:
+        self.walker.close()
+
+    # ------------------------------------------------------------------------------------ helpers
+    @property
+    def hull_x(self) -> float:
+        return float(self.walker.hull.position.x)
+
+    @property
+    def course(self) -> list[tuple[str, float]]:
+        """Obstacles of the current course as (kind, world x where it starts)."""
+        return list(self.walker.course)
+
+    def _info(self, fell: bool) -> dict[str, Any]:
+        return {"hull_x": self._x, "fell": fell, "steps": self._steps}
+
+    def _observation(self, full: np.ndarray) -> dict[str, np.ndarray]:
+        image = self._frame(self._grey_cam, self._grey_strip, grey=True)
+        return {"state": np.asarray(full[:N_STATE], dtype=np.float32), "image": image}
+
+    def _move_to(self, x: float) -> np.ndarray:
+        """Shift the freshly reset walker to world x, standing on the highest ground nearby."""
+        w = self.walker
+        x = float(np.clip(x, START_X, END_X - 2.0))
+        tx = np.asarray(w.terrain_x)
+        near = np.abs(tx - x) < 1.5
+        ground = float(np.max(np.asarray(w.terrain_y)[near])) if near.any() else bw.TERRAIN_HEIGHT
+        dx, dy = x - START_X, ground - bw.TERRAIN_HEIGHT
+        for body in [w.hull, *w.legs]:
+            body.position = (body.position.x + dx, body.position.y + dy)
+        full, *_ = w.step(np.zeros(N_ACTION, np.float32))
+        w.game_over = False  # touching down from the shift is not a fall
+        return full
+
+    def _draw_terrain(self, cam: _Camera, grey: bool) -> np.ndarray:
+        colour = _grey if grey else (lambda c: c)
+        shape = (cam.height, cam.strip_width) if grey else (cam.height, cam.strip_width, 3)
+        strip = np.empty(shape, np.uint8)
+        strip[...] = colour(SKY)
+        w = self.walker
+        for poly, _ in w.terrain_poly:
+            _fill(strip, cam.to_px(np.asarray(poly)), colour(GROUND))
+        for body in w.terrain:
+            for f in body.fixtures:
+                pts = cam.to_px(np.asarray([body.transform * v for v in f.shape.vertices]))
+                if len(pts) == 2:  # the grass edge
+                    cv2.line(strip, pts[0], pts[1], colour(body.color1), 1, cv2.LINE_AA, 4)
+                else:
+                    _fill(strip, pts, colour(OBSTACLE_FILL), colour(OBSTACLE_EDGE))
+        self._draw_flag(strip, cam, colour)
+        return strip
+
+    def _draw_flag(self, strip: np.ndarray, cam: _Camera, colour) -> None:
+        x = bw.TERRAIN_STEP * 3
+        y1 = bw.TERRAIN_HEIGHT
+        y2 = y1 + 50 / bw.SCALE
+        pole = cam.to_px(np.asarray([[x, y1], [x, y2]]))
+        cv2.line(strip, pole[0], pole[1], colour((0, 0, 0)), 1, cv2.LINE_AA, 4)
+        flag = np.asarray([[x, y2], [x, y2 - 10 / bw.SCALE], [x + 25 / bw.SCALE, y2 - 5 / bw.SCALE]])
+        _fill(strip, cam.to_px(flag), colour(FLAG))
+
+    def _frame(self, cam: _Camera, strip: np.ndarray, grey: bool) -> np.ndarray:
+        left = cam.scroll_px(self.walker.hull.position.x)
+        frame = strip[:, left : left + cam.width].copy()
+        origin = left
+        w = self.walker
+        for body in [*w.legs, w.hull]:  # gymnasium's draw order: legs, then hull on top
+            xf = body.transform
+            pts = cam.to_px(np.asarray([xf * v for v in body.fixtures[0].shape.vertices]), origin)
+            c1, c2 = body.color1, body.color2
+            if grey:
+                _fill(frame, pts, _grey(c1), _grey(c2) if cam.fine else None)
+            else:
+                _fill(frame, pts, c1, c2)
+        return frame
+
+
+def make_env(cfg: EnvConfig, render_mode: str | None = None) -> DualMWalker:
+    """The walker for a config (the rollout engine and the collector use this, not gym.make)."""
+    return DualMWalker.from_config(cfg, render_mode)
