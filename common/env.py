@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import Box2D
 import cv2
 import gymnasium as gym
 import numpy as np
@@ -94,6 +95,13 @@ class _CourseWalker(bw.BipedalWalker):
         self.obstacles = obstacles
         self.course: list[tuple[str, float]] = []
 
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        # A fresh Box2D world per episode: a reused world keeps broad-phase state from the bodies
+        # of earlier episodes, so the same seed would not replay bit for bit on a reused env.
+        self._destroy()
+        self.world = Box2D.b2World()
+        return super().reset(seed=seed, options=options)
+
     def _generate_terrain(self, hardcore: bool) -> None:
         real = self.np_random
         steer = _CourseRandom(real, self.obstacles, self)
@@ -121,9 +129,9 @@ class _Camera:
 
     def to_px(self, xy: np.ndarray, x_origin_px: float = 0.0) -> np.ndarray:
         """(N, 2) world points -> (N, 2) int32 pixels in 1/16 pixel fixed point (shift 4)."""
-        col = (xy[:, 0] - self.x0) * bw.SCALE * self.sx - x_origin_px
-        row = (self.top_px - xy[:, 1] * bw.SCALE) * self.sy
-        return np.round(np.stack([col, row], axis=1) * 16).astype(np.int32)
+        scale = np.array([bw.SCALE * self.sx, -bw.SCALE * self.sy]) * 16
+        offset = np.array([-self.x0 * bw.SCALE * self.sx - x_origin_px, self.top_px * self.sy]) * 16
+        return np.rint(xy * scale + offset).astype(np.int32)
 
     def scroll_px(self, hull_x: float) -> int:
         """Strip column at the view's left edge; gymnasium keeps the hull at 1/5 of the width."""
@@ -204,6 +212,7 @@ class DualMWalker(gym.Env):
             full = self._move_to(float(options["start_x"]))
         self._x = float(self.walker.hull.position.x)
         self._steps = 0
+        self._sprite = _WalkerSprite(self.walker)
         self._grey_strip = self._draw_terrain(self._grey_cam, grey=True)
         self._colour_strip = None
         return self._observation(full), self._info(fell=False)
@@ -291,17 +300,40 @@ class DualMWalker(gym.Env):
     def _frame(self, cam: _Camera, strip: np.ndarray, grey: bool) -> np.ndarray:
         left = cam.scroll_px(self.walker.hull.position.x)
         frame = strip[:, left : left + cam.width].copy()
-        origin = left
-        w = self.walker
-        for body in [*w.legs, w.hull]:  # gymnasium's draw order: legs, then hull on top
-            xf = body.transform
-            pts = cam.to_px(np.asarray([xf * v for v in body.fixtures[0].shape.vertices]), origin)
-            c1, c2 = body.color1, body.color2
-            if grey:
-                _fill(frame, pts, _grey(c1), _grey(c2) if cam.fine else None)
-            else:
-                _fill(frame, pts, c1, c2)
+        sprite = self._sprite
+        pts = cam.to_px(sprite.world_points(), x_origin_px=left)
+        fills, edges = (sprite.grey_fill, sprite.grey_edge) if grey else (sprite.fill, sprite.edge)
+        for (a, b), c1, c2 in zip(sprite.spans, fills, edges):
+            _fill(frame, pts[a:b], c1, c2 if cam.fine else None)
         return frame
+
+
+class _WalkerSprite:
+    """The walker's five polygons (legs, then the hull on top: gymnasium's draw order).
+
+    Local vertices and colours are gathered once per reset; per frame only the five poses are
+    read from Box2D and all vertices are transformed in one numpy expression.
+    """
+
+    def __init__(self, walker: bw.BipedalWalker):
+        self.bodies = [*walker.legs, walker.hull]
+        local = [np.asarray(b.fixtures[0].shape.vertices, np.float64) for b in self.bodies]
+        self.local = np.concatenate(local)
+        sizes = [len(v) for v in local]
+        self.owner = np.repeat(np.arange(len(local)), sizes)
+        ends = np.cumsum(sizes)
+        self.spans = list(zip(ends - sizes, ends))
+        self.fill = [b.color1 for b in self.bodies]
+        self.edge = [b.color2 for b in self.bodies]
+        self.grey_fill = [_grey(c) for c in self.fill]
+        self.grey_edge = [_grey(c) for c in self.edge]
+
+    def world_points(self) -> np.ndarray:
+        """(N, 2) world coordinates of every vertex, rotated and translated by its body's pose."""
+        pose = np.array([(b.position[0], b.position[1], b.angle) for b in self.bodies])[self.owner]
+        cos, sin = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+        lx, ly = self.local[:, 0], self.local[:, 1]
+        return np.stack([pose[:, 0] + cos * lx - sin * ly, pose[:, 1] + sin * lx + cos * ly], 1)
 
 
 def make_env(cfg: EnvConfig, render_mode: str | None = None) -> DualMWalker:

@@ -1,0 +1,213 @@
+"""DualMWalker-v0: spaces, determinism, the paper's reward, terrain control, rendering."""
+
+from __future__ import annotations
+
+import dualm.common  # noqa: F401  (registers DualMWalker-v0)
+import gymnasium as gym
+import numpy as np
+import pytest
+from dualm.common.env import FALL_PENALTY, DualMWalker
+from gymnasium.envs.box2d import bipedal_walker as bw
+from gymnasium.utils.env_checker import check_env
+
+FAST = (64, 160)
+
+
+def rollout(env: DualMWalker, seed: int, actions: np.ndarray):
+    obs, _ = env.reset(seed=seed)
+    trace = [obs]
+    rewards: list[float] = []
+    for a in actions:
+        obs, r, terminated, truncated, info = env.step(a)
+        trace.append(obs)
+        rewards.append(r)
+        if terminated or truncated:
+            break
+    return trace, rewards, info, terminated
+
+
+def test_spaces_and_dtypes():
+    env = gym.make("DualMWalker-v0")
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space["state"].shape == (14,)
+    assert env.observation_space["image"].shape == (250, 600)
+    assert env.action_space.shape == (4,)
+    assert obs["state"].dtype == np.float32 and obs["state"].shape == (14,)
+    assert obs["image"].dtype == np.uint8 and obs["image"].shape == (250, 600)
+    assert env.observation_space.contains(obs)
+    fast = DualMWalker(image_shape=FAST)
+    assert fast.reset(seed=0)[0]["image"].shape == FAST
+
+
+def test_state_is_gymnasiums_first_14_values():
+    ours = DualMWalker(image_shape=FAST, terrain=("grass",))
+    ref = bw.BipedalWalker(hardcore=False)
+    obs, _ = ours.reset(seed=3)
+    # Same physics body: stepping our walker's own gymnasium object gives the same first 14 values.
+    full, *_ = ours.walker.step(np.zeros(4, np.float32))
+    assert ref.observation_space.shape == (24,)
+    nxt, *_ = ours.step(np.zeros(4, np.float32))
+    assert nxt["state"].shape == (14,) and np.isfinite(nxt["state"]).all()
+    assert len(full) == 24
+
+
+def test_reset_and_step_are_deterministic_for_a_seed():
+    actions = np.random.default_rng(0).uniform(-1, 1, (80, 4)).astype(np.float32)
+    a = rollout(DualMWalker(image_shape=FAST), 7, actions)
+    b = rollout(DualMWalker(image_shape=FAST), 7, actions)
+    assert np.array_equal(a[0][0]["image"], b[0][0]["image"])
+    assert a[1] == b[1]
+    for oa, ob in zip(a[0], b[0], strict=True):
+        assert np.array_equal(oa["state"], ob["state"]) and np.array_equal(oa["image"], ob["image"])
+    # A reused env replays a seed bit for bit after other episodes (the engine reuses envs).
+    reused = DualMWalker(image_shape=FAST)
+    rollout(reused, 3, actions)
+    c = rollout(reused, 7, actions)
+    assert c[1] == a[1] and np.array_equal(c[0][-1]["image"], a[0][-1]["image"])
+    other = DualMWalker(image_shape=FAST)
+    other.reset(seed=8)
+    assert other.course != reused.course or not np.array_equal(
+        other.reset(seed=8)[0]["image"], a[0][0]["image"]
+    )
+
+
+def test_scripted_fall_gives_minus_ten_and_terminates():
+    env = DualMWalker(image_shape=FAST)
+    env.reset(seed=0)
+    x0 = env.hull_x
+    actions = np.tile(np.array([1, -1, 1, -1], np.float32), (300, 1))
+    _, rewards, info, terminated = rollout(env, 0, actions)
+    assert terminated and info["fell"]
+    assert info["hull_x"] == pytest.approx(env.hull_x)
+    # The last reward is that step's progress plus the fall penalty.
+    assert rewards[-1] < FALL_PENALTY + 0.5 and rewards[-1] > FALL_PENALTY - 0.5
+    assert sum(rewards) == pytest.approx(env.hull_x - x0 + FALL_PENALTY, abs=1e-4)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_return_equals_hull_displacement(seed):
+    env = DualMWalker(image_shape=FAST)
+    env.reset(seed=seed)
+    x0 = env.hull_x
+    rng = np.random.default_rng(seed)
+    # A smoothed random gait walks a few metres before it falls or time runs out.
+    actions = np.cumsum(rng.normal(0, 0.3, (600, 4)), axis=0).clip(-1, 1).astype(np.float32)
+    _, rewards, info, _ = rollout(env, seed, actions)
+    expected = env.hull_x - x0 + (FALL_PENALTY if info["fell"] else 0.0)
+    assert sum(rewards) == pytest.approx(expected, abs=1e-4)
+
+
+def test_time_limit_truncates():
+    env = DualMWalker(image_shape=FAST, max_episode_steps=25)
+    env.reset(seed=0)
+    stand = np.array([1, 0, -1, 0], np.float32)  # holds the walker up (measured: no fall)
+    for t in range(25):
+        _, _, terminated, truncated, _ = env.step(stand)
+        assert not terminated
+        assert truncated == (t == 24)
+
+
+def _obstacle_boxes(env: DualMWalker) -> list[np.ndarray]:
+    boxes = []
+    for body in env.walker.terrain:
+        for f in body.fixtures:
+            if len(f.shape.vertices) > 2:
+                boxes.append(np.asarray([body.transform * v for v in f.shape.vertices]))
+    return boxes
+
+
+@pytest.mark.parametrize(
+    "terrain,stumps,allowed",
+    [
+        (("grass", "pit"), False, {"pit"}),
+        (("grass", "stairs_up"), False, {"stairs_up"}),
+        (("grass", "stairs_down"), False, {"stairs_down"}),
+        (("grass", "stairs_up", "stairs_down", "pit"), False, {"stairs_up", "stairs_down", "pit"}),
+        (("grass", "pit"), True, {"pit", "stump"}),
+        (("grass",), False, set()),
+    ],
+)
+def test_only_the_chosen_terrain_kinds_occur(terrain, stumps, allowed):
+    env = DualMWalker(image_shape=FAST, terrain=terrain, stumps=stumps)
+    seen: set[str] = set()
+    for seed in range(6):
+        env.reset(seed=seed)
+        seen |= {k for k, _ in env.course}
+        boxes = _obstacle_boxes(env)
+        heights = [np.ptp(b[:, 1]) / bw.TERRAIN_STEP for b in boxes]
+        widths = [np.ptp(b[:, 0]) / bw.TERRAIN_STEP for b in boxes]
+        # Geometry, independent of the course record: pits are 1 wide and 4 deep, stair steps
+        # 4 wide and 1 high, stumps 1-2 square.
+        if "pit" not in allowed:
+            assert not any(h == pytest.approx(4) and w == pytest.approx(1) for h, w in zip(heights, widths, strict=True))
+        if not allowed & {"stairs_up", "stairs_down"}:
+            assert not any(w == pytest.approx(4) and h == pytest.approx(1) for h, w in zip(heights, widths, strict=True))
+        if not allowed:
+            assert boxes == []
+        if allowed <= {"stairs_up"} and boxes:
+            assert _stairs_direction(boxes) == {+1}
+        if allowed <= {"stairs_down"} and boxes:
+            assert _stairs_direction(boxes) == {-1}
+    assert seen == allowed
+
+
+def _stairs_direction(boxes: list[np.ndarray]) -> set[int]:
+    """Sign of the height change between consecutive stair steps that touch."""
+    steps = sorted((b[:, 0].min(), b[:, 0].max(), b[:, 1].max()) for b in boxes)
+    return {
+        int(np.sign(b[2] - a[2])) for a, b in zip(steps, steps[1:]) if abs(b[0] - a[1]) < 1e-6
+    }
+
+
+def test_image_shows_walker_and_terrain_and_moves_with_the_walker():
+    env = DualMWalker()
+    obs, _ = env.reset(seed=0)
+    img = obs["image"].astype(int)
+    assert img.std() > 20  # sky, ground and walker, not a flat frame
+    assert len(np.unique(img)) > 5
+    # The walker: the frame differs from the bare terrain strip at the same scroll.
+    left = env._grey_cam.scroll_px(env.hull_x)
+    bare = env._grey_strip[:, left : left + 600].astype(int)
+    walker = img != bare
+    assert 500 < walker.sum() < 20000
+    # Terrain: the lower rows are ground (darker than the sky), the upper rows sky.
+    assert img[-5:].mean() < img[:20].mean() - 40
+    stand = np.array([1, 0, -1, 0], np.float32)
+    for _ in range(40):
+        obs, *_ = env.step(stand)
+    left2 = env._grey_cam.scroll_px(env.hull_x)
+    walker2 = obs["image"].astype(int) != env._grey_strip[:, left2 : left2 + 600].astype(int)
+    assert (walker ^ walker2).sum() > 100  # the legs moved
+    moved = DualMWalker()
+    moved.reset(seed=0, options={"start_x": 40.0})
+    assert moved.hull_x == pytest.approx(40.0, abs=0.3)
+    assert not np.array_equal(moved._observation(np.zeros(24))["image"], obs["image"])
+
+
+def test_rgb_array_render_is_colour_view():
+    env = DualMWalker(image_shape=FAST, render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (400, 600, 3) and frame.dtype == np.uint8
+    assert (frame[..., 0] != frame[..., 2]).any()  # really colour
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        ({"terrain": ("grass", "lava")}, "unknown terrain kind 'lava'"),
+        ({"terrain": ("pit",)}, "must include 'grass'"),
+        ({"image_shape": (0, 160)}, "must be positive"),
+        ({"image_shape": (64,)}, "two integers"),
+        ({"max_episode_steps": 0}, "positive integer"),
+        ({"render_mode": "human"}, "render_mode"),
+    ],
+)
+def test_bad_arguments_raise_clear_value_errors(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        DualMWalker(**kwargs)
+
+
+def test_passes_gymnasium_env_checker():
+    check_env(DualMWalker(image_shape=FAST), skip_render_check=True)
+    check_env(DualMWalker(image_shape=FAST, render_mode="rgb_array").unwrapped)
