@@ -18,10 +18,11 @@ import Box2D
 import cv2
 import gymnasium as gym
 import numpy as np
-from dualm.common import ENV_ID  # noqa: F401  (registered on package import)
-from dualm.common.config import EnvConfig
 from gymnasium import spaces
 from gymnasium.envs.box2d import bipedal_walker as bw
+
+from dualm.common import ENV_ID  # noqa: F401  (registered on package import)
+from dualm.common.config import EnvConfig
 
 N_STATE = 14
 N_ACTION = 4
@@ -276,15 +277,24 @@ class DualMWalker(gym.Env):
         strip = np.empty(shape, np.uint8)
         strip[...] = colour(SKY)
         w = self.walker
-        for poly, _ in w.terrain_poly:
-            _fill(strip, cam.to_px(np.asarray(poly)), colour(GROUND))
-        for body in w.terrain:
-            for f in body.fixtures:
-                pts = cam.to_px(np.asarray([body.transform * v for v in f.shape.vertices]))
-                if len(pts) == 2:  # the grass edge
-                    cv2.line(strip, pts[0], pts[1], colour(body.color1), 1, cv2.LINE_AA, 4)
-                else:
-                    _fill(strip, pts, colour(OBSTACLE_FILL), colour(OBSTACLE_EDGE))
+        # gymnasium's order: ground, grass edge (two alternating greens), obstacles on top.
+        ground = cam.to_px(np.asarray([p for p, _ in w.terrain_poly], np.float64).reshape(-1, 2))
+        cv2.fillPoly(strip, list(ground.reshape(-1, 4, 2)), colour(GROUND), cv2.LINE_AA, 4)
+        edge = cam.to_px(np.stack([w.terrain_x, w.terrain_y], axis=1))
+        segments = np.stack([edge[:-1], edge[1:]], axis=1)
+        for parity, green in ((0, 255), (1, 204)):
+            cv2.polylines(strip, list(segments[parity::2]), False, colour((76, green, 76)), 1,
+                          cv2.LINE_AA, 4)
+        # Static obstacle bodies sit at the world origin: their vertices are world coordinates.
+        boxes = [
+            cam.to_px(np.asarray(f.shape.vertices))
+            for body in w.terrain
+            for f in body.fixtures
+            if len(f.shape.vertices) > 2
+        ]
+        if boxes:
+            cv2.fillPoly(strip, boxes, colour(OBSTACLE_FILL), cv2.LINE_AA, 4)
+            cv2.polylines(strip, boxes, True, colour(OBSTACLE_EDGE), 1, cv2.LINE_AA, 4)
         self._draw_flag(strip, cam, colour)
         return strip
 

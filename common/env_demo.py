@@ -8,6 +8,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
 from dualm.common.cli import add_config_arguments
 from dualm.common.config import resolve
 from dualm.common.env import make_env

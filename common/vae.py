@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from dualm.common.config import VAEConfig
 from torch import Tensor, nn
+
+from dualm.common.config import VAEConfig
 
 MIN_SIDE = 8
 """Downsampling stops once the shorter side of the feature map is at most this many pixels."""

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import dualm.common  # noqa: F401  (registers DualMWalker-v0)
 import gymnasium as gym
 import numpy as np
 import pytest
-from dualm.common.env import FALL_PENALTY, DualMWalker
 from gymnasium.envs.box2d import bipedal_walker as bw
 from gymnasium.utils.env_checker import check_env
+
+import dualm.common  # noqa: F401  (registers DualMWalker-v0)
+from dualm.common.env import FALL_PENALTY, DualMWalker
 
 FAST = (64, 160)
 
