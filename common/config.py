@@ -20,6 +20,9 @@ TERRAIN_KINDS = ("grass", "stairs_up", "stairs_down", "pit", "stump")
 
 PAPER_TERRAIN = ("grass", "stairs_up", "stairs_down", "pit")
 
+COLLECT_POLICIES = ("uniform", "ou", "net")
+"""The random policies data collection can mix (see CollectConfig.policies)."""
+
 
 class ConfigError(ValueError):
     """A configuration value or file is wrong; the message names the entry."""
@@ -75,10 +78,22 @@ class VAEConfig:
 
     n_z: int = 16
     """Latent size N_z."""
-    base_channels: int = 32
-    """Channels of the first conv layer; doubled at each downsampling stage."""
+    encoder: tuple[tuple[int, int, int], ...] = ((16, 4, 4), (32, 3, 2), (32, 3, 2))
+    """Encoder stages as (channels, kernel, stride); the decoder mirrors them. The encoder runs
+    once per env step in every rollout, so it is kept light (it sets the closed loop's speed)."""
     kl_weight: float = 1.0
     """Weight of the KL term of eq. (1) (1.0 is the paper's plain sum)."""
+
+    def __post_init__(self) -> None:
+        stages = tuple(tuple(s) for s in self.encoder) if isinstance(self.encoder, list | tuple) else ()
+        object.__setattr__(self, "encoder", stages)
+        if not stages or any(
+            len(s) != 3 or not all(isinstance(v, int) and v > 0 for v in s) for s in stages
+        ):
+            raise ConfigError("vae.encoder must be a non-empty list of [channels, kernel, stride] "
+                              f"positive integers, got {self.encoder!r}")
+        if self.n_z <= 0 or self.kl_weight < 0:
+            raise ConfigError("vae: n_z must be positive and kl_weight >= 0")
 
 
 @dataclass(frozen=True)
@@ -118,9 +133,23 @@ class CollectConfig:
     random_start_fraction: float = 0.5
     """Share of episodes started at a random position along the course (coverage of obstacles)."""
     episodes_per_shard: int = 8
-    """Episodes per compressed shard file."""
+    """Episodes per compressed shard file (a worker holds one shard's episodes in memory)."""
     seed: int = 0
-    """Base seed; episode i uses seed + i."""
+    """Base seed; episode i uses seed + i (course, start position, policy and its noise)."""
+    policies: tuple[str, ...] = COLLECT_POLICIES
+    """Random policies pi(phi) drawn from per episode: ``uniform`` (i.i.d. actions), ``ou``
+    (temporally correlated noise) and ``net`` (a randomly initialised small network on the state)."""
+
+    def __post_init__(self) -> None:
+        if self.episodes <= 0 or self.max_steps <= 0 or self.episodes_per_shard <= 0:
+            raise ConfigError("collect: episodes, max_steps and episodes_per_shard must be positive")
+        if not 0.0 <= self.random_start_fraction <= 1.0:
+            raise ConfigError(
+                f"collect.random_start_fraction must be in [0, 1], got {self.random_start_fraction}"
+            )
+        bad = [p for p in self.policies if p not in COLLECT_POLICIES] if self.policies else ["(none)"]
+        if bad or isinstance(self.policies, str):
+            raise ConfigError(f"collect.policies must be a non-empty list from {COLLECT_POLICIES}")
 
 
 @dataclass(frozen=True)
@@ -128,15 +157,39 @@ class TrainConfig:
     """Budgets for pretraining the VAE and the dual models (Algorithm 1, steps 2-3)."""
 
     vae_epochs: int = 10
+    """Passes of VAE training (eq. (1))."""
     vae_batch_size: int = 64
+    """Images per VAE minibatch."""
     vae_lr: float = 1e-3
+    """Adam learning rate of the VAE."""
+    vae_frames_per_epoch: int = 0
+    """Training frames drawn (seeded, without replacement) per VAE epoch; 0 = all of them.
+    Consecutive frames are nearly identical, so a subset per epoch buys coverage cheaply."""
+    vae_val_frames: int = 2000
+    """Validation frames the VAE is scored on (a fixed seeded subset of the validation episodes)."""
     model_epochs: int = 30
+    """Passes of dual-model training (eqs. (2) and (3))."""
     model_window: int = 32
     """Truncated-BPTT window length for the LSTMs."""
     model_batch_size: int = 64
+    """Windows per LSTM minibatch."""
     model_lr: float = 3e-3
+    """Adam learning rate of both LSTMs."""
     val_fraction: float = 0.1
+    """Share of the episodes held out for validation (the split is by episode)."""
     seed: int = 0
+    """Seed of the split, the initial weights, the minibatch order and the VAE's noise."""
+
+    def __post_init__(self) -> None:
+        for name in ("vae_epochs", "vae_batch_size", "model_epochs", "model_window", "model_batch_size"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"train.{name} must be positive, got {getattr(self, name)}")
+        if self.vae_lr <= 0 or self.model_lr <= 0:
+            raise ConfigError("train: vae_lr and model_lr must be positive")
+        if self.vae_frames_per_epoch < 0 or self.vae_val_frames <= 0:
+            raise ConfigError("train: vae_frames_per_epoch >= 0 and vae_val_frames > 0 are required")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ConfigError(f"train.val_fraction must be in (0, 1), got {self.val_fraction}")
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ an episode, so it is drawn once per reset into a long strip that each step slice
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from typing import Any
 
 import Box2D
@@ -52,6 +53,36 @@ def _grey(rgb: tuple[int, int, int]) -> int:
     return int(round(0.299 * r + 0.587 * g + 0.114 * b))
 
 
+class _StripCache:
+    """Terrain strips by (env config, course seed), shared by the envs of a process.
+
+    All candidates of a generation run the same episode seeds (common random numbers), so each
+    course is drawn once per process instead of once per candidate. Bounded by bytes, LRU.
+    """
+
+    def __init__(self, max_bytes: int = 64 << 20):
+        self.max_bytes = max_bytes
+        self._strips: OrderedDict[Any, np.ndarray] = OrderedDict()
+        self._bytes = 0
+
+    def get(self, key) -> np.ndarray | None:
+        strip = self._strips.get(key)
+        if strip is not None:
+            self._strips.move_to_end(key)
+        return strip
+
+    def put(self, key, strip: np.ndarray) -> None:
+        strip.setflags(write=False)  # frames are copies; the cached strip is never drawn on
+        self._strips[key] = strip
+        self._bytes += strip.nbytes
+        while self._bytes > self.max_bytes and len(self._strips) > 1:
+            _, old = self._strips.popitem(last=False)
+            self._bytes -= old.nbytes
+
+
+_STRIPS = _StripCache()
+
+
 class _CourseRandom:
     """Stands in for the walker's `np_random` while gymnasium generates the course.
 
@@ -88,6 +119,10 @@ class _CourseRandom:
         return getattr(self._rng, name)
 
 
+def _no_ray_cast(*_args) -> None:
+    return None
+
+
 class _CourseWalker(bw.BipedalWalker):
     """gymnasium's walker whose hardcore course draws obstacles only from ``obstacles``."""
 
@@ -101,6 +136,9 @@ class _CourseWalker(bw.BipedalWalker):
         # of earlier episodes, so the same seed would not replay bit for bit on a reused env.
         self._destroy()
         self.world = Box2D.b2World()
+        # The paper replaces the lidar with the camera image, so gymnasium's ten lidar ray casts
+        # per step are skipped (a quarter of its step time); those values are not observed.
+        self.world.RayCast = _no_ray_cast
         return super().reset(seed=seed, options=options)
 
     def _generate_terrain(self, hardcore: bool) -> None:
@@ -214,7 +252,10 @@ class DualMWalker(gym.Env):
         self._x = float(self.walker.hull.position.x)
         self._steps = 0
         self._sprite = _WalkerSprite(self.walker)
-        self._grey_strip = self._draw_terrain(self._grey_cam, grey=True)
+        self._grey_strip = _STRIPS.get((self.config, walker_seed))
+        if self._grey_strip is None:
+            self._grey_strip = self._draw_terrain(self._grey_cam, grey=True)
+            _STRIPS.put((self.config, walker_seed), self._grey_strip)
         self._colour_strip = None
         return self._observation(full), self._info(fell=False)
 

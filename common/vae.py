@@ -1,11 +1,13 @@
 """The convolutional VAE that compresses a grey observation o_t into its latent z_t (section II.B).
 
-Encoder: stride-2 4x4 convolutions that halve the image until its shorter side is at most
-``MIN_SIDE`` pixels, then one linear layer to (mu, log sigma^2) of size N_z each. Decoder: the
-mirror image, a linear layer and transposed convolutions that retrace the encoder's exact feature
-map sizes, so any (H, W) works -- 250x600 (``paper``) and 64x160 (``fast``) alike -- without
-cropping or padding. All sizes come from the config passed in; nothing here is a module constant
-except the rule that sets the depth.
+Encoder: the convolution stages of ``VAEConfig.encoder`` (channels, kernel, stride each, ReLU
+after each), then one linear layer to (mu, log sigma^2) of size N_z each. Decoder: the mirror
+image, a linear layer and transposed convolutions that retrace the encoder's exact feature-map
+sizes, so any (H, W) works -- 250x600 (``paper``) and 64x160 (``fast``) alike -- without cropping
+or padding. All sizes come from the config passed in.
+
+The encoder runs once per environment step in every rollout, so the presets keep it light (a
+strided first stage; see docs/ARCHITECTURE.md): it, not the LSTMs, sets the closed loop's speed.
 """
 
 from __future__ import annotations
@@ -16,20 +18,24 @@ from torch import Tensor, nn
 
 from dualm.common.config import VAEConfig
 
-MIN_SIDE = 8
-"""Downsampling stops once the shorter side of the feature map is at most this many pixels."""
-MAX_CHANNELS = 256
-"""Channel count cap; doubling per stage would otherwise reach 1024 at 250x600."""
+
+def _padding(kernel: int, stride: int) -> int:
+    # Floors the division by the stride for even kernels (4/2 -> 1, 8/4 -> 2, 4/4 -> 0).
+    return max((kernel - stride + 1) // 2, 0)
 
 
-def stage_sizes(image_shape: tuple[int, int]) -> list[tuple[int, int]]:
-    """Feature-map (H, W) after each encoder stage; a 4x4/stride-2/pad-1 conv floors the halving."""
+def stage_sizes(image_shape: tuple[int, int], stages) -> list[tuple[int, int]]:
+    """Feature-map (H, W) after each encoder stage."""
     h, w = image_shape
-    if min(h, w) < 2 * MIN_SIDE:
-        raise ValueError(f"VAE needs an image of at least {2 * MIN_SIDE} pixels a side, got {h}x{w}")
     sizes = []
-    while min(h, w) > MIN_SIDE:
-        h, w = h // 2, w // 2
+    for _, k, s in stages:
+        p = _padding(k, s)
+        h, w = (h + 2 * p - k) // s + 1, (w + 2 * p - k) // s + 1
+        if min(h, w) < 1:
+            raise ValueError(
+                f"VAE encoder stages {list(stages)} shrink a {image_shape[0]}x{image_shape[1]} "
+                "image to nothing; use fewer or smaller-stride stages"
+            )
         sizes.append((h, w))
     return sizes
 
@@ -42,19 +48,22 @@ class VAE(nn.Module):
         self.image_shape = (int(image_shape[0]), int(image_shape[1]))
         self.n_z = cfg.n_z
         self.kl_weight = cfg.kl_weight
-        sizes = stage_sizes(self.image_shape)
-        channels = [min(cfg.base_channels * 2**i, MAX_CHANNELS) for i in range(len(sizes))]
+        stages = cfg.encoder
+        sizes = stage_sizes(self.image_shape, stages)
+        channels = [c for c, _, _ in stages]
         # Output size of each decoder stage: the encoder's input size of the matching stage.
         self._up_sizes = [*reversed(sizes[:-1]), self.image_shape]
         self._bottom = (channels[-1], *sizes[-1])
         flat = channels[-1] * sizes[-1][0] * sizes[-1][1]
         ins = [1, *channels[:-1]]
-        self.enc = nn.ModuleList(nn.Conv2d(i, o, 4, 2, 1) for i, o in zip(ins, channels, strict=True))
+        self.enc = nn.ModuleList(
+            nn.Conv2d(i, o, k, s, _padding(k, s)) for i, (o, k, s) in zip(ins, stages, strict=True)
+        )
         self.enc_head = nn.Linear(flat, 2 * cfg.n_z)
         self.dec_head = nn.Linear(cfg.n_z, flat)
-        outs = [*reversed(ins)]
         self.dec = nn.ModuleList(
-            nn.ConvTranspose2d(i, o, 4, 2, 1) for i, o in zip(reversed(channels), outs, strict=True)
+            nn.ConvTranspose2d(o, i, k, s, _padding(k, s))
+            for i, (o, k, s) in reversed(list(zip(ins, stages, strict=True)))
         )
 
     # ------------------------------------------------------------------------------- encoder
@@ -91,24 +100,24 @@ class VAE(nn.Module):
         return x.squeeze(1)
 
     # ------------------------------------------------------------------------------ training
-    def forward(self, images_uint8: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, images_uint8: Tensor, sample: bool = True) -> tuple[Tensor, Tensor, Tensor]:
         """[B, H, W] uint8 -> (reconstruction [B, H, W], mu [B, N_z], log sigma^2 [B, N_z]).
 
         The decoder sees a reparameterised sample z = mu + sigma * eps, so gradients reach the
-        encoder through the sampling step.
+        encoder through the sampling step; ``sample=False`` decodes mu (deterministic scoring).
         """
         mu, logvar = self.encode(images_uint8)
-        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
+        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if sample else mu
         return self.decode(z), mu, logvar
 
-    def loss(self, images_uint8: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def loss(self, images_uint8: Tensor, sample: bool = True) -> tuple[Tensor, Tensor, Tensor]:
         """Eq. (1) averaged over the batch: (total, reconstruction, KL), each a scalar.
 
         The reconstruction term is the squared L2 distance summed over the image (the Gaussian
         log-likelihood up to constants); summing, not averaging, over pixels keeps the KL term
         from swamping it and collapsing the latent space.
         """
-        recon, mu, logvar = self(images_uint8)
+        recon, mu, logvar = self(images_uint8, sample)
         target = images_uint8.to(recon.dtype) * (1.0 / 255.0)
         rec = (recon - target).pow(2).flatten(1).sum(1).mean()
         kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(1)).mean()

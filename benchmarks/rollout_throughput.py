@@ -1,0 +1,123 @@
+"""Env-steps/s of the full DualM closed loop against the physics-only ceiling, in one run.
+
+    python benchmarks/rollout_throughput.py [--bundle FILE] [--steps N] [--profile]
+
+Prints env-steps/s of gymnasium's BipedalWalkerHardcore-v3 without rendering (random actions:
+the ceiling), and of the rollout engine (render -> VAE encoder -> both LSTMs -> policy -> physics)
+at `fast` (64x160) and `paper` (250x600) for B = 1, 8, 32 slots, each with its ratio to the
+ceiling. Episodes restart as they end (continuous batching), so resets are part of the figure,
+as they are in evolution. Without --bundle, freshly initialised networks of each preset are
+used (the same cost as trained ones). --profile adds where the time goes per step at B = 32.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import pstats
+import time
+
+import gymnasium as gym
+import numpy as np
+
+from dualm.common.bundle import build_untrained_bundle, load_bundle
+from dualm.common.config import load_preset
+from dualm.worker.engine import EpisodeTask, RolloutEngine
+
+
+def ceiling(steps: int) -> float:
+    env = gym.make("BipedalWalkerHardcore-v3").unwrapped
+    actions = np.random.default_rng(0).uniform(-1, 1, (steps, 4)).astype(np.float32)
+    env.reset(seed=0)
+    episodes = 0
+    start = time.perf_counter()
+    for a in actions:
+        _, _, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            episodes += 1
+            env.reset(seed=episodes)
+    return steps / (time.perf_counter() - start)
+
+
+def closed_loop(bundle, slots: int, steps: int) -> tuple[float, float]:
+    """(env-steps/s, mean episode length) of the engine over at least ``steps`` env steps.
+
+    Tasks look like a generation's: random candidates, 2 episode seeds shared by 32 candidates
+    (common random numbers), so the engine sees the same course mix as in evolution.
+    """
+    engine = RolloutEngine(bundle, slots=slots)
+    rng = np.random.default_rng(0)
+    n = engine.n_params
+    steps = max(steps, 150 * slots)  # every slot runs several episodes, not just its first
+    done_steps, episodes, next_id = 0, 0, 0
+    start = time.perf_counter()
+    while done_steps < steps:
+        while engine.free_slots:
+            params = (rng.normal(size=n) * 0.3).astype(np.float32)
+            seed = 2 * (next_id // 64) + next_id % 2
+            engine.submit(EpisodeTask(next_id, params, seed=seed))
+            next_id += 1
+        live = engine.live
+        finished = engine.step()
+        done_steps += live
+        episodes += len(finished)
+    elapsed = time.perf_counter() - start
+    return done_steps / elapsed, done_steps / max(episodes, 1)
+
+
+# Non-nested functions whose cumulative time is one component of the closed loop.
+GROUPS = {
+    "physics (gymnasium walker step)": ("bipedal_walker.py", "step"),
+    "course generation (gymnasium, per reset)": ("bipedal_walker.py", "_generate_terrain"),
+    "terrain strip drawing (per new course)": ("env.py", "_draw_terrain"),
+    "render (slice strip + draw walker)": ("env.py", "_frame"),
+    "VAE encoder": ("vae.py", "encode_mean"),
+    "LSTM steps (both models)": ("dual_models.py", "step"),
+    "policy (batched matmul)": ("policy.py", "forward"),
+}
+
+
+def profile(bundle, steps: int) -> None:
+    prof = cProfile.Profile()
+    prof.enable()
+    closed_loop(bundle, 32, steps)
+    prof.disable()
+    stats = pstats.Stats(prof).stats
+    total = sum(v[2] for v in stats.values())  # every function's own time: the whole run
+
+    def cumtime(file: str, name: str) -> float:
+        return sum(v[3] for (path, _, fn), v in stats.items() if path.endswith(file) and fn == name)
+
+    shares = {label: cumtime(*where) for label, where in GROUPS.items()}
+    shares["other (engine, env wrapper, resets, copies)"] = total - sum(shares.values())
+    print("\nwhere the time goes at fast, B=32 (cProfile, share of the run):")
+    for label, t in shares.items():
+        print(f"  {label:44s} {100 * t / total:5.1f}%")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--bundle", default=None, help="a trained bundle (default: untrained nets)")
+    parser.add_argument("--steps", type=int, default=3000, help="env steps per measurement")
+    parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--presets", nargs="+", default=["fast", "paper"])
+    args = parser.parse_args()
+    # This machine is shared and noisy: each measurement is bracketed by two ceiling runs and
+    # reported as a ratio to their mean.
+    for name in args.presets:
+        preset = load_preset(name)
+        bundle = load_bundle(args.bundle) if args.bundle else None
+        if bundle is None or bundle.preset.env.image_shape != preset.env.image_shape:
+            bundle = build_untrained_bundle(preset, seed=0)
+        for slots in (1, 8, 32):
+            before = ceiling(args.steps)
+            rate, length = closed_loop(bundle, slots, args.steps)
+            top = (before + ceiling(args.steps)) / 2
+            print(f"DualM closed loop {name:5s} B={slots:<3d} {rate:7.0f} steps/s   ceiling "
+                  f"{top:6.0f} steps/s   ratio {rate / top:4.2f}x   (mean episode {length:.0f} steps)")
+        if args.profile and name == "fast":
+            profile(bundle, args.steps)
+
+
+if __name__ == "__main__":
+    main()

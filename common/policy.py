@@ -1,0 +1,147 @@
+"""The evolved policy networks (section III.B) and the flat parameter vector <-> weights mapping.
+
+`DualMPolicy` sees (s, z, h_sm, h_om): state, VAE latent, and the hidden states of the state and
+observation models (Fig. 2). `SOPolicy` is the paper's "Control with S and O" ablation: (s, z) only.
+Both are two fully connected layers with tanh after each, so actions land in gymnasium's [-1, 1].
+
+CMA-ES works on a flat float vector; the layout is [W1 (hidden x n_in, row-major), b1, W2 (4 x hidden),
+b2]. Many candidates are evaluated at once as a batch of weight sets (``BatchedWeights``), one per
+rollout slot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from dualm.common.config import PolicyConfig, Preset
+from dualm.common.env import N_ACTION, N_STATE
+
+
+@dataclass(frozen=True)
+class PolicyShape:
+    """Sizes of one policy network; derived from the policy config and the bundle's sizes."""
+
+    kind: str
+    n_in: int
+    hidden: int
+    n_out: int = N_ACTION
+
+    @property
+    def n_params(self) -> int:
+        return self.n_in * self.hidden + self.hidden + self.hidden * self.n_out + self.n_out
+
+    @property
+    def uses_hidden_states(self) -> bool:
+        return self.kind == "dualm"
+
+
+def policy_shape(policy: PolicyConfig, preset: Preset) -> PolicyShape:
+    """Input size N_s + N_z (+ N_hs + N_ho for DualM-Control), section III.B."""
+    n_in = N_STATE + preset.vae.n_z
+    if policy.kind == "dualm":
+        n_in += preset.models.state_hidden + preset.models.obs_hidden
+    return PolicyShape(kind=policy.kind, n_in=n_in, hidden=policy.hidden)
+
+
+def policy_param_count(policy: PolicyConfig, preset_or_bundle) -> int:
+    preset = getattr(preset_or_bundle, "preset", preset_or_bundle)
+    return policy_shape(policy, preset).n_params
+
+
+class PolicyWeights(NamedTuple):
+    """One policy's weights: W1 (hidden, n_in), b1 (hidden,), W2 (n_out, hidden), b2 (n_out,)."""
+
+    w1: np.ndarray
+    b1: np.ndarray
+    w2: np.ndarray
+    b2: np.ndarray
+
+
+def check_params(params: np.ndarray, shape: PolicyShape) -> np.ndarray:
+    """A finite float32 vector of the right length, or ValueError saying what is wrong."""
+    arr = np.asarray(params)
+    if arr.ndim != 1 or arr.shape[0] != shape.n_params:
+        raise ValueError(
+            f"policy parameter vector must have length {shape.n_params} for the {shape.kind} "
+            f"policy, got shape {arr.shape}"
+        )
+    if not np.isfinite(arr).all():
+        raise ValueError(f"policy parameter vector has {int((~np.isfinite(arr)).sum())} non-finite values")
+    return arr.astype(np.float32, copy=False)
+
+
+def unflatten(params: np.ndarray, shape: PolicyShape) -> PolicyWeights:
+    p = check_params(params, shape)
+    h, n_in, n_out = shape.hidden, shape.n_in, shape.n_out
+    i1, i2, i3 = h * n_in, h * n_in + h, h * n_in + h + n_out * h
+    return PolicyWeights(p[:i1].reshape(h, n_in), p[i1:i2], p[i2:i3].reshape(n_out, h), p[i3:])
+
+
+def flatten(weights: PolicyWeights) -> np.ndarray:
+    return np.concatenate([np.ravel(w) for w in weights]).astype(np.float32)
+
+
+class DualMPolicy:
+    """Two FC layers with tanh after each, on (s, z, h_sm, h_om): 90 -> 32 -> 4, 3,044 parameters."""
+
+    kind = "dualm"
+
+    def __init__(self, shape: PolicyShape, params: np.ndarray):
+        if shape.kind != self.kind:
+            raise ValueError(f"{type(self).__name__} needs a {self.kind!r} shape, got {shape.kind!r}")
+        self.shape = shape
+        self.weights = unflatten(params, shape)
+
+    def inputs(self, s, z, h_sm, h_om) -> np.ndarray:
+        """(N_s + N_z + N_hs + N_ho,) input vector, in the order of Fig. 2."""
+        return np.concatenate([s, z, h_sm, h_om]).astype(np.float32)
+
+    def act(self, s, z, h_sm=None, h_om=None) -> np.ndarray:
+        w = self.weights
+        x = self.inputs(s, z, h_sm, h_om)
+        return np.tanh(w.w2 @ np.tanh(w.w1 @ x + w.b1) + w.b2)
+
+
+class SOPolicy(DualMPolicy):
+    """The "Control with S and O" ablation: the same two layers on (s, z) only, 30 -> 32 -> 4."""
+
+    kind = "so"
+
+    def inputs(self, s, z, h_sm=None, h_om=None) -> np.ndarray:
+        return np.concatenate([s, z]).astype(np.float32)
+
+
+def make_policy(shape: PolicyShape, params: np.ndarray) -> DualMPolicy:
+    return (DualMPolicy if shape.kind == "dualm" else SOPolicy)(shape, params)
+
+
+class BatchedWeights:
+    """Weights of R policies (one per rollout slot) stacked for one batched matmul per layer.
+
+    ``forward(x[R, n_in]) -> actions[R, n_out]``; row r uses slot r's candidate. Each row is an
+    independent small matmul (``torch.baddbmm``), so a row's result does not depend on the others.
+    """
+
+    def __init__(self, shape: PolicyShape, rows: int):
+        self.shape = shape
+        h, n_in, n_out = shape.hidden, shape.n_in, shape.n_out
+        self.w1 = torch.zeros(rows, h, n_in)
+        self.b1 = torch.zeros(rows, h, 1)
+        self.w2 = torch.zeros(rows, n_out, h)
+        self.b2 = torch.zeros(rows, n_out, 1)
+
+    def load(self, row: int, params: np.ndarray) -> None:
+        w = unflatten(params, self.shape)
+        self.w1[row] = torch.from_numpy(w.w1)
+        self.b1[row, :, 0] = torch.from_numpy(w.b1)
+        self.w2[row] = torch.from_numpy(w.w2)
+        self.b2[row, :, 0] = torch.from_numpy(w.b2)
+
+    def forward(self, x: torch.Tensor, rows: slice) -> torch.Tensor:
+        """x: (R', n_in) for the slots ``rows`` -> (R', n_out) actions in [-1, 1]."""
+        hidden = torch.tanh(torch.baddbmm(self.b1[rows], self.w1[rows], x.unsqueeze(-1)))
+        return torch.tanh(torch.baddbmm(self.b2[rows], self.w2[rows], hidden)).squeeze(-1)

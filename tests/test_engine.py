@@ -1,0 +1,127 @@
+"""The rollout engine: determinism across batch composition, slot and size; a reference loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dualm.common.bundle import load_bundle
+from dualm.common.config import PolicyConfig
+from dualm.common.env import make_env
+from dualm.common.policy import make_policy, policy_shape
+from dualm.worker.engine import KERNEL_BATCH, EpisodeTask, RolloutEngine, evaluate
+
+STEPS = 120  # short episodes keep the suite fast; long enough for chaos to show any mismatch
+
+
+@pytest.fixture(scope="module")
+def bundle(tiny_bundle_path):
+    return load_bundle(tiny_bundle_path)
+
+
+def candidates(bundle, k: int, seed: int = 0, policy: PolicyConfig | None = None) -> np.ndarray:
+    n = policy_shape(policy or bundle.preset.policy, bundle.preset).n_params
+    return (np.random.default_rng(seed).normal(size=(k, n)) * 0.5).astype(np.float32)
+
+
+def one_task(engine: RolloutEngine, task: EpisodeTask, row: int | None = None):
+    engine.submit(task, row)
+    while True:
+        for r in engine.step():
+            if r.task_id == task.task_id:
+                return r
+
+
+def test_return_is_bit_identical_alone_in_a_full_batch_in_another_slot_and_batch_size(bundle):
+    params = candidates(bundle, 12, seed=1)
+    target = EpisodeTask("target", params[0], seed=5)
+    alone = one_task(RolloutEngine(bundle, slots=1, max_episode_steps=STEPS), target)
+
+    # A full batch of other candidates with the target in slot 5, and in a second block (slot 13).
+    for slots, row in ((8, 5), (16, 13), (3, 2)):
+        engine = RolloutEngine(bundle, slots=slots, max_episode_steps=STEPS)
+        others = [EpisodeTask(f"o{i}", params[1 + i], seed=100 + i) for i in range(slots - 1)]
+        free = [r for r in range(slots) if r != row]
+        for r, task in zip(free, others):
+            engine.submit(task, r)
+        engine.step()  # the others are one step ahead: the batch's contents differ at every step
+        got = one_task(engine, target, row)
+        assert got.episode_return == alone.episode_return, (slots, row)
+        assert got.steps == alone.steps
+
+
+def test_evaluate_is_independent_of_slot_count_and_order(bundle):
+    params = candidates(bundle, 5, seed=2)
+    seeds = [11, 12]
+    a = evaluate(bundle, params, seeds, slots=1, max_episode_steps=STEPS)
+    b = evaluate(bundle, params, seeds, slots=8, max_episode_steps=STEPS)
+    c = evaluate(bundle, params[::-1], seeds[::-1], slots=3, max_episode_steps=STEPS)
+    assert a.returns.shape == (5, 2) and a.steps.shape == (5, 2)
+    assert np.array_equal(a.returns, b.returns) and np.array_equal(a.steps, b.steps)
+    assert np.array_equal(a.returns, c.returns[::-1, ::-1])
+    assert len(np.unique(a.returns)) > 1  # different candidates really differ
+
+
+def reference_return(bundle, params: np.ndarray, seed: int, policy: PolicyConfig) -> tuple[float, int]:
+    """One episode, one step at a time, written plainly: numpy policy, networks on padded rows."""
+    env = make_env(bundle.preset.env)
+    env.max_episode_steps = STEPS
+    net = make_policy(policy_shape(policy, bundle.preset), params)
+    obs, _ = env.reset(seed=seed)
+    sm, om = bundle.state_model, bundle.obs_model
+    hc_sm, hc_om = sm.initial_state(KERNEL_BATCH), om.initial_state(KERNEL_BATCH)
+    total, steps, done = 0.0, 0, False
+    while not done:
+        with torch.inference_mode():
+            image = torch.from_numpy(obs["image"]).expand(KERNEL_BATCH, *obs["image"].shape)
+            z = bundle.vae.encode_mean(image.contiguous())[:1]
+            s = torch.from_numpy(obs["state"])[None]
+            a = net.act(obs["state"], z[0].numpy(), hc_sm[0][0].numpy(), hc_om[0][0].numpy())
+            a_t = torch.from_numpy(a.astype(np.float32))[None]
+            pad = lambda t: t.expand(KERNEL_BATCH, -1).contiguous()  # noqa: E731
+            _, hc_sm = sm.step(pad(s), pad(a_t), hc_sm)
+            _, hc_om = om.step(pad(z), pad(a_t), hc_om)
+        obs, reward, terminated, truncated, _ = env.step(a)
+        total += reward
+        steps += 1
+        done = terminated or truncated
+    return total, steps
+
+
+@pytest.mark.parametrize("kind", ["dualm", "so"])
+def test_engine_matches_a_plain_one_episode_loop(bundle, kind):
+    policy = PolicyConfig(kind=kind, hidden=bundle.preset.policy.hidden)
+    params = candidates(bundle, 3, seed=3, policy=policy)
+    got = evaluate(bundle, params, [21], slots=4, policy=policy, max_episode_steps=STEPS)
+    for k in range(3):
+        ret, steps = reference_return(bundle, params[k], 21, policy)
+        # The reference's numpy policy rounds differently from the batched torch one (~1e-7),
+        # which the physics may amplify a little over the episode.
+        assert got.returns[k, 0] == pytest.approx(ret, abs=2e-2)
+        assert abs(int(got.steps[k, 0]) - steps) <= 2
+
+
+def test_early_stop_ends_stalled_episodes(bundle):
+    # Only the output bias is set: a constant action near [1, 0, -1, 0], which holds the walker
+    # up without walking (measured: no fall in 400 steps).
+    params = np.zeros((1, candidates(bundle, 1).shape[1]), np.float32)
+    params[0, -4:] = [3.0, 0.0, -3.0, 0.0]
+    full = evaluate(bundle, params, [1], max_episode_steps=400)
+    stopped = evaluate(bundle, params, [1], early_stop_steps=20, max_episode_steps=400)
+    assert full.steps[0, 0] == 400
+    assert 20 <= stopped.steps[0, 0] < 200
+
+
+def test_bad_tasks_are_rejected_with_clear_errors(bundle):
+    engine = RolloutEngine(bundle, slots=1, max_episode_steps=STEPS)
+    n = engine.n_params
+    with pytest.raises(ValueError, match=f"length {n}"):
+        engine.submit(EpisodeTask(0, np.zeros(n - 1, np.float32), 0))
+    with pytest.raises(ValueError, match="non-finite"):
+        engine.submit(EpisodeTask(0, np.full(n, np.nan, np.float32), 0))
+    engine.submit(EpisodeTask(0, np.zeros(n, np.float32), 0))
+    with pytest.raises(ValueError, match="no free slot"):
+        engine.submit(EpisodeTask(1, np.zeros(n, np.float32), 0))
+    with pytest.raises(ValueError, match="slots must be at least 1"):
+        RolloutEngine(bundle, slots=0)

@@ -1,0 +1,84 @@
+"""Policy networks: sizes for both presets, the flat-vector round trip, bad vectors, batched form."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dualm.common.config import PolicyConfig, load_preset
+from dualm.common.policy import (
+    BatchedWeights,
+    DualMPolicy,
+    SOPolicy,
+    flatten,
+    make_policy,
+    policy_param_count,
+    policy_shape,
+    unflatten,
+)
+
+
+@pytest.mark.parametrize("preset", ["fast", "paper"])
+def test_sizes_and_parameter_counts(preset):
+    p = load_preset(preset)
+    dualm = policy_shape(PolicyConfig("dualm", 32), p)
+    so = policy_shape(PolicyConfig("so", 32), p)
+    assert dualm.n_in == 14 + 16 + 28 + 32 == 90
+    assert dualm.n_params == 90 * 32 + 32 + 32 * 4 + 4 == 3044
+    assert so.n_in == 30 and so.n_params == 30 * 32 + 32 + 32 * 4 + 4 == 1124
+    assert policy_param_count(p.policy, p) == 3044
+
+
+def test_flat_vector_round_trip():
+    shape = policy_shape(PolicyConfig(), load_preset("fast"))
+    params = np.random.default_rng(0).normal(size=shape.n_params).astype(np.float32)
+    w = unflatten(params, shape)
+    assert w.w1.shape == (32, 90) and w.b1.shape == (32,)
+    assert w.w2.shape == (4, 32) and w.b2.shape == (4,)
+    assert np.array_equal(flatten(w), params)
+
+
+@pytest.mark.parametrize(
+    "bad,match",
+    [
+        (np.zeros(3043, np.float32), "length 3044"),
+        (np.zeros((2, 3044), np.float32), "length 3044"),
+        (np.r_[np.zeros(3043, np.float32), np.nan], "non-finite"),
+        (np.r_[np.zeros(3043, np.float32), np.inf], "non-finite"),
+    ],
+)
+def test_bad_parameter_vectors_are_rejected(bad, match):
+    shape = policy_shape(PolicyConfig(), load_preset("fast"))
+    with pytest.raises(ValueError, match=match):
+        DualMPolicy(shape, bad)
+
+
+def test_policies_output_actions_in_range_and_so_ignores_hidden_states():
+    preset = load_preset("fast")
+    rng = np.random.default_rng(1)
+    so_shape = policy_shape(PolicyConfig("so"), preset)
+    so = make_policy(so_shape, rng.normal(size=so_shape.n_params) * 3)
+    assert isinstance(so, SOPolicy)
+    s, z = rng.normal(size=14), rng.normal(size=16)
+    a = so.act(s, z, rng.normal(size=28), rng.normal(size=32))
+    assert a.shape == (4,) and np.all(np.abs(a) <= 1)
+    assert np.array_equal(a, so.act(s, z))
+    with pytest.raises(ValueError, match="needs a 'dualm' shape, got 'so'"):
+        DualMPolicy(so_shape, np.zeros(so_shape.n_params))
+
+
+def test_batched_weights_match_the_single_policy():
+    shape = policy_shape(PolicyConfig(), load_preset("fast"))
+    rng = np.random.default_rng(2)
+    batch = BatchedWeights(shape, rows=4)
+    params = rng.normal(size=(4, shape.n_params)).astype(np.float32) * 0.3
+    for r in range(4):
+        batch.load(r, params[r])
+    x = rng.normal(size=(4, 90)).astype(np.float32)
+    out = batch.forward(torch.from_numpy(x), slice(0, 4)).numpy()
+    for r in range(4):
+        ref = DualMPolicy(shape, params[r])
+        w = ref.weights
+        expected = np.tanh(w.w2 @ np.tanh(w.w1 @ x[r] + w.b1) + w.b2)
+        np.testing.assert_allclose(out[r], expected, rtol=1e-5, atol=1e-6)

@@ -1,0 +1,251 @@
+"""The batched, deterministic rollout engine: what a worker runs for every candidate (section IV).
+
+The closed loop per environment step t, for every live slot at once:
+
+    o_t --VAE encoder--> z_t                                   (one batched call)
+    a_t = policy(s_t, z_t, h_sm_t, h_om_t)                      (one batched matmul per layer)
+    h_sm_{t+1} = StateModel.step(s_t, a_t, h_sm_t)              (one batched LSTM step)
+    h_om_{t+1} = ObservationModel.step(z_t, a_t, h_om_t)        (one batched LSTM step)
+    s_{t+1}, o_{t+1}, r_t = env.step(a_t)                       (one env per slot)
+
+Slots are filled from a task queue and refilled as soon as an episode ends (continuous batching),
+so episodes of different lengths don't leave the batch idle.
+
+Determinism. A task's return must depend only on (bundle, params, seed). Batched CPU kernels are
+not bit-identical across batch *sizes* (a different shape picks a different blocking, ~1e-8
+differences that the chaotic physics amplifies), but a row's result does not depend on the other
+rows' values for a fixed shape. So every network call runs on a fixed shape: slots are grouped in
+blocks of ``KERNEL_BATCH`` rows and each block with a live slot is computed whole, idle rows
+included. A task then sees the same kernels whatever the engine's slot count, which slot it got,
+and who shares its block; ``tests/test_engine.py`` checks this bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Hashable, Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from dualm.common.config import PolicyConfig
+from dualm.common.env import N_ACTION, N_STATE, DualMWalker, make_env
+from dualm.common.policy import BatchedWeights, check_params, policy_shape
+
+KERNEL_BATCH = 8
+"""Rows of every network call. Part of the numerics: changing it changes returns (not determinism)."""
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    """One episode of one candidate."""
+
+    task_id: Hashable
+    params: np.ndarray
+    """float32[n_params] policy parameters."""
+    seed: int
+    """Episode seed: terrain and the walker's initial push."""
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    task_id: Hashable
+    episode_return: float
+    steps: int
+    fell: bool = False
+
+
+class Evaluation(NamedTuple):
+    returns: np.ndarray
+    """float64[K, E] episode returns."""
+    steps: np.ndarray
+    """int64[K, E] episode lengths."""
+
+
+class _Slot:
+    """Book-keeping of the episode running in one slot (the tensors live in the engine)."""
+
+    __slots__ = ("task", "episode_return", "steps", "best_x", "stalled")
+
+    def __init__(self, task: EpisodeTask, x0: float):
+        self.task = task
+        self.episode_return = 0.0
+        self.steps = 0
+        self.best_x = x0
+        self.stalled = 0
+
+
+class RolloutEngine:
+    """Runs up to ``slots`` episodes in lockstep with the frozen bundle networks.
+
+    ``submit`` a task into a free slot, call ``step`` until results come back. Not thread-safe;
+    one engine per process, and torch runs single-threaded (one worker process per core).
+    """
+
+    def __init__(
+        self,
+        bundle,
+        policy: PolicyConfig | None = None,
+        slots: int = 8,
+        early_stop_steps: int | None = None,
+        max_episode_steps: int | None = None,
+    ):
+        if slots < 1:
+            raise ValueError(f"slots must be at least 1, got {slots}")
+        if early_stop_steps is not None and early_stop_steps < 1:
+            raise ValueError(f"early_stop_steps must be positive or None, got {early_stop_steps}")
+        torch.set_num_threads(1)
+        preset = bundle.preset
+        self.bundle = bundle
+        self.shape = policy_shape(policy or preset.policy, preset)
+        self.early_stop_steps = early_stop_steps
+        env_cfg = preset.env
+        if max_episode_steps is not None:
+            env_cfg = type(env_cfg)(**{**env_cfg.__dict__, "max_episode_steps": max_episode_steps})
+        self.envs: list[DualMWalker] = [make_env(env_cfg) for _ in range(slots)]
+        rows = -(-slots // KERNEL_BATCH) * KERNEL_BATCH
+        h, w = env_cfg.image_shape
+        # numpy arrays the envs write into, with torch views on the same memory.
+        self._state = np.zeros((rows, N_STATE), np.float32)
+        self._image = np.zeros((rows, h, w), np.uint8)
+        self._state_t = torch.from_numpy(self._state)
+        self._image_t = torch.from_numpy(self._image)
+        m = preset.models
+        self._h_sm = torch.zeros(rows, m.state_hidden)
+        self._c_sm = torch.zeros(rows, m.state_hidden)
+        self._h_om = torch.zeros(rows, m.obs_hidden)
+        self._c_om = torch.zeros(rows, m.obs_hidden)
+        self._weights = BatchedWeights(self.shape, rows)
+        self._slots: list[_Slot | None] = [None] * slots
+
+    # --------------------------------------------------------------------------------- queries
+    @property
+    def n_params(self) -> int:
+        return self.shape.n_params
+
+    @property
+    def free_slots(self) -> int:
+        return sum(s is None for s in self._slots)
+
+    @property
+    def live(self) -> int:
+        return len(self._slots) - self.free_slots
+
+    # ---------------------------------------------------------------------------------- control
+    def submit(self, task: EpisodeTask, row: int | None = None) -> int:
+        """Start ``task`` in slot ``row`` (default: the lowest free one); return the slot index."""
+        params = check_params(task.params, self.shape)
+        if row is None:
+            if self.free_slots == 0:
+                raise ValueError(f"no free slot: all {len(self._slots)} slots are running")
+            row = self._slots.index(None)
+        elif self._slots[row] is not None:
+            raise ValueError(f"slot {row} is busy")
+        return self._start(row, EpisodeTask(task.task_id, params, int(task.seed)))
+
+    def _start(self, row: int, task: EpisodeTask) -> int:
+        env = self.envs[row]
+        obs, _ = env.reset(seed=task.seed)
+        self._state[row] = obs["state"]
+        self._image[row] = obs["image"]
+        for t in (self._h_sm, self._c_sm, self._h_om, self._c_om):
+            t[row].zero_()
+        self._weights.load(row, task.params)
+        self._slots[row] = _Slot(task, env.hull_x)
+        return row
+
+    def step(self) -> list[EpisodeResult]:
+        """Advance every live episode by one environment step; return the episodes that ended."""
+        finished: list[EpisodeResult] = []
+        for start in range(0, len(self._slots), KERNEL_BATCH):
+            block = range(start, min(start + KERNEL_BATCH, len(self._slots)))
+            if any(self._slots[r] is not None for r in block):
+                actions = self._act(slice(start, start + KERNEL_BATCH))
+                for r in block:
+                    if self._slots[r] is not None:
+                        result = self._env_step(r, actions[r - start])
+                        if result is not None:
+                            finished.append(result)
+        return finished
+
+    def _act(self, rows: slice) -> np.ndarray:
+        """Networks for one block of KERNEL_BATCH rows: encoder, policy, both LSTM steps."""
+        b = self.bundle
+        with torch.inference_mode():
+            s = self._state_t[rows]
+            z = b.vae.encode_mean(self._image_t[rows])
+            if self.shape.uses_hidden_states:
+                x = torch.cat([s, z, self._h_sm[rows], self._h_om[rows]], dim=1)
+            else:
+                x = torch.cat([s, z], dim=1)
+            a = self._weights.forward(x, rows)
+            if self.shape.uses_hidden_states:
+                # The hidden states the policy sees at t+1 summarise (s, z, a) up to t (Fig. 2).
+                _, (h, c) = b.state_model.step(s, a, (self._h_sm[rows], self._c_sm[rows]))
+                self._h_sm[rows], self._c_sm[rows] = h, c
+                _, (h, c) = b.obs_model.step(z, a, (self._h_om[rows], self._c_om[rows]))
+                self._h_om[rows], self._c_om[rows] = h, c
+        return a.numpy()
+
+    def _env_step(self, row: int, action: np.ndarray) -> EpisodeResult | None:
+        slot = self._slots[row]
+        env = self.envs[row]
+        obs, reward, terminated, truncated, info = env.step(action)
+        slot.episode_return += reward
+        slot.steps += 1
+        self._state[row] = obs["state"]
+        self._image[row] = obs["image"]
+        if self.early_stop_steps is not None and not (terminated or truncated):
+            truncated = self._stalled(slot, info["hull_x"])
+        if not (terminated or truncated):
+            return None
+        self._slots[row] = None
+        return EpisodeResult(slot.task.task_id, slot.episode_return, slot.steps, bool(info["fell"]))
+
+    def _stalled(self, slot: _Slot, x: float) -> bool:
+        """Early stop: no new forward progress (beyond 1 cm) for ``early_stop_steps`` steps."""
+        if x > slot.best_x + 0.01:
+            slot.best_x, slot.stalled = x, 0
+        else:
+            slot.stalled += 1
+        return slot.stalled >= self.early_stop_steps
+
+    def run(self, tasks: Sequence[EpisodeTask]) -> list[EpisodeResult]:
+        """Run all ``tasks`` to completion with continuous batching; results in task order."""
+        if self.live:
+            raise ValueError("run() needs an idle engine")
+        pending = deque(enumerate(tasks))
+        done: list[EpisodeResult | None] = [None] * len(tasks)
+        while pending or self.live:
+            while pending and self.free_slots:
+                i, task = pending.popleft()
+                self.submit(EpisodeTask(i, task.params, task.seed))
+            for r in self.step():
+                done[r.task_id] = EpisodeResult(tasks[r.task_id].task_id, r.episode_return, r.steps, r.fell)
+        return done  # type: ignore[return-value]
+
+
+def evaluate(
+    bundle,
+    params: np.ndarray,
+    seeds: Sequence[int],
+    slots: int = 8,
+    policy: PolicyConfig | None = None,
+    early_stop_steps: int | None = None,
+    max_episode_steps: int | None = None,
+) -> Evaluation:
+    """Returns of K candidates (``params[K, n]``) on E episode seeds each, in-process."""
+    params = np.atleast_2d(np.asarray(params))
+    engine = RolloutEngine(bundle, policy, slots, early_stop_steps, max_episode_steps)
+    tasks = [
+        EpisodeTask((k, e), params[k], int(seed))
+        for k in range(params.shape[0])
+        for e, seed in enumerate(seeds)
+    ]
+    results = engine.run(tasks)
+    returns = np.array([r.episode_return for r in results], np.float64)
+    steps = np.array([r.steps for r in results], np.int64)
+    shape = (params.shape[0], len(seeds))
+    return Evaluation(returns.reshape(shape), steps.reshape(shape))
