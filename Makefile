@@ -17,7 +17,7 @@ $(STAMP): $(BIN)/python pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/dualm env-demo --preset fast
+	$(BIN)/dualm pipeline --preset fast
 
 test: $(STAMP)
 	$(BIN)/ruff check .

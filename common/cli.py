@@ -14,6 +14,17 @@ import sys
 # name -> (module, one-line help). Order is the order of Algorithm 1.
 COMMANDS: dict[str, tuple[str, str]] = {
     "env-demo": ("dualm.common.env_demo", "run a few random episodes, print returns, save a PNG strip"),
+    "collect": ("dualm.coordinator.pretrain.collect", "collect random-policy episode shards (Alg. 1 step 1)"),
+    "train-vae": ("dualm.coordinator.pretrain.train_vae", "train the VAE on the collected frames (Alg. 1 step 2)"),
+    "train-models": ("dualm.coordinator.pretrain.train_models", "train the state and observation LSTMs (Alg. 1 step 3)"),
+    "figures": ("dualm.coordinator.pretrain.figures", "draw the paper's Figs. 3-6 from a model bundle"),
+    "pipeline": ("dualm.coordinator.pretrain.pipeline", "collect, train-vae, train-models, figures in one go"),
+    "coordinator": ("dualm.coordinator.service", "run CMA-ES over Zenoh: hand out episodes, collect returns (Alg. 1 step 4)"),
+    "worker": ("dualm.worker.service", "evaluate episodes for whatever run a coordinator offers"),
+    "monitor": ("dualm.coordinator.monitor", "live terminal view of a run's generation stream"),
+    "plot": ("dualm.coordinator.plot", "draw a run's evolution curves to a PNG"),
+    "up": ("dualm.coordinator.up", "coordinator + N workers + monitor on this machine, over loopback"),
+    "router": ("dualm.coordinator.router", "a Zenoh router for multi-host runs"),
 }
 
 

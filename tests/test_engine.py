@@ -9,7 +9,7 @@ import torch
 from dualm.common.bundle import load_bundle
 from dualm.common.config import PolicyConfig
 from dualm.common.env import make_env
-from dualm.common.policy import make_policy, policy_shape
+from dualm.common.policy import BatchedWeights, policy_shape
 from dualm.worker.engine import KERNEL_BATCH, EpisodeTask, RolloutEngine, evaluate
 
 STEPS = 120  # short episodes keep the suite fast; long enough for chaos to show any mismatch
@@ -34,7 +34,7 @@ def one_task(engine: RolloutEngine, task: EpisodeTask, row: int | None = None):
 
 
 def test_return_is_bit_identical_alone_in_a_full_batch_in_another_slot_and_batch_size(bundle):
-    params = candidates(bundle, 12, seed=1)
+    params = candidates(bundle, 16, seed=1)
     target = EpisodeTask("target", params[0], seed=5)
     alone = one_task(RolloutEngine(bundle, slots=1, max_episode_steps=STEPS), target)
 
@@ -64,25 +64,35 @@ def test_evaluate_is_independent_of_slot_count_and_order(bundle):
 
 
 def reference_return(bundle, params: np.ndarray, seed: int, policy: PolicyConfig) -> tuple[float, int]:
-    """One episode, one step at a time, written plainly: numpy policy, networks on padded rows."""
+    """One episode, one step at a time, written plainly. Every network call gets the engine's
+    fixed block shape (KERNEL_BATCH rows, the episode in row 0) -- the numerics the engine
+    promises -- so the two must agree bit for bit."""
     env = make_env(bundle.preset.env)
     env.max_episode_steps = STEPS
-    net = make_policy(policy_shape(policy, bundle.preset), params)
+    shape = policy_shape(policy, bundle.preset)
+    net = BatchedWeights(shape, KERNEL_BATCH)
+    net.load(0, params)
     obs, _ = env.reset(seed=seed)
     sm, om = bundle.state_model, bundle.obs_model
     hc_sm, hc_om = sm.initial_state(KERNEL_BATCH), om.initial_state(KERNEL_BATCH)
+    block = slice(0, KERNEL_BATCH)
+
+    def rows(x: np.ndarray) -> torch.Tensor:  # row 0 holds the episode, the rest are padding
+        out = torch.zeros(KERNEL_BATCH, *x.shape, dtype=torch.from_numpy(x).dtype)
+        out[0] = torch.from_numpy(x)
+        return out
+
     total, steps, done = 0.0, 0, False
     while not done:
         with torch.inference_mode():
-            image = torch.from_numpy(obs["image"]).expand(KERNEL_BATCH, *obs["image"].shape)
-            z = bundle.vae.encode_mean(image.contiguous())[:1]
-            s = torch.from_numpy(obs["state"])[None]
-            a = net.act(obs["state"], z[0].numpy(), hc_sm[0][0].numpy(), hc_om[0][0].numpy())
-            a_t = torch.from_numpy(a.astype(np.float32))[None]
-            pad = lambda t: t.expand(KERNEL_BATCH, -1).contiguous()  # noqa: E731
-            _, hc_sm = sm.step(pad(s), pad(a_t), hc_sm)
-            _, hc_om = om.step(pad(z), pad(a_t), hc_om)
-        obs, reward, terminated, truncated, _ = env.step(a)
+            s = rows(obs["state"])
+            z = bundle.vae.encode_mean(rows(obs["image"]))
+            inputs = [s, z, hc_sm[0], hc_om[0]] if shape.uses_hidden_states else [s, z]
+            a = net.forward(torch.cat(inputs, dim=1), block)
+            if shape.uses_hidden_states:
+                _, hc_sm = sm.step(s, a, hc_sm)
+                _, hc_om = om.step(z, a, hc_om)
+        obs, reward, terminated, truncated, _ = env.step(a[0].numpy())
         total += reward
         steps += 1
         done = terminated or truncated
@@ -93,13 +103,10 @@ def reference_return(bundle, params: np.ndarray, seed: int, policy: PolicyConfig
 def test_engine_matches_a_plain_one_episode_loop(bundle, kind):
     policy = PolicyConfig(kind=kind, hidden=bundle.preset.policy.hidden)
     params = candidates(bundle, 3, seed=3, policy=policy)
-    got = evaluate(bundle, params, [21], slots=4, policy=policy, max_episode_steps=STEPS)
+    got = evaluate(bundle, params, [21, 22], slots=4, policy=policy, max_episode_steps=STEPS)
     for k in range(3):
-        ret, steps = reference_return(bundle, params[k], 21, policy)
-        # The reference's numpy policy rounds differently from the batched torch one (~1e-7),
-        # which the physics may amplify a little over the episode.
-        assert got.returns[k, 0] == pytest.approx(ret, abs=2e-2)
-        assert abs(int(got.steps[k, 0]) - steps) <= 2
+        for e, seed in enumerate([21, 22]):
+            assert (got.returns[k, e], got.steps[k, e]) == reference_return(bundle, params[k], seed, policy)
 
 
 def test_early_stop_ends_stalled_episodes(bundle):

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from dualm.common.config import PolicyConfig
-from dualm.common.env import N_ACTION, N_STATE, DualMWalker, make_env
+from dualm.common.env import N_STATE, DualMWalker, make_env
 from dualm.common.policy import BatchedWeights, check_params, policy_shape
 
 KERNEL_BATCH = 8

@@ -1,0 +1,166 @@
+"""Atomic, exact checkpoints of an evolution run (``runs/<run>/checkpoints/gen-NNNNNN.ckpt``).
+
+A checkpoint is taken at every generation boundary (after ``tell``, before the next ``ask``) and
+holds everything a resumed coordinator needs to continue as if it had never stopped:
+
+* the pickled evolution state (pycma's strategy *with its own RNG*, best-so-far bookkeeping);
+* numpy's global RNG state (nothing here draws from it, but a library might: restoring it costs
+  nothing and closes that gap);
+* the run identity (bundle sha256, policy, CMA settings, episode settings, seed): a resume under
+  any other identity is refused with a one-line message naming the first difference;
+* ``partial``: results already received for the generation in progress, written by the final
+  checkpoint on SIGINT/SIGTERM/time budget, so a resumed run does not recompute them.
+
+Files are written to a temp file, fsynced and renamed over the target (and the directory fsynced),
+so a ``kill -9`` at any instant leaves either the old or the new checkpoint, never half of one.
+The last ``keep`` checkpoints are kept.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dualm.common.wire import TaskKey
+
+FORMAT = "dualm-checkpoint/1"
+_NAME = re.compile(r"^gen-(\d{6,})\.ckpt$")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message says which file and why."""
+
+
+@dataclass(frozen=True)
+class RunIdentity:
+    """What must be equal between a checkpoint and the run resuming it."""
+
+    bundle_sha256: str
+    n_params: int
+    policy_kind: str
+    policy_hidden: int
+    popsize: int
+    sigma0: float
+    episodes: int
+    cma: str
+    seed: int
+    max_episode_steps: int | None
+    early_stop_steps: int | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+    def first_difference(self, other: dict[str, Any]) -> str | None:
+        """'name: saved X, now Y' for the first field that differs, or None."""
+        for name, now in self.to_dict().items():
+            saved = other.get(name, "<missing>")
+            if saved != now:
+                return f"{name} was {saved!r} in the checkpoint, is {now!r} now"
+        return None
+
+
+@dataclass
+class Checkpoint:
+    """One generation boundary of a run."""
+
+    run: str
+    identity: dict[str, Any]
+    generation: int
+    """Generations completed (the next one to ask)."""
+    evolution_state: bytes
+    numpy_rng_state: Any
+    best_return: float
+    best_params: np.ndarray | None
+    best_generation: int
+    elapsed_s: float
+    """Coordinator wall time over all invocations up to this checkpoint."""
+    evaluations: int
+    """Episodes accepted over all generations up to this checkpoint."""
+    partial: dict[TaskKey, tuple[float, int]] = field(default_factory=dict)
+    """(return, steps) of tasks of generation ``generation`` already received."""
+    format: str = FORMAT
+
+
+def checkpoint_dir(run_dir: str | Path) -> Path:
+    return Path(run_dir) / "checkpoints"
+
+
+def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
+    """(generation, path) of every checkpoint in the run directory, oldest first."""
+    d = checkpoint_dir(run_dir)
+    if not d.is_dir():
+        return []
+    found = []
+    for p in d.iterdir():
+        m = _NAME.match(p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    return sorted(found)
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    found = list_checkpoints(run_dir)
+    return found[-1][1] if found else None
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path``: temp file in the same directory, fsync, rename, fsync dir."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def save_checkpoint(run_dir: str | Path, ckpt: Checkpoint, keep: int = 3) -> Path:
+    """Write ``ckpt`` atomically as ``gen-<generation>.ckpt``; prune all but the last ``keep``."""
+    path = checkpoint_dir(run_dir) / f"gen-{ckpt.generation:06d}.ckpt"
+    write_atomic(path, pickle.dumps(ckpt.__dict__, protocol=pickle.HIGHEST_PROTOCOL))
+    for _, old in list_checkpoints(run_dir)[:-keep] if keep > 0 else []:
+        old.unlink(missing_ok=True)
+    return path
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    """Read a checkpoint file (CheckpointError naming the file when it is not one)."""
+    path = Path(path)
+    try:
+        state = pickle.loads(path.read_bytes())
+    except FileNotFoundError:
+        raise CheckpointError(f"checkpoint {path}: not found") from None
+    except Exception as exc:  # unpickling garbage raises many types
+        raise CheckpointError(f"checkpoint {path}: unreadable ({type(exc).__name__})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise CheckpointError(f"checkpoint {path}: not a {FORMAT} file")
+    try:
+        return Checkpoint(**state)
+    except TypeError as exc:
+        raise CheckpointError(f"checkpoint {path}: wrong fields ({exc})") from None
+
+
+def check_resumable(ckpt: Checkpoint, path: Path, run: str, identity: RunIdentity) -> None:
+    """Refuse (one line) a checkpoint of another run, bundle or configuration."""
+    if ckpt.run != run:
+        raise CheckpointError(f"cannot resume from {path}: it belongs to run {ckpt.run!r}, not {run!r}")
+    diff = identity.first_difference(ckpt.identity)
+    if diff is not None:
+        raise CheckpointError(
+            f"cannot resume from {path}: {diff}; resume with the same bundle and settings, "
+            "or start a new --run"
+        )

@@ -1,0 +1,206 @@
+"""CMA-ES over the policy parameters as an I/O-free ask/tell object (Algorithm 1, step 4).
+
+Decisions made here and nowhere else:
+
+* **Fitness sign and NaN policy** (:func:`fitness_from_returns`): the paper maximises the episode
+  return; ``cma`` minimises, so fitness = -(mean return over the candidate's episodes), negated in
+  that one function. A non-finite mean return maps to :data:`WORST_FITNESS`, on purpose: the
+  candidate ranks last instead of poisoning the covariance update.
+* **Randomness**: pycma draws its samples through the ``randn`` option; it gets its own seeded
+  ``numpy.random.RandomState`` instead of numpy's global generator, so the RNG travels inside the
+  pickled strategy and a resumed run samples exactly the candidates an uninterrupted one would.
+  (The checkpoint also stores numpy's global RNG state, as a second line of defence.)
+* **x0 = zeros**: the policy's output layer then gives zero actions; CMA's first generation
+  explores around it with ``sigma0``. No random init, so x0 needs no seed.
+* **Common random numbers**: all candidates of a generation run on the same episode seeds,
+  derived from (run seed, generation, episode index) by :func:`episode_seeds`.
+"""
+
+from __future__ import annotations
+
+import math
+import pickle
+from dataclasses import dataclass
+from typing import Any
+
+import cma
+import numpy as np
+
+from dualm.common.config import EvolutionConfig
+
+WORST_FITNESS = 1.0e9
+"""Fitness of a candidate whose mean return is not finite: worse than any real walker's
+(returns are bounded by about +-100, fitness = -return)."""
+
+
+def fitness_from_returns(returns: np.ndarray) -> np.ndarray:
+    """(K, E) episode returns -> (K,) float64 fitness for ``cma`` (minimised).
+
+    The only place that negates: fitness = -mean(return); non-finite -> WORST_FITNESS.
+    """
+    returns = np.asarray(returns, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        fitness = -returns.mean(axis=1)
+    fitness[~np.isfinite(fitness)] = WORST_FITNESS
+    return fitness
+
+
+def mean_returns(returns: np.ndarray) -> np.ndarray:
+    """(K, E) episode returns -> (K,) mean return per candidate (NaN where any episode is NaN)."""
+    return np.asarray(returns, dtype=np.float64).mean(axis=1)
+
+
+def episode_seeds(run_seed: int, generation: int, episodes: int) -> list[int]:
+    """The episode seeds every candidate of ``generation`` shares (common random numbers).
+
+    Seed i = first 31-bit word of ``SeedSequence(run_seed, spawn_key=(generation, i))``: distinct
+    streams per (run, generation, index), independent of the population size.
+    """
+    return [
+        int(np.random.SeedSequence(run_seed, spawn_key=(generation, i)).generate_state(1)[0])
+        & 0x7FFFFFFF
+        for i in range(episodes)
+    ]
+
+
+@dataclass(frozen=True)
+class GenerationStats:
+    """What one ``tell`` reports about the generation it closed."""
+
+    generation: int
+    """Index of the generation just told (0-based)."""
+    best: float
+    """Best candidate mean return in this generation (NaN-free: non-finite counted as -inf)."""
+    mean: float
+    median: float
+    std: float
+    worst: float
+    sigma: float
+    """CMA step size after the update."""
+    best_so_far: float
+    """Best candidate mean return over all generations so far."""
+    best_generation: int
+    """Generation in which ``best_so_far`` was reached."""
+    nonfinite: int
+    """Candidates whose mean return was not finite (ranked worst)."""
+
+
+class Evolution:
+    """CMA-ES ask/tell over ``n_params`` policy parameters; no I/O, no clocks.
+
+    ``ask()`` returns the current generation's population (asking twice before ``tell`` returns
+    the same population); ``tell(returns)`` takes the (popsize, episodes) episode returns.
+    """
+
+    def __init__(self, n_params: int, cfg: EvolutionConfig):
+        if n_params <= 0:
+            raise ValueError(f"n_params must be positive, got {n_params}")
+        self.n_params = int(n_params)
+        self.cfg = cfg
+        self.generation = 0
+        """Number of generations told so far (= index of the next generation to ask)."""
+        self.best_return = -math.inf
+        self.best_params: np.ndarray | None = None
+        self.best_generation = -1
+        self._asked: list[np.ndarray] | None = None
+        rng = np.random.RandomState(cfg.seed)
+        opts: dict[str, Any] = {
+            "popsize": cfg.popsize,
+            "randn": rng.randn,
+            "seed": np.nan,  # pycma: no global seeding; sampling goes through ``randn`` above
+            "CMA_diagonal": cfg.cma == "sep",
+            "verbose": -9,
+            "verb_disp": 0,
+            "verb_log": 0,
+            "verb_filenameprefix": "",
+        }
+        self._es = cma.CMAEvolutionStrategy(np.zeros(self.n_params), cfg.sigma0, opts)
+
+    # -- ask / tell ------------------------------------------------------------------------------
+    def ask(self) -> np.ndarray:
+        """(popsize, n_params) float32 candidates of generation ``self.generation``."""
+        if self._asked is None:
+            self._asked = self._es.ask()
+        return np.asarray(self._asked, dtype=np.float32)
+
+    def tell(self, returns: np.ndarray) -> GenerationStats:
+        """Update CMA with the episode returns of the asked population; returns the stats."""
+        if self._asked is None:
+            raise RuntimeError("tell() before ask()")
+        returns = np.asarray(returns, dtype=np.float64)
+        if returns.shape != (self.cfg.popsize, self.cfg.episodes):
+            raise ValueError(
+                f"returns must be ({self.cfg.popsize}, {self.cfg.episodes}), got {returns.shape}"
+            )
+        fitness = fitness_from_returns(returns)
+        population = self.ask()
+        self._es.tell(self._asked, fitness.tolist())
+        self._asked = None
+        means = mean_returns(returns)
+        finite = np.isfinite(means)
+        ranked = np.where(finite, means, -np.inf)
+        best_i = int(np.argmax(ranked))
+        if finite[best_i] and means[best_i] > self.best_return:
+            self.best_return = float(means[best_i])
+            self.best_params = population[best_i].copy()
+            self.best_generation = self.generation
+        vals = means[finite] if finite.any() else np.array([math.nan])
+        stats = GenerationStats(
+            generation=self.generation,
+            best=float(ranked[best_i]) if finite.any() else math.nan,
+            mean=float(vals.mean()),
+            median=float(np.median(vals)),
+            std=float(vals.std()),
+            worst=float(vals.min()),
+            sigma=float(self._es.sigma),
+            best_so_far=self.best_return,
+            best_generation=self.best_generation,
+            nonfinite=int((~finite).sum()),
+        )
+        self.generation += 1
+        return stats
+
+    # -- state -----------------------------------------------------------------------------------
+    @property
+    def mean(self) -> np.ndarray:
+        """Current CMA distribution mean (float64, n_params)."""
+        return np.array(self._es.mean, dtype=np.float64)
+
+    @property
+    def sigma(self) -> float:
+        return float(self._es.sigma)
+
+    def state_bytes(self) -> bytes:
+        """Everything needed to continue exactly: pycma's strategy (with its RNG) and bookkeeping.
+
+        Taken at a generation boundary (after ``tell``, before the next ``ask``).
+        """
+        if self._asked is not None:
+            raise RuntimeError("state is taken between tell() and the next ask()")
+        return pickle.dumps(
+            {
+                "es": self._es,
+                "generation": self.generation,
+                "best_return": self.best_return,
+                "best_params": self.best_params,
+                "best_generation": self.best_generation,
+            },
+            protocol=pickle.HIGHEST_PROTOCOL,
+        )
+
+    @classmethod
+    def from_state_bytes(cls, data: bytes, n_params: int, cfg: EvolutionConfig) -> Evolution:
+        """Rebuild from :meth:`state_bytes` (the checkpoint checks config and bundle first)."""
+        state = pickle.loads(data)
+        self = cls.__new__(cls)
+        self.n_params = int(n_params)
+        self.cfg = cfg
+        self._es = state["es"]
+        self.generation = int(state["generation"])
+        self.best_return = float(state["best_return"])
+        self.best_params = state["best_params"]
+        self.best_generation = int(state["best_generation"])
+        self._asked = None
+        if int(self._es.N) != self.n_params:
+            raise ValueError(f"saved CMA state has {self._es.N} parameters, expected {n_params}")
+        return self

@@ -1,0 +1,209 @@
+"""`dualm train-models`: the state and observation models, supervised (Algorithm 1, step 3).
+
+The frozen encoder turns every frame into z_t = mu(o_t) (what the rollout will feed the observation
+model). Each episode's pairs (x_t, a_t) -> x_{t+1} are cut into truncated-BPTT windows of
+``train.model_window`` steps, each starting from a zero hidden state; a random phase per epoch
+moves the cut points, so no step is always first in its window. Loss: eqs. (2) and (3), the
+squared L2 error summed over features, averaged over the real (unpadded) steps.
+
+Both models are scored on the validation episodes against the trivial predictor "next = current"
+(x_{t+1} := x_t); the bundle's provenance stores both numbers, and a model must beat the baseline.
+The split is the VAE's (same seed and fraction), so no validation frame helped train the encoder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from dualm.common.bundle import ModelBundle, build_networks, load_bundle, now_utc, save_bundle
+from dualm.common.cli import add_config_arguments
+from dualm.common.config import Preset, TrainConfig, resolve
+from dualm.common.dual_models import DualModel, squared_error
+from dualm.common.vae import VAE
+from dualm.coordinator.pretrain import override
+from dualm.coordinator.pretrain.shards import EpisodeDataset, open_dataset, split_episodes
+from dualm.coordinator.pretrain.train_vae import check_dataset, default_paths
+
+
+@dataclass(frozen=True)
+class TrainModelsJob:
+    """What one `dualm train-models` run does."""
+
+    preset: Preset
+    """Model sizes ([models]) and the budget ([train]); [env] and [vae] must match the VAE's."""
+    data: Path
+    """Data folder written by `dualm collect`."""
+    vae: Path
+    """Bundle written by `dualm train-vae` (its VAE is used frozen)."""
+    out: Path
+    """The complete model bundle to write."""
+    progress: bool = True
+    """Show tqdm progress bars on stderr."""
+
+
+class Windows(NamedTuple):
+    """Truncated-BPTT windows: x [N, W, n], a [N, W, 4], target [N, W, n], mask [N, W] bool."""
+
+    x: torch.Tensor
+    a: torch.Tensor
+    target: torch.Tensor
+    mask: torch.Tensor
+
+
+def make_windows(values: np.ndarray, ds: EpisodeDataset, episodes: np.ndarray, window: int,
+                 phase: int) -> Windows:
+    """Cut the episodes' (x_t, a_t) -> x_{t+1} pairs into windows of ``window`` steps.
+
+    ``values`` [N_obs, n] is indexed like the observations (states, or the latents z). Each episode
+    is cut at t = phase, phase + window, ...; the first window holds the first ``phase`` steps.
+    """
+    obs, act = ds.offsets()
+    xs, acts, ys, masks = [], [], [], []
+    for e in episodes:
+        t_len, o, a0 = int(ds.episode_lengths[e]), int(obs[e]), int(act[e])
+        cuts = [0, *range(phase, t_len, window), t_len]
+        for t0, t1 in zip(cuts[:-1], cuts[1:]):
+            if t1 <= t0:
+                continue
+            pad = window - (t1 - t0)
+            xs.append(np.pad(values[o + t0 : o + t1], ((0, pad), (0, 0))))
+            ys.append(np.pad(values[o + t0 + 1 : o + t1 + 1], ((0, pad), (0, 0))))
+            acts.append(np.pad(ds.actions[a0 + t0 : a0 + t1], ((0, pad), (0, 0))))
+            masks.append(np.arange(window) < t1 - t0)
+    if not xs:
+        raise ValueError(f"no transitions to train on in {ds.root} (episodes without steps)")
+    return Windows(*(torch.from_numpy(np.stack(v)) for v in (xs, acts, ys, masks)))
+
+
+def encode_frames(vae: VAE, ds: EpisodeDataset, progress: bool, batch: int = 512) -> np.ndarray:
+    """z_t = mu(o_t) for every frame: float32 [N_obs, N_z]."""
+    out = np.empty((ds.n_frames, vae.n_z), np.float32)
+    with torch.inference_mode(), tqdm(total=ds.n_frames, unit="img", desc="encode",
+                                      disable=not progress, leave=False) as bar:
+        for i in range(0, ds.n_frames, batch):
+            frames = torch.from_numpy(np.array(ds.images[i : i + batch]))  # copy: the map is read-only
+            out[i : i + batch] = vae.encode_mean(frames).numpy()
+            bar.update(min(batch, ds.n_frames - i))
+    return out
+
+
+def evaluate(model: DualModel, w: Windows) -> float:
+    model.eval()
+    with torch.inference_mode():
+        pred, _ = model(w.x, w.a)
+        return float(squared_error(pred, w.target, w.mask))
+
+
+def fit(model: DualModel, name: str, values: np.ndarray, ds: EpisodeDataset, train_eps, val_eps,
+        cfg: TrainConfig, progress: bool) -> dict:
+    """Train one dual model (eq. (2) or (3)); keeps the best weights by validation loss."""
+    rng = np.random.default_rng([cfg.seed, len(name)])
+    val = make_windows(values, ds, val_eps, cfg.model_window, cfg.model_window)
+    full = make_windows(values, ds, train_eps, cfg.model_window, cfg.model_window)
+    m = full.mask
+    model.set_normalisation(full.x[m], full.target[m])
+    baseline_val = float(squared_error(val.x, val.target, val.mask))  # "next = current"
+    record = {"epochs": cfg.model_epochs, "window": cfg.model_window, "lr": cfg.model_lr,
+              "baseline_val_loss": baseline_val,
+              "baseline_train_loss": float(squared_error(full.x, full.target, full.mask)),
+              "initial_val_loss": evaluate(model, val), "history": []}
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.model_lr)
+    best, best_loss = copy.deepcopy(model.state_dict()), record["initial_val_loss"]
+    record["best_epoch"] = 0
+    for epoch in tqdm(range(1, cfg.model_epochs + 1), desc=name, disable=not progress, leave=False):
+        train = make_windows(values, ds, train_eps, cfg.model_window,
+                             int(rng.integers(1, cfg.model_window + 1)))
+        train_loss = train_epoch(model, opt, train, cfg.model_batch_size, rng)
+        val_loss = evaluate(model, val)
+        record["history"].append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss})
+        if val_loss < best_loss:
+            best, best_loss, record["best_epoch"] = copy.deepcopy(model.state_dict()), val_loss, epoch
+    model.load_state_dict(best)
+    record["val_loss"] = best_loss
+    return record
+
+
+def train_epoch(model: DualModel, opt, w: Windows, batch_size: int, rng) -> float:
+    model.train()
+    order = torch.from_numpy(rng.permutation(len(w.x)))
+    total = 0.0
+    for i in range(0, len(order), batch_size):
+        idx = order[i : i + batch_size]
+        pred, _ = model(w.x[idx], w.a[idx])
+        loss = squared_error(pred, w.target[idx], w.mask[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        # Contact flags flip 0 <-> 1 unpredictably; clipping keeps those steps from jolting the LSTM.
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        total += loss.item() * int(w.mask[idx].sum())
+    return total / int(w.mask.sum())
+
+
+def load_vae_bundle(path: Path, preset: Preset) -> ModelBundle:
+    vae_bundle = load_bundle(path)
+    for section in ("env", "vae"):
+        if getattr(vae_bundle.preset, section) != getattr(preset, section):
+            raise ValueError(f"the VAE in {path} was trained with different [{section}] settings "
+                             f"than preset {preset.name!r}; run train-vae with the same preset")
+    if vae_bundle.provenance.get("stage") not in ("vae", "complete"):
+        raise ValueError(f"{path} holds no trained VAE (stage {vae_bundle.provenance.get('stage')!r})")
+    return vae_bundle
+
+
+def main(job: TrainModelsJob) -> dict:
+    """Train both dual models, write the complete bundle; returns its provenance."""
+    cfg = job.preset.train
+    vae_bundle = load_vae_bundle(job.vae, job.preset)
+    ds = open_dataset(job.data)
+    check_dataset(ds, job.preset)
+    train_eps, val_eps = split_episodes(ds.n_episodes, cfg.val_fraction, cfg.seed)
+    torch.manual_seed(cfg.seed)
+    _, state_model, obs_model = build_networks(job.preset)  # the fresh VAE is not used
+    z = encode_frames(vae_bundle.vae, ds, job.progress)
+    started = now_utc()
+    records = {}
+    for name, model, values in (("state_model", state_model, ds.states), ("obs_model", obs_model, z)):
+        records[name] = fit(model, name, values, ds, train_eps, val_eps, cfg, job.progress)
+        r = records[name]
+        r["beats_baseline"] = r["val_loss"] < r["baseline_val_loss"]
+        print(f"{name}: validation loss {r['val_loss']:.5f} vs 'next = current' "
+              f"{r['baseline_val_loss']:.5f} (best epoch {r['best_epoch']}/{cfg.model_epochs})"
+              + ("" if r["beats_baseline"] else "  WARNING: no better than the baseline"))
+    provenance = dict(vae_bundle.provenance)
+    provenance.update(stage="complete", trained=True, created=now_utc(), vae_bundle_sha256=vae_bundle.sha256)
+    for name, r in records.items():
+        provenance[name] = {**r, "seed": cfg.seed, "started": started, "finished": now_utc()}
+    save_bundle(job.preset, vae_bundle.vae, state_model, obs_model, provenance, job.out)
+    return provenance
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_config_arguments(p)
+    p.add_argument("--data", type=Path, default=None, help="data folder (default data/<preset>)")
+    p.add_argument("--vae", type=Path, default=None,
+                   help="bundle from train-vae (default runs/pretrain-<preset>/vae.pt)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="bundle to write (default runs/pretrain-<preset>/bundle.pt)")
+    p.add_argument("--epochs", type=int, default=None, help="override train.model_epochs")
+    p.add_argument("--seed", type=int, default=None, help="override train.seed")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    preset = override(resolve(args.preset, args.config), "train", model_epochs=args.epochs,
+                      seed=args.seed)
+    data, run_dir = default_paths(preset)
+    out = args.out or run_dir / "bundle.pt"
+    main(TrainModelsJob(preset, args.data or data, args.vae or run_dir / "vae.pt", out,
+                        progress=not args.no_progress))
+    print(f"model bundle: {out}")
+    return 0

@@ -1,0 +1,680 @@
+"""`dualm coordinator`: CMA-ES over Zenoh -- hands out episodes, collects returns, checkpoints.
+
+The process owns one Zenoh session and declares, under ``dualm/<run>/`` (``common/wire.py``):
+queryables ``info``, ``bundle/<sha>`` and ``tasks``, a subscriber on ``results``, a liveliness
+subscriber on ``workers/*``, a publisher on ``stream`` and its own liveliness token
+``coordinator`` (declared last, so a worker that sees it finds everything else in place).
+
+Threading: Zenoh runs handlers on its own threads. The handlers decode and validate, then put
+the message on one queue (``inbox``); the coordinator's state -- the :class:`Evolution`, the
+:class:`Dispatcher`, the results of the generation -- lives in the one thread that drains it.
+The loop blocks on that queue with a timeout equal to the next deadline (a lease, a parked query,
+the time budget); it never sleeps. The immutable ``info`` and ``bundle`` replies are answered in
+the handler itself, since they touch no state.
+
+Task queries are long-polled: a worker that asks while nothing is left to hand out is "parked"
+and answered as soon as work appears (next generation, a re-issued lease) or after ``park_s``
+with an empty batch, so idle workers wait without polling.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import math
+import os
+import queue
+import secrets
+import signal
+import threading
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from dualm.common.config import EvolutionConfig, PolicyConfig, resolve
+from dualm.common.wire import (
+    GenerationSummary,
+    Keys,
+    RejectCounter,
+    ResultBatch,
+    RunInfo,
+    Task,
+    TaskBatch,
+    TaskKey,
+    TaskRequest,
+    WireError,
+    check_run_name,
+    decode,
+    encode,
+    worker_of_key,
+)
+from dualm.common.zenoh_config import ZenohConfig, for_endpoints, open_session
+from dualm.coordinator.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    RunIdentity,
+    check_resumable,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+    write_atomic,
+)
+from dualm.coordinator.dispatch import DispatchConfig, Dispatcher, Outcome
+from dualm.coordinator.evolution import Evolution, episode_seeds
+
+log = logging.getLogger("dualm.coordinator")
+
+
+@dataclass(frozen=True)
+class CoordinatorConfig:
+    """One evolution run served over Zenoh."""
+
+    bundle: str
+    """Path of the model bundle file the workers evaluate with."""
+    run: str
+    """Run name: the key prefix ``dualm/<run>/`` and the directory ``<runs_dir>/<run>/``."""
+    evolution: EvolutionConfig = field(default_factory=EvolutionConfig)
+    """popsize, sigma0, episodes per candidate, generations, cma full/sep, seed."""
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    """The evolved policy network (kind dualm/so, hidden width)."""
+    runs_dir: str = "runs"
+    """Where run directories (checkpoints, generations.jsonl) live."""
+    target_return: float | None = None
+    """Stop once the best candidate mean return reaches this."""
+    time_budget: float | None = None
+    """Stop after this many wall seconds of this invocation (a final checkpoint keeps the
+    results of the unfinished generation)."""
+    max_episode_steps: int | None = None
+    """Episode length cap for this run (None: the bundle preset's limit)."""
+    early_stop_steps: int | None = None
+    """End an episode after this many steps without forward progress (None: never)."""
+    resume: bool = False
+    """Continue from the run directory's latest checkpoint (must match bundle and settings)."""
+    zenoh: ZenohConfig = field(default_factory=lambda: for_endpoints(server=True))
+    """Session: listens on tcp/127.0.0.1:7447 by default, or connects to a router."""
+    dispatch: DispatchConfig = field(default_factory=DispatchConfig)
+    """Lease timeout and backup-copy policy."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept in ``<run>/checkpoints``."""
+    park_s: float = 5.0
+    """Longest a task query waits for work before it is answered with an empty batch."""
+    max_batch: int = 512
+    """Most tasks in one reply (a worker asks for what its free slots need, up to this)."""
+
+    def __post_init__(self) -> None:
+        check_run_name(self.run)
+        if self.time_budget is not None and self.time_budget <= 0:
+            raise ValueError(f"--time-budget must be positive, got {self.time_budget}")
+        for name in ("max_episode_steps", "early_stop_steps"):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be positive, got {v}")
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.runs_dir) / self.run
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """What ``main`` returns."""
+
+    run_dir: Path
+    generation: int
+    """Generations completed."""
+    stop_reason: str
+    best_return: float
+    mean: np.ndarray
+    """Final CMA mean (float64)."""
+    evaluations: int
+    duplicates: int
+    rejected: dict[str, int]
+
+
+class _Parked:
+    __slots__ = ("worker", "k", "query", "deadline")
+
+    def __init__(self, worker: str, k: int, query: Any, deadline: float):
+        self.worker, self.k, self.query, self.deadline = worker, k, query, deadline
+
+
+class Coordinator:
+    """The run's state and its Zenoh surface; ``serve()`` runs it to a stop condition."""
+
+    def __init__(self, cfg: CoordinatorConfig, session: zenoh.Session, bundle_bytes: bytes,
+                 bundle_sha256: str, n_params: int, evolution: Evolution,
+                 resumed: Checkpoint | None = None):
+        self.cfg = cfg
+        self.session = session
+        self.keys = Keys(cfg.run)
+        self.bundle_bytes = bundle_bytes
+        self.bundle_sha256 = bundle_sha256
+        self.n_params = n_params
+        self.evo = evolution
+        self.dispatcher = Dispatcher(cfg.dispatch)
+        self.rejects = RejectCounter(f"coordinator {cfg.run}")
+        self.inbox: queue.SimpleQueue[tuple] = queue.SimpleQueue()
+        self.coordinator_id = f"c{os.getpid()}-{secrets.token_hex(4)}"
+        self.live_workers: set[str] = set()
+        self.identity = _identity(cfg, bundle_sha256, n_params)
+        self._parked: list[_Parked] = []
+        self._stop_reason: str | None = None
+        self._t_start = time.monotonic()
+        self._deadline = self._t_start + cfg.time_budget if cfg.time_budget else None
+        self._elapsed_before = resumed.elapsed_s if resumed else 0.0
+        self._evaluations = resumed.evaluations if resumed else 0
+        self._partial = dict(resumed.partial) if resumed else {}
+        self._boundary_state = evolution.state_bytes()
+        self._gen_seconds: list[float] = []
+        self._busy = 0.0
+        self._population: np.ndarray | None = None
+        self._seeds: list[int] = []
+        self._returns = np.zeros((0, 0))
+        self._steps = np.zeros((0, 0), np.int64)
+        self._got = np.zeros((0, 0), bool)
+        self._t_gen = 0.0
+        self.summaries: list[GenerationSummary] = []
+        self._info = RunInfo(
+            run=cfg.run, coordinator_id=self.coordinator_id, bundle_sha256=bundle_sha256,
+            bundle_size=len(bundle_bytes), policy_kind=cfg.policy.kind,
+            policy_hidden=cfg.policy.hidden, n_params=n_params, popsize=cfg.evolution.popsize,
+            episodes=cfg.evolution.episodes, max_episode_steps=cfg.max_episode_steps,
+            early_stop_steps=cfg.early_stop_steps,
+        )
+        self._info_bytes = encode(self._info)
+        self._declared: list[Any] = []
+
+    # -- Zenoh handlers (Zenoh threads: decode, validate, enqueue) -------------------------------
+    def _on_info(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.info, self._info_bytes)
+        query.drop()
+
+    def _on_bundle(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.bundle(self.bundle_sha256), self.bundle_bytes)
+        query.drop()
+
+    def _on_tasks(self, query: zenoh.Query) -> None:
+        try:
+            if query.payload is None:
+                raise WireError("malformed", "task query without payload")
+            req = decode(query.payload.to_bytes(), "task_request", self.cfg.run)
+        except WireError as exc:
+            self.rejects.note(exc.reason, exc.detail)
+            query.drop()
+            return
+        self.inbox.put(("tasks", req, query))
+
+    def _on_results(self, sample: zenoh.Sample) -> None:
+        try:
+            batch = decode(sample.payload.to_bytes(), "result_batch", self.cfg.run)
+        except WireError as exc:
+            self.rejects.note(exc.reason, exc.detail)
+            return
+        self.inbox.put(("results", batch))
+
+    def _on_worker(self, sample: zenoh.Sample) -> None:
+        try:
+            worker = worker_of_key(str(sample.key_expr))
+        except ValueError as exc:
+            self.rejects.note("malformed", str(exc))
+            return
+        self.inbox.put(("worker", worker, sample.kind == zenoh.SampleKind.PUT))
+
+    def stop(self, reason: str) -> None:
+        """Ask the loop to stop at its next event (safe from any thread or a signal handler)."""
+        self.inbox.put(("stop", reason))
+
+    # -- the loop --------------------------------------------------------------------------------
+    def serve(self, on_ready: Any = None) -> RunOutcome:
+        """Declare everything, run to a stop condition, undeclare. ``on_ready(self)`` is called
+        once the run is reachable (tests inject messages from there)."""
+        s, k = self.session, self.keys
+        self._declared = [
+            s.declare_queryable(k.info, self._on_info),
+            s.declare_queryable(k.bundle(self.bundle_sha256), self._on_bundle),
+            s.declare_queryable(k.tasks, self._on_tasks),
+            s.declare_subscriber(k.results, self._on_results),
+            s.liveliness().declare_subscriber(k.workers, self._on_worker, history=True),
+        ]
+        self._publisher = s.declare_publisher(k.stream)
+        self._token = s.liveliness().declare_token(k.coordinator)
+        log.info("coordinator %s: run %s, %d parameters, popsize %d x %d episodes, bundle %s...",
+                 self.coordinator_id, self.cfg.run, self.n_params, self.cfg.evolution.popsize,
+                 self.cfg.evolution.episodes, self.bundle_sha256[:12])
+        try:
+            if on_ready is not None:
+                on_ready(self)
+            self._stop_reason = self._stop_condition()
+            if self._stop_reason is None:
+                self._begin_generation()
+            while self._stop_reason is None:
+                self._step()
+            if self.dispatcher.generation == self.evo.generation and not self.dispatcher.done:
+                self._write_checkpoint(partial=True)  # keep what this generation already has
+        finally:
+            self._shutdown()
+        return RunOutcome(
+            run_dir=self.cfg.run_dir, generation=self.evo.generation,
+            stop_reason=self._stop_reason or "stopped", best_return=self.evo.best_return,
+            mean=self.evo.mean, evaluations=self._evaluations,
+            duplicates=self.dispatcher.stats.duplicates + self.dispatcher.stats.stale,
+            rejected=self._rejected_counts(),
+        )
+
+    def _step(self) -> None:
+        now = time.monotonic()
+        try:
+            event = self.inbox.get(timeout=self._wait_for(now))
+        except queue.Empty:
+            event = None
+        t0 = time.perf_counter()
+        now = time.monotonic()
+        if event is not None:
+            self._handle(event, now)
+        if self.dispatcher.expire(now):
+            self._serve_parked(now)
+        self._expire_parked(now)
+        if self._deadline is not None and now >= self._deadline and self._stop_reason is None:
+            self._stop_reason = "time_budget"
+        self._busy += time.perf_counter() - t0
+        if self._stop_reason is None and self.dispatcher.done:
+            self._close_generation()
+
+    def _wait_for(self, now: float) -> float:
+        deadlines = [d for d in (self.dispatcher.next_deadline(), self._deadline) if d is not None]
+        deadlines += [p.deadline for p in self._parked[:1]]
+        return max(0.0, min(deadlines) - now) if deadlines else 3600.0
+
+    def _handle(self, event: tuple, now: float) -> None:
+        kind = event[0]
+        if kind == "tasks":
+            self._on_task_request(event[1], event[2], now)
+        elif kind == "results":
+            self._on_result_batch(event[1])
+        elif kind == "worker":
+            _, worker, alive = event
+            if alive:
+                self.live_workers.add(worker)
+            else:
+                self.live_workers.discard(worker)
+                for p in [p for p in self._parked if p.worker == worker]:
+                    self._parked.remove(p)
+                    p.query.drop()
+                if self.dispatcher.worker_lost(worker):
+                    log.info("worker %s left: its tasks are handed out again", worker)
+                    self._serve_parked(now)
+        elif kind == "stop":
+            self._stop_reason = event[1]
+
+    def _on_task_request(self, req: TaskRequest, query: Any, now: float) -> None:
+        k = min(req.max_tasks, self.cfg.max_batch)
+        keys = self.dispatcher.request(req.worker_id, k, now)
+        cancel = self.dispatcher.take_cancellations(req.worker_id)
+        if keys or cancel:
+            self._reply(query, req.worker_id, keys, cancel)
+        else:
+            self._parked.append(_Parked(req.worker_id, k, query, now + self.cfg.park_s))
+
+    def _reply(self, query: Any, worker: str, keys: list[TaskKey], cancel: list[TaskKey],
+               finished: bool = False) -> None:
+        pop = self._population
+        tasks = tuple(Task(g, c, e, self._seeds[e], pop[c]) for g, c, e in keys)
+        batch = TaskBatch(run=self.cfg.run, generation=self.evo.generation, n_params=self.n_params,
+                          tasks=tasks, cancel=tuple(cancel), finished=finished)
+        try:
+            query.reply(self.keys.tasks, encode(batch), express=True)
+        except zenoh.ZError as exc:
+            log.warning("could not answer worker %s (%s): its %d tasks go back to the queue",
+                        worker, exc, len(keys))
+            self.dispatcher.release(worker, keys)
+        finally:
+            query.drop()
+
+    def _serve_parked(self, now: float) -> None:
+        still = []
+        for p in self._parked:
+            keys = self.dispatcher.request(p.worker, p.k, now)
+            cancel = self.dispatcher.take_cancellations(p.worker)
+            if keys or cancel:
+                self._reply(p.query, p.worker, keys, cancel)
+            else:
+                still.append(p)
+        self._parked = still
+
+    def _expire_parked(self, now: float) -> None:
+        while self._parked and self._parked[0].deadline <= now:
+            p = self._parked.pop(0)
+            self._reply(p.query, p.worker, [], self.dispatcher.take_cancellations(p.worker))
+
+    def _on_result_batch(self, batch: ResultBatch) -> None:
+        for r in batch.results:
+            outcome = self.dispatcher.complete(batch.worker_id, r.key)
+            if outcome is Outcome.ACCEPTED:
+                self._returns[r.candidate, r.episode] = r.episode_return
+                self._steps[r.candidate, r.episode] = r.steps
+                self._got[r.candidate, r.episode] = True
+            elif outcome is Outcome.UNKNOWN:
+                self.rejects.note("range", f"result for unknown task {r.key}")
+            elif outcome is Outcome.STALE and r.generation > (self.dispatcher.generation or 0):
+                # From the future: no worker can hold such a task. Results of past generations
+                # are normal (a backup copy that lost the race) and only counted as stale.
+                self.rejects.note("stale", f"result for generation {r.generation}")
+
+    # -- generations -----------------------------------------------------------------------------
+    def _begin_generation(self) -> None:
+        g = self.evo.generation
+        ev = self.cfg.evolution
+        self._population = self.evo.ask()
+        self._seeds = episode_seeds(ev.seed, g, ev.episodes)
+        self._returns = np.full((ev.popsize, ev.episodes), np.nan)
+        self._steps = np.zeros((ev.popsize, ev.episodes), np.int64)
+        self._got = np.zeros((ev.popsize, ev.episodes), bool)
+        keys = [(g, c, e) for c in range(ev.popsize) for e in range(ev.episodes)]
+        done = []
+        for key, (ret, steps) in self._partial.items():
+            if key[0] == g:
+                self._returns[key[1], key[2]] = ret
+                self._steps[key[1], key[2]] = steps
+                self._got[key[1], key[2]] = True
+                done.append(key)
+        self._partial = {}
+        self.dispatcher.start_generation(g, keys, done)
+        self._t_gen = time.monotonic()
+        self._busy = 0.0
+        self._serve_parked(self._t_gen)
+
+    def _close_generation(self) -> None:
+        t0 = time.perf_counter()
+        now = time.monotonic()
+        seconds = now - self._t_gen
+        g = self.evo.generation
+        steps = int(self._steps.sum())
+        evaluations = int(self._steps.size)
+        stats = self.evo.tell(self._returns)
+        self._evaluations += evaluations
+        self._gen_seconds.append(seconds)
+        self._stop_reason = self._stop_condition()
+        left = self.cfg.evolution.generations - self.evo.generation
+        eta = left * float(np.mean(self._gen_seconds[-5:])) if self._stop_reason is None else 0.0
+        st = self.dispatcher.stats
+        self._boundary_state = self.evo.state_bytes()
+        self._write_checkpoint(partial=False)
+        if self.evo.best_generation == g and self.evo.best_params is not None:
+            _save_npy(self.cfg.run_dir / "best_params.npy", self.evo.best_params)
+        overhead = self._busy + (time.perf_counter() - t0)
+        summary = GenerationSummary(
+            run=self.cfg.run, generation=g, best=stats.best, mean=stats.mean, median=stats.median,
+            std=stats.std, worst=stats.worst, sigma=stats.sigma, best_so_far=stats.best_so_far,
+            best_generation=stats.best_generation, evaluations=evaluations, env_steps=steps,
+            seconds=seconds, evaluations_per_s=evaluations / max(seconds, 1e-9),
+            env_steps_per_s=steps / max(seconds, 1e-9), live_workers=len(self.live_workers),
+            eta_s=eta, overhead_s=overhead, duplicates=st.duplicates + st.stale,
+            rejected=sum(self._rejected_counts().values()), reissued=st.reissued,
+            final=self._stop_reason is not None, stop_reason=self._stop_reason or "",
+            time=time.time(),
+        )
+        self.summaries.append(summary)
+        with open(self.cfg.run_dir / "generations.jsonl", "a") as f:
+            f.write(json.dumps(_jsonable(summary)) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        self._publisher.put(encode(summary))
+        log.info("gen %d: best %.2f mean %.2f sigma %.4f | %.1f eval/s, %d workers",
+                 g, stats.best, stats.mean, stats.sigma, summary.evaluations_per_s,
+                 len(self.live_workers))
+        if self._stop_reason is None:
+            self._begin_generation()
+
+    def _stop_condition(self) -> str | None:
+        ev = self.cfg.evolution
+        if self._stop_reason is not None:
+            return self._stop_reason
+        if self.evo.generation >= ev.generations:
+            return "generations"
+        if self.cfg.target_return is not None and self.evo.best_return >= self.cfg.target_return:
+            return "target_return"
+        if self._deadline is not None and time.monotonic() >= self._deadline:
+            return "time_budget"
+        return None
+
+    def _write_checkpoint(self, partial: bool) -> Path:
+        """Boundary checkpoint (after tell), optionally with the current generation's results."""
+        got = {}
+        if partial:
+            g = self.evo.generation
+            for c, e in zip(*np.nonzero(self._got), strict=True):
+                got[(g, int(c), int(e))] = (float(self._returns[c, e]), int(self._steps[c, e]))
+        ckpt = Checkpoint(
+            run=self.cfg.run, identity=self.identity.to_dict(), generation=self.evo.generation,
+            evolution_state=self._boundary_state, numpy_rng_state=np.random.get_state(),
+            best_return=self.evo.best_return, best_params=self.evo.best_params,
+            best_generation=self.evo.best_generation,
+            elapsed_s=self._elapsed_before + time.monotonic() - self._t_start,
+            evaluations=self._evaluations, partial=got,
+        )
+        return save_checkpoint(self.cfg.run_dir, ckpt, self.cfg.keep_checkpoints)
+
+    def _rejected_counts(self) -> dict[str, int]:
+        counts = self.rejects.snapshot()
+        return counts
+
+    def _shutdown(self) -> None:
+        for p in self._parked:
+            with contextlib.suppress(zenoh.ZError):
+                p.query.reply(self.keys.tasks, encode(TaskBatch(
+                    run=self.cfg.run, generation=self.evo.generation, n_params=self.n_params,
+                    finished=True)))
+            p.query.drop()
+        self._parked = []
+        # Answer whatever still waits in the inbox so no worker hangs on an unanswered query.
+        while True:
+            try:
+                event = self.inbox.get_nowait()
+            except queue.Empty:
+                break
+            if event[0] == "tasks":
+                event[2].drop()
+        for handle in (getattr(self, "_token", None), *self._declared):
+            if handle is not None:
+                with contextlib.suppress(zenoh.ZError):
+                    handle.undeclare()
+
+
+# -- helpers ---------------------------------------------------------------------------------------
+def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
+    ev = cfg.evolution
+    return RunIdentity(
+        bundle_sha256=sha, n_params=n_params, policy_kind=cfg.policy.kind,
+        policy_hidden=cfg.policy.hidden, popsize=ev.popsize, sigma0=float(ev.sigma0),
+        episodes=ev.episodes, cma=ev.cma, seed=ev.seed, max_episode_steps=cfg.max_episode_steps,
+        early_stop_steps=cfg.early_stop_steps,
+    )
+
+
+def _jsonable(summary: GenerationSummary) -> dict[str, Any]:
+    d = asdict(summary)
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+
+
+def _save_npy(path: Path, arr: np.ndarray) -> None:
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, arr)
+    write_atomic(path, buf.getvalue())
+
+
+def _truncate_history(path: Path, generation: int) -> None:
+    """Drop lines of generations >= ``generation`` (written after the checkpoint resumed from)."""
+    if not path.is_file():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line).get("generation", -1) < generation:
+                keep.append(line)
+        except json.JSONDecodeError:
+            continue  # a line torn by kill -9
+    write_atomic(path, ("\n".join(keep) + "\n" if keep else "").encode())
+
+
+def load_bundle_bytes(path: str) -> tuple[bytes, str, Any]:
+    """(file bytes, content sha256, ModelBundle) of a bundle file, verified."""
+    from dualm.common.bundle import bundle_from_bytes
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"bundle not found: {p}")
+    data = p.read_bytes()
+    bundle = bundle_from_bytes(data, source=str(p))
+    return data, bundle.sha256, bundle
+
+
+def main(cfg: CoordinatorConfig, session: zenoh.Session | None = None,
+         on_ready: Any = None) -> RunOutcome:
+    """Run (or resume) the evolution described by ``cfg``; returns when it stops.
+
+    ``session``: an already open Zenoh session to use (tests); otherwise one is opened from
+    ``cfg.zenoh`` and closed at the end. ``on_ready(coordinator)`` is called once the run's keys
+    are declared.
+    """
+    from dualm.common.policy import policy_param_count
+
+    data, sha, bundle = load_bundle_bytes(cfg.bundle)
+    n_params = policy_param_count(cfg.policy, bundle)
+    del bundle
+    identity = _identity(cfg, sha, n_params)
+    run_dir = cfg.run_dir
+    existing = latest_checkpoint(run_dir)
+    resumed: Checkpoint | None = None
+    if cfg.resume:
+        if existing is None:
+            raise CheckpointError(f"--resume: no checkpoint in {run_dir / 'checkpoints'}")
+        resumed = load_checkpoint(existing)
+        check_resumable(resumed, existing, cfg.run, identity)
+        evolution = Evolution.from_state_bytes(resumed.evolution_state, n_params, cfg.evolution)
+        np.random.set_state(resumed.numpy_rng_state)
+        _truncate_history(run_dir / "generations.jsonl", resumed.generation)
+        log.info("resuming %s at generation %d (%d results of it kept)", run_dir,
+                 resumed.generation, len(resumed.partial))
+    else:
+        if existing is not None:
+            raise CheckpointError(
+                f"{run_dir} already has checkpoints: pass --resume to continue it, or choose another --run"
+            )
+        evolution = Evolution(n_params, cfg.evolution)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_atomic(run_dir / "run.json", json.dumps(
+        {"run": cfg.run, "bundle": str(cfg.bundle), "identity": identity.to_dict(),
+         "evolution": asdict(cfg.evolution), "target_return": cfg.target_return,
+         "time_budget": cfg.time_budget, "started": time.time(), "resumed": resumed is not None},
+        indent=2).encode())
+    own = session is None
+    session = session or open_session(cfg.zenoh)
+    coord = Coordinator(cfg, session, data, sha, n_params, evolution, resumed)
+    restore = _install_signal_handlers(coord)
+    try:
+        return coord.serve(on_ready)
+    finally:
+        restore()
+        if own:
+            session.close()
+
+
+def _install_signal_handlers(coord: Coordinator):
+    """SIGINT/SIGTERM ask the loop to stop; the loop finishes any write first, then exits."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def handler(signum, frame):
+        coord.stop(signal.Signals(signum).name.lower())
+
+    for s in old:
+        signal.signal(s, handler)
+
+    def restore():
+        for s, h in old.items():
+            signal.signal(s, h)
+
+    return restore
+
+
+# -- command line ----------------------------------------------------------------------------------
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT",
+                        help="zenoh endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7447")
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
+                        help="zenoh endpoint to connect to (repeatable): a router or a coordinator")
+    parser.add_argument("--zenoh-config", metavar="FILE",
+                        help="zenoh JSON5 config (deploy/*.json5); --listen/--connect override it")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from dualm.common.cli import add_config_arguments
+
+    parser.add_argument("--bundle", required=True, help="model bundle file")
+    parser.add_argument("--run", default=None, help="run name (default: the --resume directory's name)")
+    parser.add_argument("--runs-dir", default="runs", help="directory of run directories")
+    add_config_arguments(parser)
+    parser.add_argument("--popsize", type=int)
+    parser.add_argument("--sigma0", type=float)
+    parser.add_argument("--episodes", type=int, help="episodes per candidate")
+    parser.add_argument("--generations", type=int)
+    parser.add_argument("--seed", type=int, help="run seed (CMA sampling, episode seeds)")
+    parser.add_argument("--cma", choices=("full", "sep"))
+    parser.add_argument("--policy", choices=("dualm", "so"))
+    parser.add_argument("--target-return", type=float)
+    parser.add_argument("--time-budget", type=float, metavar="SECONDS")
+    parser.add_argument("--max-episode-steps", type=int)
+    parser.add_argument("--early-stop-steps", type=int)
+    parser.add_argument("--lease-timeout", type=float, default=DispatchConfig.lease_timeout)
+    parser.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR",
+                        help="continue from the latest checkpoint (of RUN_DIR, or of --runs-dir/--run)")
+    parser.add_argument("--log-level", default="INFO")
+    add_zenoh_arguments(parser)
+
+
+def config_from_args(args: argparse.Namespace) -> CoordinatorConfig:
+    run, runs_dir = args.run, args.runs_dir
+    if isinstance(args.resume, str):
+        rd = Path(args.resume)
+        if run is not None and run != rd.name:
+            raise ValueError(f"--run {run!r} does not match --resume {args.resume}")
+        run, runs_dir = rd.name, str(rd.parent)
+    if run is None:
+        raise ValueError("--run NAME is required (or --resume RUN_DIR)")
+    if args.preset or args.config:
+        preset = resolve(args.preset, args.config)
+    else:
+        from dualm.common.bundle import load_bundle
+
+        preset = load_bundle(args.bundle).preset if Path(args.bundle).is_file() else resolve()
+    over = {k: getattr(args, k) for k in ("popsize", "sigma0", "episodes", "generations", "seed", "cma")
+            if getattr(args, k) is not None}
+    evolution = replace(preset.evolution, **over)
+    policy = replace(preset.policy, kind=args.policy) if args.policy else preset.policy
+    return CoordinatorConfig(
+        bundle=args.bundle, run=run, runs_dir=runs_dir, evolution=evolution, policy=policy,
+        target_return=args.target_return, time_budget=args.time_budget,
+        max_episode_steps=args.max_episode_steps, early_stop_steps=args.early_stop_steps,
+        resume=bool(args.resume),
+        zenoh=for_endpoints(args.listen, args.connect, args.zenoh_config, server=True),
+        dispatch=DispatchConfig(lease_timeout=args.lease_timeout),
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
+    cfg = config_from_args(args)
+    out = main(cfg)
+    print(f"run {cfg.run}: {out.generation} generations, stopped by {out.stop_reason}; "
+          f"best mean return {out.best_return:.3f}; {out.evaluations} episodes; "
+          f"checkpoints in {out.run_dir / 'checkpoints'}")
+    return 0

@@ -1,0 +1,190 @@
+"""`dualm up`: the whole service on one machine -- coordinator, N workers, live monitor view.
+
+The coordinator listens on ``tcp/127.0.0.1:<free port>`` (loopback only, multicast scouting off);
+the workers and the in-process monitor connect to it as clients. Children run in their own
+process group, so a Ctrl-C on the terminal reaches this launcher only, which then shuts down in
+order: SIGTERM to the coordinator (it finishes its write and leaves a final checkpoint), then to
+the workers; a child that has not exited after ``grace_s`` gets SIGKILL. Only the PIDs started
+here are ever signalled.
+
+Without ``--bundle`` an untrained bundle of the preset is built once (``<runs-dir>/bundles/``):
+the service runs end to end, but the walkers learn nothing useful from random networks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import subprocess
+import sys
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dualm.common.zenoh_config import ZenohConfig, free_port, loopback_endpoint
+
+
+@dataclass(frozen=True)
+class UpConfig:
+    """A one-machine deployment."""
+
+    workers: int = 2
+    """Worker processes (one per core is the sweet spot)."""
+    bundle: str | None = None
+    """Model bundle; None builds (once) an untrained bundle of ``preset``."""
+    run: str = "local"
+    """Run name."""
+    runs_dir: str = "runs"
+    preset: str | None = None
+    """Preset for the untrained bundle and the evolution defaults (default ``fast``)."""
+    slots: int = 8
+    """Slots per worker."""
+    coordinator_args: tuple[str, ...] = ()
+    """Further ``dualm coordinator`` arguments (popsize, generations, --resume, ...)."""
+    port: int | None = None
+    """Loopback port (default: a free one)."""
+    grace_s: float = 30.0
+    """Seconds a child may take to exit after SIGTERM before it is killed."""
+    monitor: bool = True
+    """Stream the monitor view to stdout."""
+    cache_dir: str | None = None
+    """Workers' bundle cache (default theirs)."""
+    extra_env: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.workers < 0:
+            raise ValueError(f"--workers must be >= 0, got {self.workers}")
+
+
+def _bundle_path(cfg: UpConfig) -> str:
+    if cfg.bundle is not None:
+        if not Path(cfg.bundle).is_file():
+            raise FileNotFoundError(f"bundle not found: {cfg.bundle}")
+        return cfg.bundle
+    from dualm.common.bundle import build_untrained_bundle
+    from dualm.common.config import resolve
+
+    preset = resolve(cfg.preset)
+    path = Path(cfg.runs_dir) / "bundles" / f"untrained-{preset.name}.pt"
+    if not path.is_file():
+        print(f"dualm up: no --bundle given; building an untrained {preset.name} bundle at {path}",
+              file=sys.stderr)
+        build_untrained_bundle(preset, seed=0).save(path)
+    return str(path)
+
+
+def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
+    """Start everything, stream the monitor, shut down cleanly; the coordinator's exit code."""
+    import os
+
+    bundle = _bundle_path(cfg)
+    endpoint = loopback_endpoint(cfg.port or free_port())
+    cli = [sys.executable, "-m", "dualm.common.cli"]
+    env = {**os.environ, **cfg.extra_env}
+    coord_cmd = [*cli, "coordinator", "--bundle", bundle, "--run", cfg.run, "--runs-dir",
+                 cfg.runs_dir, "--listen", endpoint, *cfg.coordinator_args]
+    if cfg.preset:
+        coord_cmd += ["--preset", cfg.preset]
+    worker_cmd = [*cli, "worker", "--connect", endpoint, "--run", cfg.run, "--once",
+                  "--slots", str(cfg.slots)]
+    if cfg.cache_dir:
+        worker_cmd += ["--cache-dir", cfg.cache_dir]
+    started: list[subprocess.Popen] = []
+    finished = threading.Event()
+    reason: list[str] = []
+
+    def on_signal(signum, frame):
+        reason.append(signal.Signals(signum).name)
+        finished.set()
+
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for s in (signal.SIGINT, signal.SIGTERM):
+            old[s] = signal.getsignal(s)
+            signal.signal(s, on_signal)
+    if stop is not None:
+        threading.Thread(target=lambda: (stop.wait(), finished.set()), daemon=True).start()
+    monitor_stop = threading.Event()
+    monitor_thread = None
+    try:
+        coord = subprocess.Popen(coord_cmd, env=env, start_new_session=True)
+        started.append(coord)
+        for _ in range(cfg.workers):
+            started.append(subprocess.Popen(worker_cmd, env=env, start_new_session=True))
+        threading.Thread(target=lambda: (coord.wait(), finished.set()), daemon=True).start()
+        print(f"dualm up: run {cfg.run} on {endpoint}: coordinator pid {coord.pid}, workers "
+              f"{[p.pid for p in started[1:]]}", file=sys.stderr, flush=True)
+        if cfg.monitor:
+            from dualm.coordinator.monitor import MonitorConfig
+            from dualm.coordinator.monitor import main as monitor_main
+
+            mcfg = MonitorConfig(zenoh=ZenohConfig(mode="client", connect=(endpoint,)),
+                                 run=cfg.run, follow=True)
+            monitor_thread = threading.Thread(
+                target=monitor_main, kwargs={"cfg": mcfg, "stop": monitor_stop}, daemon=True)
+            monitor_thread.start()
+        finished.wait()
+    finally:
+        _shutdown(started, cfg.grace_s)
+        monitor_stop.set()
+        if monitor_thread is not None:
+            monitor_thread.join(timeout=5)
+        for s, h in old.items():
+            signal.signal(s, h)
+    rc = started[0].returncode if started else 1
+    if reason:
+        print(f"dualm up: stopped by {reason[0]}; final checkpoint in {cfg.runs_dir}/{cfg.run}",
+              file=sys.stderr)
+    return 0 if reason and rc in (0, None) else int(rc or 0)
+
+
+def _shutdown(procs: list[subprocess.Popen], grace_s: float) -> None:
+    """SIGTERM the coordinator first (final checkpoint), then the workers; SIGKILL stragglers."""
+    if not procs:
+        return
+    coord, workers = procs[0], procs[1:]
+    for group in ([coord], workers):
+        for p in group:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in group:
+            try:
+                p.wait(timeout=grace_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--workers", type=int, default=2, help="worker processes")
+    parser.add_argument("--bundle", default=None, help="model bundle (default: an untrained one)")
+    parser.add_argument("--run", default="local")
+    parser.add_argument("--runs-dir", default="runs")
+    parser.add_argument("--preset", default=None)
+    parser.add_argument("--slots", type=int, default=8)
+    parser.add_argument("--port", type=int, default=None, help="loopback port (default: free)")
+    parser.add_argument("--no-monitor", action="store_true")
+    parser.add_argument("--cache-dir", default=None)
+    for flag, typ in (("--popsize", int), ("--sigma0", float), ("--episodes", int),
+                      ("--generations", int), ("--seed", int), ("--target-return", float),
+                      ("--time-budget", float), ("--max-episode-steps", int),
+                      ("--early-stop-steps", int)):
+        parser.add_argument(flag, type=typ, default=None)
+    parser.add_argument("--cma", choices=("full", "sep"))
+    parser.add_argument("--policy", choices=("dualm", "so"))
+    parser.add_argument("--resume", action="store_true", help="continue the run's last checkpoint")
+
+
+def run(args: argparse.Namespace) -> int:
+    extra: list[str] = []
+    for name in ("popsize", "sigma0", "episodes", "generations", "seed", "target_return",
+                 "time_budget", "max_episode_steps", "early_stop_steps", "cma", "policy"):
+        v = getattr(args, name)
+        if v is not None:
+            extra += [f"--{name.replace('_', '-')}", str(v)]
+    if args.resume:
+        extra.append("--resume")
+    cfg = UpConfig(workers=args.workers, bundle=args.bundle, run=args.run, runs_dir=args.runs_dir,
+                   preset=args.preset, slots=args.slots, coordinator_args=tuple(extra),
+                   port=args.port, monitor=not args.no_monitor, cache_dir=args.cache_dir)
+    return main(cfg)

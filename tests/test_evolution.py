@@ -1,0 +1,145 @@
+"""CMA-ES ask/tell (fitness sign, NaN policy, own RNG, exact state) and checkpoints (no Zenoh)."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import pytest
+
+from dualm.common.config import EvolutionConfig
+from dualm.coordinator.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    RunIdentity,
+    check_resumable,
+    latest_checkpoint,
+    list_checkpoints,
+    load_checkpoint,
+    save_checkpoint,
+)
+from dualm.coordinator.evolution import (
+    WORST_FITNESS,
+    Evolution,
+    episode_seeds,
+    fitness_from_returns,
+)
+
+N = 40
+
+
+def quadratic_returns(x: np.ndarray, episodes: int) -> np.ndarray:
+    """A return to maximise: -(distance to 0.3)^2, the same on every episode."""
+    r = -((x.astype(np.float64) - 0.3) ** 2).sum(axis=1, keepdims=True)
+    return np.repeat(r, episodes, axis=1)
+
+
+def test_fitness_negates_mean_return_and_maps_nan_to_worst():
+    returns = np.array([[1.0, 3.0], [np.nan, 5.0], [-10.0, -10.0], [np.inf, 1.0]])
+    f = fitness_from_returns(returns)
+    assert f[0] == -2.0 and f[2] == 10.0
+    assert f[1] == WORST_FITNESS and f[3] == WORST_FITNESS
+    assert np.argsort(f)[0] == 0  # the best return ranks first for a minimiser
+
+
+def test_episode_seeds_are_common_and_distinct():
+    a = episode_seeds(0, 5, 4)
+    assert a == episode_seeds(0, 5, 4) and len(set(a)) == 4
+    assert a[:2] == episode_seeds(0, 5, 2)  # independent of how many episodes are asked for
+    assert a != episode_seeds(0, 6, 4) and a != episode_seeds(1, 5, 4)
+    assert all(0 <= s < 2**31 for s in a)
+
+
+@pytest.mark.parametrize("cma", ["sep", "full"])
+def test_cma_improves_and_is_independent_of_global_rng(cma):
+    cfg = EvolutionConfig(popsize=8, sigma0=0.2, episodes=2, generations=30, cma=cma, seed=4)
+    a, b = Evolution(N, cfg), Evolution(N, cfg)
+    first = None
+    for g in range(30):
+        np.random.seed(g)  # someone else using the global RNG must not matter
+        xa = a.ask()
+        np.random.standard_normal(1000)
+        xb = b.ask()
+        assert xa.dtype == np.float32 and xa.shape == (8, N)
+        assert np.array_equal(xa, xb)
+        sa = a.tell(quadratic_returns(xa, 2))
+        b.tell(quadratic_returns(xb, 2))
+        first = first if first is not None else sa.mean
+    assert np.array_equal(a.mean, b.mean)
+    assert a.best_return > first and sa.best_so_far == a.best_return
+    assert a.generation == 30
+
+
+def test_state_bytes_resume_is_bit_exact():
+    cfg = EvolutionConfig(popsize=6, sigma0=0.1, episodes=1, generations=10, seed=9)
+    straight = Evolution(N, cfg)
+    stopped = Evolution(N, cfg)
+    for g in range(10):
+        if g == 4:
+            stopped = Evolution.from_state_bytes(stopped.state_bytes(), N, cfg)
+        for evo in (straight, stopped):
+            evo.tell(quadratic_returns(evo.ask(), 1))
+    assert np.array_equal(straight.mean, stopped.mean) and straight.sigma == stopped.sigma
+    assert np.array_equal(straight.best_params, stopped.best_params)
+    with pytest.raises(ValueError):
+        Evolution.from_state_bytes(straight.state_bytes(), N + 1, cfg)
+
+
+def test_nan_candidates_rank_last_and_stats_ignore_them():
+    cfg = EvolutionConfig(popsize=4, sigma0=0.1, episodes=1, generations=1)
+    evo = Evolution(N, cfg)
+    evo.ask()
+    stats = evo.tell(np.array([[1.0], [np.nan], [2.0], [-1.0]]))
+    assert stats.nonfinite == 1 and stats.best == 2.0 and math.isclose(stats.mean, 2 / 3)
+    assert evo.best_return == 2.0 and evo.best_generation == 0
+    with pytest.raises(ValueError):
+        evo.ask()
+        evo.tell(np.zeros((3, 1)))
+
+
+def identity(**over) -> RunIdentity:
+    base = dict(bundle_sha256="ab" * 32, n_params=N, policy_kind="dualm", policy_hidden=32,
+                popsize=6, sigma0=0.1, episodes=1, cma="sep", seed=0, max_episode_steps=60,
+                early_stop_steps=None)
+    return RunIdentity(**{**base, **over})
+
+
+def checkpoint(g: int, ident: RunIdentity) -> Checkpoint:
+    evo = Evolution(N, EvolutionConfig(popsize=6, episodes=1))
+    return Checkpoint(run="r1", identity=ident.to_dict(), generation=g,
+                      evolution_state=evo.state_bytes(), numpy_rng_state=np.random.get_state(),
+                      best_return=-math.inf, best_params=None, best_generation=-1,
+                      elapsed_s=1.0, evaluations=6 * g, partial={(g, 0, 0): (1.5, 60)})
+
+
+def test_checkpoints_are_atomic_kept_and_reloaded(tmp_path):
+    ident = identity()
+    for g in range(1, 6):
+        save_checkpoint(tmp_path, checkpoint(g, ident), keep=3)
+    assert [g for g, _ in list_checkpoints(tmp_path)] == [3, 4, 5]
+    assert not [p for p in os.listdir(tmp_path / "checkpoints") if p.startswith(".")]  # no temp left
+    path = latest_checkpoint(tmp_path)
+    ck = load_checkpoint(path)
+    assert ck.generation == 5 and ck.partial == {(5, 0, 0): (1.5, 60)}
+    check_resumable(ck, path, "r1", ident)  # same identity: fine
+
+
+@pytest.mark.parametrize("field,value", [("bundle_sha256", "cd" * 32), ("popsize", 8),
+                                          ("cma", "full"), ("max_episode_steps", None)])
+def test_resume_refuses_other_bundle_or_settings(tmp_path, field, value):
+    path = save_checkpoint(tmp_path, checkpoint(2, identity()))
+    with pytest.raises(CheckpointError) as exc:
+        check_resumable(load_checkpoint(path), path, "r1", identity(**{field: value}))
+    msg = str(exc.value)
+    assert field in msg and "\n" not in msg
+    with pytest.raises(CheckpointError, match="belongs to run"):
+        check_resumable(load_checkpoint(path), path, "other", identity())
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    p = tmp_path / "checkpoints" / "gen-000001.ckpt"
+    p.parent.mkdir()
+    p.write_bytes(b"not a pickle")
+    with pytest.raises(CheckpointError, match="unreadable"):
+        load_checkpoint(p)

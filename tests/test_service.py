@@ -1,0 +1,338 @@
+"""The evolution service end to end: real Zenoh sessions on 127.0.0.1, real worker processes.
+
+Every run here is checked against the same evolution computed in-process without Zenoh
+(`reference_means`: Evolution + engine.evaluate), which makes "identical with 1 and 2 workers",
+"nothing lost after kill -9 of a worker" and "resumed == uninterrupted" one comparison each:
+the final CMA mean, bit for bit.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import signal
+import subprocess
+import sys
+import threading
+from dataclasses import replace
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from dualm.common import wire
+from dualm.common.config import EvolutionConfig
+from dualm.common.zenoh_config import ZenohConfig, free_port, loopback_endpoint, open_session
+from dualm.coordinator.checkpoint import latest_checkpoint, load_checkpoint
+from dualm.coordinator.dispatch import DispatchConfig
+from dualm.coordinator.evolution import Evolution, episode_seeds
+from dualm.coordinator.service import CoordinatorConfig
+from dualm.coordinator.service import main as coordinator_main
+
+pytestmark = pytest.mark.timeout(120)
+
+CLI = [sys.executable, "-m", "dualm.common.cli"]
+EVO = EvolutionConfig(popsize=6, sigma0=0.1, episodes=1, generations=4, cma="sep", seed=7)
+MAX_STEPS = 60
+SLOTS = 4
+
+
+# -- fixtures ------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def reference_means(tiny_bundle_path):
+    """CMA mean after each of EVO.generations generations, evaluated in-process (no Zenoh)."""
+    from dualm.common.bundle import load_bundle
+    from dualm.common.policy import policy_param_count
+    from dualm.worker.engine import evaluate
+
+    bundle = load_bundle(tiny_bundle_path)
+    evo = Evolution(policy_param_count(bundle.preset.policy, bundle), EVO)
+    means = []
+    for g in range(EVO.generations):
+        pop = evo.ask()
+        ev = evaluate(bundle, pop, episode_seeds(EVO.seed, g, EVO.episodes), slots=3,
+                      policy=bundle.preset.policy, max_episode_steps=MAX_STEPS)
+        evo.tell(ev.returns)
+        means.append(evo.mean)
+    return means
+
+
+class Procs:
+    """Processes started by a test; all stopped by PID at teardown."""
+
+    def __init__(self, logdir: Path):
+        self.logdir = logdir
+        self.started: list[subprocess.Popen] = []
+
+    def spawn(self, args: list[str], name: str) -> subprocess.Popen:
+        log = open(self.logdir / f"{name}.log", "wb")
+        p = subprocess.Popen([*CLI, *args], stdout=log, stderr=subprocess.STDOUT,
+                             stdin=subprocess.DEVNULL)
+        p.log_path = self.logdir / f"{name}.log"  # type: ignore[attr-defined]
+        log.close()
+        self.started.append(p)
+        return p
+
+    def worker(self, endpoint: str, cache: Path, name: str, *extra: str) -> subprocess.Popen:
+        return self.spawn(["worker", "--connect", endpoint, "--slots", str(SLOTS),
+                           "--cache-dir", str(cache), "--id", name, *extra], name)
+
+    def stop_all(self) -> None:
+        for p in self.started:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in self.started:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+@pytest.fixture
+def procs(tmp_path):
+    pr = Procs(tmp_path)
+    yield pr
+    pr.stop_all()
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory):
+    """Two long-lived worker processes on one loopback port; each test's coordinator listens
+    there and the workers join whatever run comes up (and wait between runs)."""
+    d = tmp_path_factory.mktemp("fleet")
+    pr = Procs(d)
+    endpoint = loopback_endpoint(free_port())
+    for i in range(2):
+        pr.worker(endpoint, d / "cache", f"fleet-{i}")
+    yield endpoint
+    pr.stop_all()
+
+
+def coord_cfg(bundle: Path, run: str, runs_dir: Path, endpoint: str, *, connect=False,
+              **over) -> CoordinatorConfig:
+    z = (ZenohConfig(mode="client", connect=(endpoint,)) if connect
+         else ZenohConfig(mode="peer", listen=(endpoint,)))
+    evo = replace(EVO, **{k: over.pop(k) for k in list(over) if hasattr(EVO, k)})
+    return CoordinatorConfig(bundle=str(bundle), run=run, runs_dir=str(runs_dir), evolution=evo,
+                             max_episode_steps=MAX_STEPS, zenoh=z,
+                             dispatch=DispatchConfig(lease_timeout=60.0), **over)
+
+
+class CoordinatorThread:
+    """``coordinator.service.main`` in a thread of the test process (state inspectable)."""
+
+    def __init__(self, cfg: CoordinatorConfig):
+        self.ready = threading.Event()
+        self.coord = None
+        self.outcome = None
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, args=(cfg,), daemon=True)
+        self.thread.start()
+
+    def _run(self, cfg):
+        def on_ready(c):
+            self.coord = c
+            self.ready.set()
+
+        try:
+            self.outcome = coordinator_main(cfg, on_ready=on_ready)
+        except BaseException as exc:  # surfaced by result()
+            self.error = exc
+            self.ready.set()
+
+    def result(self, timeout: float = 90.0):
+        self.thread.join(timeout)
+        if self.thread.is_alive():
+            self.coord.stop("test timeout")
+            self.thread.join(10)
+            raise AssertionError("coordinator did not finish in time")
+        if self.error is not None:
+            raise self.error
+        return self.outcome
+
+
+def history(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "generations.jsonl").read_text().splitlines()]
+
+
+# -- end to end ----------------------------------------------------------------------------------
+def test_two_workers_evaluate_every_candidate_once_and_match_in_process(
+        tiny_bundle_path, tmp_path, fleet, reference_means):
+    ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "e2e", tmp_path, fleet, generations=3))
+    out = ct.result()
+    st = ct.coord.dispatcher.stats
+    assert out.generation == 3 and out.stop_reason == "generations"
+    assert st.completed == 3 * EVO.popsize * EVO.episodes == out.evaluations
+    assert sum(st.per_worker_completed.values()) == st.completed
+    assert np.array_equal(out.mean, reference_means[2])
+    rows = history(tmp_path / "e2e")
+    assert [r["generation"] for r in rows] == [0, 1, 2] and rows[-1]["final"]
+    assert rows[-1]["live_workers"] == 2 and all(r["evaluations"] == 6 for r in rows)
+    assert [p.name for p in sorted((tmp_path / "e2e" / "checkpoints").iterdir())] == [
+        "gen-000001.ckpt", "gen-000002.ckpt", "gen-000003.ckpt"]
+
+
+def test_one_worker_gives_the_same_final_mean(tiny_bundle_path, tmp_path, procs, reference_means):
+    endpoint = loopback_endpoint(free_port())
+    procs.worker(endpoint, tmp_path / "cache", "solo", "--once")
+    out = CoordinatorThread(coord_cfg(tiny_bundle_path, "solo", tmp_path, endpoint,
+                                      generations=3)).result()
+    assert np.array_equal(out.mean, reference_means[2])
+
+
+def test_kill_9_of_a_worker_mid_generation_loses_nothing(
+        tiny_bundle_path, tmp_path, procs, reference_means):
+    endpoint = loopback_endpoint(free_port())
+    victim = procs.worker(endpoint, tmp_path / "cache", "victim")
+    ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "kill-w", tmp_path, endpoint))
+    assert ct.ready.wait(60)
+    with open_session(ZenohConfig(mode="client", connect=(endpoint,))) as s:
+        summaries: queue.SimpleQueue = queue.SimpleQueue()
+        sub = s.declare_subscriber(wire.Keys("kill-w").stream, lambda x: summaries.put(
+            wire.decode(x.payload.to_bytes(), "generation_summary")))
+        # Generation 0 done by the victim alone: generation 1 is being handed to it right now.
+        assert summaries.get(timeout=60).generation == 0
+        victim.send_signal(signal.SIGKILL)
+        procs.worker(endpoint, tmp_path / "cache", "survivor")
+        out = ct.result()
+        sub.undeclare()
+    st = ct.coord.dispatcher.stats
+    assert victim.wait(5) == -signal.SIGKILL
+    assert st.lost > 0 and st.reissued > 0  # it held leases when it died; they were re-issued
+    assert out.generation == EVO.generations and out.evaluations == 24
+    assert set(st.per_worker_completed) == {"victim", "survivor"}
+    assert np.array_equal(out.mean, reference_means[-1])
+
+
+def test_kill_9_of_the_coordinator_then_resume_is_identical(
+        tiny_bundle_path, tmp_path, fleet, procs, reference_means):
+    args = ["coordinator", "--bundle", str(tiny_bundle_path), "--run", "kill-c", "--runs-dir",
+            str(tmp_path), "--listen", fleet, "--popsize", str(EVO.popsize), "--episodes",
+            str(EVO.episodes), "--generations", str(EVO.generations), "--seed", str(EVO.seed),
+            "--sigma0", str(EVO.sigma0), "--cma", EVO.cma, "--max-episode-steps", str(MAX_STEPS)]
+    with open_session(ZenohConfig(mode="client", connect=(fleet,))) as s:
+        summaries: queue.SimpleQueue = queue.SimpleQueue()
+        sub = s.declare_subscriber(wire.Keys("kill-c").stream, lambda x: summaries.put(
+            wire.decode(x.payload.to_bytes(), "generation_summary")))
+        first = procs.spawn(args, "coordinator-1")
+        while summaries.get(timeout=60).generation < 1:
+            pass
+        first.send_signal(signal.SIGKILL)
+        assert first.wait(10) == -signal.SIGKILL
+        sub.undeclare()
+    done_before = load_checkpoint(latest_checkpoint(tmp_path / "kill-c")).generation
+    assert 2 <= done_before < EVO.generations
+    second = procs.spawn([*args, "--resume"], "coordinator-2")
+    assert second.wait(90) == 0, second.log_path.read_text()
+    ck = load_checkpoint(latest_checkpoint(tmp_path / "kill-c"))
+    assert ck.generation == EVO.generations
+    mean = Evolution.from_state_bytes(ck.evolution_state, ck.identity["n_params"], EVO).mean
+    assert np.array_equal(mean, reference_means[-1])
+    assert [r["generation"] for r in history(tmp_path / "kill-c")] == list(range(EVO.generations))
+
+
+def test_bad_messages_are_rejected_counted_and_change_nothing(
+        tiny_bundle_path, tmp_path, fleet, reference_means):
+    ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "bad", tmp_path, fleet, generations=3,
+                                     park_s=0.5))
+    assert ct.ready.wait(60)
+    keys = wire.Keys("bad")
+
+    def results(rows, run="bad", **over):
+        return msgpack.packb({"kind": "result_batch", "version": 1, "run": run,
+                              "worker_id": "intruder", "results": rows, **over})
+
+    junk = {
+        "malformed": [b"\xc1 not msgpack", msgpack.packb([1, 2]), results([[0, 0, 0, 1.0]])],
+        "oversized": [b"\x00" * (wire.SIZE_LIMITS["result_batch"] + 1)],
+        "nonfinite": [results([[0, c, 0, float("nan"), 60] for c in range(6)])],
+        "run": [results([[0, 0, 0, 99.0, 60]], run="other")],
+        "stale": [results([[50, 0, 0, 99.0, 60]])],
+        "range": [results([[0, 99, 0, 99.0, 60]])],
+        "version": [results([[0, 0, 0, 99.0, 60]], version=2)],
+    }
+    with open_session(ZenohConfig(mode="client", connect=(fleet,))) as s:
+        for payloads in junk.values():
+            for p in payloads:
+                s.put(keys.results, p)
+        # bad task queries: garbage, wrong run, wrong-length request; none may get tasks
+        for payload in (b"garbage", wire.encode(wire.TaskRequest("other", "intruder", 4)),
+                        msgpack.packb({"kind": "task_request", "version": 1, "run": "bad"})):
+            replies = list(s.get(keys.tasks, payload=payload, timeout=2.0))
+            assert not [r for r in replies if r.ok is not None]
+        out = ct.result()
+    for reason in junk:
+        assert out.rejected.get(reason, 0) >= len(junk[reason]), (reason, out.rejected)
+    assert out.rejected["malformed"] >= 4 and out.rejected["run"] >= 2
+    assert np.array_equal(out.mean, reference_means[2])
+
+
+def test_multi_host_shape_router_and_clients_on_loopback(
+        tiny_bundle_path, tmp_path, procs, reference_means):
+    endpoint = loopback_endpoint(free_port())
+    router = procs.spawn(["router", "--listen", endpoint], "router")
+    procs.worker(endpoint, tmp_path / "cache", "remote", "--once")
+    monitor = procs.spawn(["monitor", "--connect", endpoint, "--run", "mh"], "monitor")
+    out = CoordinatorThread(coord_cfg(tiny_bundle_path, "mh", tmp_path, endpoint, connect=True,
+                                      generations=2)).result()
+    assert np.array_equal(out.mean, reference_means[1])
+    assert monitor.wait(30) == 0
+    rows = [ln for ln in monitor.log_path.read_text().splitlines() if ln.startswith("mh ")]
+    assert len(rows) == 2 and "[generations]" in rows[-1]
+    router.send_signal(signal.SIGTERM)
+    assert router.wait(10) == 0
+
+
+# -- command line --------------------------------------------------------------------------------
+def cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout,
+                          stdin=subprocess.DEVNULL)
+
+
+def test_cli_help_lists_the_service_commands():
+    out = cli("--help")
+    for name in ("coordinator", "worker", "monitor", "plot", "up", "router"):
+        assert name in out.stdout
+    assert cli("worker", "--help").returncode == 0
+
+
+def test_cli_bad_input_is_one_line(tiny_bundle_path, tmp_path):
+    r = cli("coordinator", "--bundle", str(tmp_path / "missing.pt"), "--run", "x")
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "not found" in r.stderr
+    r = cli("coordinator", "--bundle", str(tiny_bundle_path), "--run", "bad/name")
+    assert r.returncode == 2 and "run name" in r.stderr
+    r = cli("coordinator", "--bundle", str(tiny_bundle_path), "--run", "x", "--resume",
+            "--runs-dir", str(tmp_path))
+    assert r.returncode == 2 and "no checkpoint" in r.stderr
+
+
+def test_cli_up_runs_and_resume_refuses_other_settings_then_plot(tiny_bundle_path, tmp_path):
+    r = cli("up", "--workers", "1", "--bundle", str(tiny_bundle_path), "--run", "upr",
+            "--runs-dir", str(tmp_path), "--slots", str(SLOTS), "--popsize", "4",
+            "--episodes", "1", "--generations", "2", "--max-episode-steps", "30",
+            "--cache-dir", str(tmp_path / "cache"), timeout=90)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = [ln for ln in r.stdout.splitlines() if ln.startswith("upr ")]
+    assert len(rows) == 2, r.stdout
+    common = ["coordinator", "--bundle", str(tiny_bundle_path), "--run", "upr", "--runs-dir",
+              str(tmp_path), "--listen", loopback_endpoint(free_port()), "--episodes", "1",
+              "--max-episode-steps", "30"]
+    again = cli(*common, "--popsize", "4")
+    assert again.returncode == 2 and "--resume" in again.stderr
+    other = cli(*common, "--popsize", "5", "--resume")
+    assert other.returncode == 2 and "popsize" in other.stderr
+    assert other.stderr.strip().count("\n") == 0
+    plot = cli("plot", str(tmp_path / "upr"))
+    assert plot.returncode == 0 and (tmp_path / "upr" / "evolution.png").stat().st_size > 1000
+
+
+def test_cli_router_stops_on_sigterm(tmp_path, procs):
+    endpoint = loopback_endpoint(free_port())
+    router = procs.spawn(["router", "--listen", endpoint], "router")
+    # a client session opens only once it is connected: the router is up and routing
+    with open_session(ZenohConfig(mode="client", connect=(endpoint,))) as s:
+        assert s.info.routers_zid()
+    router.send_signal(signal.SIGTERM)
+    assert router.wait(10) == 0

@@ -1,0 +1,162 @@
+"""Wire messages: round trips, and every kind of bad message rejected with its reason."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from dualm.common import wire
+from dualm.common.wire import (
+    GenerationSummary,
+    Keys,
+    RejectCounter,
+    Result,
+    ResultBatch,
+    RunInfo,
+    Task,
+    TaskBatch,
+    TaskRequest,
+    WireError,
+    decode,
+    encode,
+)
+
+SHA = "ab" * 32
+
+
+def summary(**over) -> GenerationSummary:
+    base = dict(run="r1", generation=3, best=1.5, mean=0.2, median=0.1, std=0.3, worst=-10.0,
+                sigma=0.09, best_so_far=2.0, best_generation=1, evaluations=12, env_steps=600,
+                seconds=1.2, evaluations_per_s=10.0, env_steps_per_s=500.0, live_workers=2,
+                eta_s=math.nan, overhead_s=0.01, duplicates=1, rejected=0, reissued=0)
+    return GenerationSummary(**{**base, **over})
+
+
+def task_batch(n: int = 5, params=None) -> TaskBatch:
+    rng = np.random.default_rng(0)
+    p = [rng.normal(size=n).astype(np.float32) for _ in range(2)] if params is None else params
+    tasks = (Task(4, 0, 0, 11, p[0]), Task(4, 0, 1, 12, p[0]), Task(4, 1, 0, 11, p[1]))
+    return TaskBatch(run="r1", generation=4, n_params=n, tasks=tasks, cancel=((3, 2, 1),))
+
+
+def test_round_trips():
+    info = RunInfo("r1", "c1", SHA, 1234, "dualm", 32, 3044, 6, 2, max_episode_steps=60)
+    assert decode(encode(info), "run_info") == info
+    req = TaskRequest("r1", "w-1", 8)
+    assert decode(encode(req), "task_request", "r1") == req
+    res = ResultBatch("r1", "w-1", (Result(0, 1, 0, 3.25, 60), Result(0, 2, 1, math.nan, 7)))
+    back = decode(encode(res), "result_batch", "r1")
+    assert back.results[0] == res.results[0]
+    assert math.isnan(back.results[1].episode_return)  # nil on the wire = non-finite engine return
+    s = summary()
+    back = decode(encode(s), "generation_summary")
+    assert back.best == s.best and math.isnan(back.eta_s) and back.generation == 3
+
+
+def test_task_batch_round_trip_sends_each_candidate_once():
+    batch = task_batch()
+    data = encode(batch)
+    raw = msgpack.unpackb(data)
+    assert len(raw["params"]) == 2 and len(raw["tasks"]) == 3
+    assert all(len(p[2]) == 4 * 5 for p in raw["params"])  # raw float32 bytes
+    back = decode(data, "task_batch", "r1")
+    assert [t.key for t in back.tasks] == [t.key for t in batch.tasks]
+    for a, b in zip(back.tasks, batch.tasks, strict=True):
+        assert a.params.dtype == np.float32 and np.array_equal(a.params, b.params)
+        assert a.params.flags.writeable
+    assert back.cancel == ((3, 2, 1),)
+
+
+def test_keys_are_built_in_one_place():
+    k = Keys("r1")
+    assert k.tasks == "dualm/r1/tasks" and k.results == "dualm/r1/results"
+    assert k.stream == "dualm/r1/stream" and k.coordinator == "dualm/r1/coordinator"
+    assert k.bundle(SHA) == f"dualm/r1/bundle/{SHA}" and k.worker("w-1") == "dualm/r1/workers/w-1"
+    assert wire.run_of_key(k.coordinator) == "r1" and wire.worker_of_key(k.worker("w-1")) == "w-1"
+    for bad in ("", "a/b", "a*", "x" * 65, "a b"):
+        with pytest.raises(ValueError):
+            Keys(bad)
+    with pytest.raises(ValueError):
+        k.bundle("not-a-sha")
+
+
+def _reason(data, kind="result_batch", run="r1") -> str:
+    with pytest.raises(WireError) as exc:
+        decode(data, kind, run)
+    return exc.value.reason
+
+
+def _results(rows, run="r1"):
+    return msgpack.packb({"kind": "result_batch", "version": 1, "run": run, "worker_id": "w",
+                          "results": rows})
+
+
+@pytest.mark.parametrize("data,reason", [
+    (b"\xc1\xc1garbage", "malformed"),
+    (b"", "malformed"),
+    (msgpack.packb([1, 2, 3]), "malformed"),
+    (msgpack.packb({"kind": "task_request", "version": 1}), "kind"),
+    (msgpack.packb({"kind": "result_batch", "version": 99}), "version"),
+    (_results([[0, 0, 0, float("nan"), 5]]), "nonfinite"),
+    (_results([[0, 0, 0, float("inf"), 5]]), "nonfinite"),
+    (_results([[0, 0, 0, "1.0", 5]]), "malformed"),
+    (_results([[0, 0, 0, 1.0]]), "malformed"),
+    (_results([[0, -1, 0, 1.0, 5]]), "range"),
+    (_results([[0, True, 0, 1.0, 5]]), "malformed"),
+    (_results([[0, 0, 0, 1.0, 5]], run="other"), "run"),
+    (_results([[0, 0, 0, 1.0, 5]], run="bad/run"), "malformed"),
+    (_results([[0, 0, 0, 1.0, 5]] * (wire.MAX_RESULTS_PER_MESSAGE + 1)), "oversized"),
+    (b"\x00" * (wire.SIZE_LIMITS["result_batch"] + 1), "oversized"),
+])
+def test_bad_results_are_rejected_with_reason(data, reason):
+    assert _reason(data) == reason
+
+
+def test_bad_task_batches_are_rejected():
+    good = task_batch().to_dict()
+    nan = task_batch(params=[np.full(5, np.nan, np.float32), np.zeros(5, np.float32)])
+    assert _reason(encode(nan), "task_batch") == "nonfinite"
+    short = dict(good, params=[[4, 0, b"\x00" * 16], good["params"][1]])
+    assert _reason(msgpack.packb(short), "task_batch") == "length"
+    orphan = dict(good, params=good["params"][:1])
+    assert _reason(msgpack.packb(orphan), "task_batch") == "malformed"
+    bad_seed = dict(good, tasks=[[4, 0, 0, -1]])
+    assert _reason(msgpack.packb(bad_seed), "task_batch") == "range"
+    too_many = dict(good, n_params=wire.MAX_PARAMS + 1)
+    assert _reason(msgpack.packb(too_many), "task_batch") == "range"
+
+
+def test_bad_requests_and_info_are_rejected():
+    req = TaskRequest("r1", "w", 4).to_dict()
+    assert _reason(msgpack.packb(dict(req, max_tasks=0)), "task_request") == "range"
+    assert _reason(msgpack.packb(dict(req, worker_id="w/../x")), "task_request") == "malformed"
+    info = RunInfo("r1", "c", SHA, 10, "dualm", 32, 3044, 6, 1).to_dict()
+    assert _reason(msgpack.packb(dict(info, bundle_sha256="zz")), "run_info", None) == "malformed"
+    assert _reason(msgpack.packb(dict(info, policy_kind="x")), "run_info", None) == "malformed"
+
+
+def test_params_bytes_are_little_endian_float32():
+    v = np.array([1.0, -2.5, 3.0], np.float32)
+    b = wire.params_to_bytes(v)
+    assert b == np.array(v, dtype="<f4").tobytes() and len(b) == 12
+    assert np.array_equal(wire.params_from_bytes(b, 3), v)
+    with pytest.raises(WireError):
+        wire.params_from_bytes(b, 4)
+
+
+def test_reject_counter_counts_all_and_logs_rate_limited(caplog):
+    t = [0.0]
+    rc = RejectCounter("test", interval=5.0, clock=lambda: t[0])
+    with caplog.at_level("WARNING", logger="dualm.wire"):
+        for _ in range(100):
+            rc.note("malformed", "x")
+        t[0] = 6.0
+        rc.note("malformed", "x")
+        rc.note("nonfinite", "y")
+    assert rc.counts == {"malformed": 101, "nonfinite": 1} and rc.total == 102
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 3  # first malformed, the summary 5 s later, first nonfinite
+    assert "dropped 100 malformed" in lines[1]

@@ -1,0 +1,460 @@
+"""`dualm worker`: a stateless evaluator that joins whatever run a coordinator offers.
+
+Life of a worker:
+
+1. Open a Zenoh session (client of a router or of a listening coordinator) and subscribe to the
+   liveliness of coordinators (``dualm/*/coordinator``, or one run's). With none up, it blocks.
+2. Join a run: ask ``dualm/<run>/info`` for the RunInfo, get the model bundle by its sha256 from
+   the local cache (``~/.cache/dualm/bundles/<sha>.pt``) or from ``dualm/<run>/bundle/<sha>``
+   (verified either way), build the rollout engine, declare ``dualm/<run>/workers/<id>``.
+3. Work: keep ``slots + prefetch`` tasks in hand (running or buffered) by asking the ``tasks``
+   queryable for what is missing, one query in flight at a time, answered asynchronously; the
+   rollout loop steps the engine and never waits on the network while it has episodes to run.
+   Finished episodes go back as one ResultBatch per engine step.
+4. Leave when the coordinator's token goes away (or its reply says the run is finished): drop
+   everything in hand, undeclare the token, go back to 1 (or exit with ``--once``).
+
+All Zenoh callbacks only put decoded messages on one queue; the engine is touched by the main
+thread alone. Messages that fail validation are dropped and counted (rate-limited log line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import re
+import secrets
+import signal
+import socket
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from dualm.common.wire import (
+    ALL_COORDINATORS,
+    Keys,
+    RejectCounter,
+    Result,
+    ResultBatch,
+    RunInfo,
+    Task,
+    TaskBatch,
+    TaskRequest,
+    WireError,
+    decode,
+    encode,
+    run_of_key,
+)
+from dualm.common.zenoh_config import ZenohConfig, for_endpoints, open_session
+
+log = logging.getLogger("dualm.worker")
+
+DEFAULT_CACHE = "~/.cache/dualm/bundles"
+MAX_BUNDLE_BYTES = 4 << 30
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    """One worker process (one per core: the engine runs torch single-threaded)."""
+
+    zenoh: ZenohConfig = field(default_factory=for_endpoints)
+    """Session: a client of tcp/127.0.0.1:7447 by default."""
+    slots: int = 8
+    """Episodes run in lockstep (the engine's batch)."""
+    prefetch: int | None = None
+    """Tasks kept buffered beyond the free slots, so a slot that frees is refilled at once
+    (default: a quarter of the slots, at least 1)."""
+    run: str | None = None
+    """Join only this run (default: any run whose coordinator is up)."""
+    cache_dir: str = DEFAULT_CACHE
+    """Where fetched bundles are kept, as ``<sha256>.pt``."""
+    once: bool = False
+    """Exit after the first run joined ends, instead of waiting for the next coordinator."""
+    worker_id: str | None = None
+    """Liveliness id (default: host-pid-random)."""
+    query_timeout: float = 30.0
+    """Seconds a task query may wait for its reply (the coordinator answers within its park
+    time, 5 s by default)."""
+    bundle_timeout: float = 300.0
+    """Seconds to wait for the bundle transfer."""
+
+    def __post_init__(self) -> None:
+        if self.slots < 1:
+            raise ValueError(f"--slots must be at least 1, got {self.slots}")
+        if self.prefetch is not None and self.prefetch < 0:
+            raise ValueError(f"--prefetch must be >= 0, got {self.prefetch}")
+
+    @property
+    def prefetch_tasks(self) -> int:
+        return self.prefetch if self.prefetch is not None else max(1, self.slots // 4)
+
+
+def default_worker_id() -> str:
+    host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:48] or "host"
+    return f"{host}-{os.getpid()}-{secrets.token_hex(3)}"
+
+
+class _Leave(Exception):
+    """End the current run (coordinator gone, run finished, or asked to stop)."""
+
+    def __init__(self, reason: str, finished: bool = False):
+        super().__init__(reason)
+        self.finished = finished
+
+
+class Worker:
+    """The worker's loop; ``serve()`` returns when asked to stop (or after one run with once)."""
+
+    def __init__(self, cfg: WorkerConfig, session: zenoh.Session):
+        self.cfg = cfg
+        self.session = session
+        self.worker_id = cfg.worker_id or default_worker_id()
+        self.inbox: queue.SimpleQueue[tuple] = queue.SimpleQueue()
+        self.rejects = RejectCounter(f"worker {self.worker_id}")
+        self.coordinators: set[str] = set()
+        self.stopping = False
+        self.completed = 0
+        self.runs_joined = 0
+        pattern = Keys(cfg.run).coordinator if cfg.run else ALL_COORDINATORS
+        self._coord_sub = session.liveliness().declare_subscriber(
+            pattern, self._on_coordinator, history=True)
+
+    # -- Zenoh callbacks ------------------------------------------------------------------------
+    def _on_coordinator(self, sample: zenoh.Sample) -> None:
+        try:
+            run = run_of_key(str(sample.key_expr))
+        except ValueError as exc:
+            self.rejects.note("malformed", str(exc))
+            return
+        self.inbox.put(("coordinator", run, sample.kind == zenoh.SampleKind.PUT))
+
+    def stop(self) -> None:
+        """Leave the run and return from ``serve`` (safe from any thread or a signal handler)."""
+        self.inbox.put(("stop",))
+
+    # -- top level ------------------------------------------------------------------------------
+    def serve(self) -> int:
+        try:
+            while not self.stopping:
+                run = self._wait_for_run()
+                if run is None:
+                    break
+                joined = self._join_and_work(run)
+                if self.cfg.once and joined:
+                    break
+        finally:
+            self._coord_sub.undeclare()
+        return 0
+
+    def _event(self, ev: tuple) -> None:
+        """Book-keeping every state shares: coordinators up/down, stop."""
+        if ev[0] == "coordinator":
+            _, run, alive = ev
+            if alive:
+                self.coordinators.add(run)
+            else:
+                self.coordinators.discard(run)
+        elif ev[0] == "stop":
+            self.stopping = True
+
+    def _wait_for_run(self) -> str | None:
+        """Block until a coordinator is up; its run name (None when stopping)."""
+        announced = False
+        while not self.stopping:
+            if self.coordinators:
+                return sorted(self.coordinators)[0]
+            if not announced:
+                log.info("worker %s: waiting for a coordinator%s", self.worker_id,
+                         f" of run {self.cfg.run}" if self.cfg.run else "")
+                announced = True
+            self._event(self.inbox.get())
+        return None
+
+    def _join_and_work(self, run: str) -> bool:
+        keys = Keys(run)
+        try:
+            info = self._fetch_info(keys)
+            bundle = self._obtain_bundle(keys, info)
+            engine = self._build_engine(bundle, info)
+        except (ValueError, OSError) as exc:
+            log.error("worker %s: cannot join run %s: %s", self.worker_id, run, exc)
+            self._wait_coordinator_change(run)
+            return False
+        self.runs_joined += 1
+        token = self.session.liveliness().declare_token(keys.worker(self.worker_id))
+        log.info("worker %s: joined run %s (%d slots, %d parameters)", self.worker_id, run,
+                 self.cfg.slots, info.n_params)
+        try:
+            _RunLoop(self, keys, info, engine).run()
+        except _Leave as why:
+            log.info("worker %s: left run %s (%s)", self.worker_id, run, why)
+            if why.finished and not self.cfg.once:
+                self._wait_gone(run)  # don't rejoin a run whose coordinator is closing down
+        finally:
+            token.undeclare()
+        return True
+
+    def _wait_gone(self, run: str) -> None:
+        while not self.stopping and run in self.coordinators:
+            self._event(self.inbox.get())
+
+    def _wait_coordinator_change(self, run: str) -> None:
+        """After a failed join: wait until that coordinator restarts or another one appears."""
+        self.coordinators.discard(run)
+        while not self.stopping and not self.coordinators:
+            self._event(self.inbox.get())
+
+    # -- joining --------------------------------------------------------------------------------
+    def _fetch_info(self, keys: Keys) -> RunInfo:
+        for reply in self.session.get(keys.info, timeout=10.0):
+            if reply.ok is None:
+                continue
+            try:
+                return decode(reply.ok.payload.to_bytes(), "run_info", keys.run)
+            except WireError as exc:
+                self.rejects.note(exc.reason, exc.detail)
+        raise ValueError(f"no valid run info on {keys.info}")
+
+    def _obtain_bundle(self, keys: Keys, info: RunInfo):
+        from dualm.common.bundle import BundleError, bundle_from_bytes
+
+        sha = info.bundle_sha256
+        cache = Path(os.path.expanduser(self.cfg.cache_dir))
+        path = cache / f"{sha}.pt"
+        if path.is_file():
+            try:
+                return bundle_from_bytes(path.read_bytes(), expected_sha256=sha, source=str(path))
+            except BundleError as exc:
+                log.warning("worker %s: cached bundle unusable, fetching again: %s",
+                            self.worker_id, exc)
+                path.unlink(missing_ok=True)
+        if info.bundle_size > MAX_BUNDLE_BYTES:
+            raise ValueError(f"bundle of {info.bundle_size} bytes is over the {MAX_BUNDLE_BYTES} limit")
+        data = None
+        for reply in self.session.get(keys.bundle(sha), timeout=self.cfg.bundle_timeout):
+            if reply.ok is not None:
+                data = reply.ok.payload.to_bytes()
+                break
+        if data is None:
+            raise ValueError(f"no reply on {keys.bundle(sha)}")
+        if len(data) != info.bundle_size:
+            raise ValueError(f"bundle is {len(data)} bytes, the run info says {info.bundle_size}")
+        bundle = bundle_from_bytes(data, expected_sha256=sha, source=keys.bundle(sha))
+        from dualm.coordinator.checkpoint import write_atomic
+
+        write_atomic(path, data)
+        log.info("worker %s: bundle %s... fetched (%d bytes), cached at %s",
+                 self.worker_id, sha[:12], len(data), path)
+        return bundle
+
+    def _build_engine(self, bundle, info: RunInfo):
+        from dualm.common.config import PolicyConfig
+        from dualm.worker.engine import RolloutEngine
+
+        policy = PolicyConfig(kind=info.policy_kind, hidden=info.policy_hidden)
+        engine = RolloutEngine(bundle, policy, slots=self.cfg.slots,
+                               early_stop_steps=info.early_stop_steps,
+                               max_episode_steps=info.max_episode_steps)
+        if engine.n_params != info.n_params:
+            raise ValueError(f"the bundle's policy has {engine.n_params} parameters, the run "
+                             f"info says {info.n_params}")
+        return engine
+
+
+class _RunLoop:
+    """The rollout loop of one joined run."""
+
+    def __init__(self, worker: Worker, keys: Keys, info: RunInfo, engine):
+        self.w = worker
+        self.keys = keys
+        self.info = info
+        self.engine = engine
+        self.buffer: deque[Task] = deque()
+        self.generation = -1
+        self.in_flight = False
+        self.got_reply = False
+        self.retry_at = 0.0
+        self.backoff = 0.1
+        self.target = worker.cfg.slots + worker.cfg.prefetch_tasks
+        self.publisher = worker.session.declare_publisher(
+            keys.results, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+
+    # callbacks of the task query (Zenoh threads)
+    def _on_reply(self, reply: zenoh.Reply) -> None:
+        if reply.ok is None:
+            return
+        try:
+            batch = decode(reply.ok.payload.to_bytes(), "task_batch", self.keys.run)
+            if batch.n_params != self.info.n_params:
+                raise WireError("length", f"n_params {batch.n_params}, the run has {self.info.n_params}")
+        except WireError as exc:
+            self.w.rejects.note(exc.reason, exc.detail)
+            return
+        self.w.inbox.put(("batch", self, batch))
+
+    def _on_done(self) -> None:
+        self.w.inbox.put(("request_done", self))
+
+    def run(self) -> None:
+        try:
+            while True:
+                block = self.engine.live == 0 and not self.buffer
+                self._drain(block)
+                self._fill_slots()
+                self._maybe_request()
+                if self.engine.live:
+                    self._send(self.engine.step())
+        finally:
+            self.publisher.undeclare()
+
+    def _drain(self, block: bool) -> None:
+        while True:
+            try:
+                if block:
+                    now = time.monotonic()
+                    wait = None if self.in_flight else max(0.0, self.retry_at - now)
+                    ev = self.w.inbox.get(timeout=wait) if wait is None or wait > 0 else None
+                    if ev is None:
+                        return
+                    block = False
+                else:
+                    ev = self.w.inbox.get_nowait()
+            except queue.Empty:
+                return
+            self._handle(ev)
+
+    def _handle(self, ev: tuple) -> None:
+        kind = ev[0]
+        self.w._event(ev)
+        if kind == "stop":
+            raise _Leave("stopping")
+        if kind == "coordinator" and ev[1] == self.keys.run and not ev[2]:
+            raise _Leave("coordinator gone")
+        if kind in ("batch", "request_done") and ev[1] is not self:
+            return  # a late answer to a query of a run left before
+        if kind == "batch":
+            self.got_reply = True
+            self._take(ev[2])
+        elif kind == "request_done":
+            self.in_flight = False
+            if self.got_reply:
+                self.backoff = 0.1
+            else:  # no reply at all (no queryable right now): back off instead of spinning
+                self.retry_at = time.monotonic() + self.backoff
+                self.backoff = min(2.0, self.backoff * 2)
+
+    def _take(self, batch: TaskBatch) -> None:
+        if batch.generation > self.generation:
+            self.generation = batch.generation
+            old = [t for t in self.buffer if t.generation < self.generation]
+            if old:
+                self.buffer = deque(t for t in self.buffer if t.generation >= self.generation)
+        if batch.cancel:
+            cancel = set(batch.cancel)
+            self.buffer = deque(t for t in self.buffer if t.key not in cancel)
+        self.buffer.extend(t for t in batch.tasks if t.generation >= self.generation)
+        if batch.finished:
+            raise _Leave("run finished", finished=True)
+
+    def _fill_slots(self) -> None:
+        from dualm.worker.engine import EpisodeTask
+
+        while self.buffer and self.engine.free_slots:
+            t = self.buffer.popleft()
+            self.engine.submit(EpisodeTask(t.key, t.params, t.seed))
+
+    def _maybe_request(self) -> None:
+        if self.in_flight or time.monotonic() < self.retry_at:
+            return
+        want = self.target - len(self.buffer) - self.engine.live
+        if want <= 0:
+            return
+        req = TaskRequest(run=self.keys.run, worker_id=self.w.worker_id, max_tasks=want)
+        self.in_flight = True
+        self.got_reply = False
+        self.w.session.get(
+            self.keys.tasks, zenoh.handlers.Callback(self._on_reply, self._on_done),
+            payload=encode(req), timeout=self.w.cfg.query_timeout,
+        )
+
+    def _send(self, finished: list) -> None:
+        if not finished:
+            return
+        results = tuple(
+            Result(*r.task_id, episode_return=r.episode_return, steps=r.steps)
+            for r in finished
+            if r.task_id[0] >= self.generation  # older generations are closed already
+        )
+        self.w.completed += len(finished)
+        if results:
+            self.publisher.put(encode(ResultBatch(self.keys.run, self.w.worker_id, results)))
+
+
+def main(cfg: WorkerConfig, session: zenoh.Session | None = None,
+         on_ready: Any = None) -> int:
+    """Serve runs until stopped (SIGINT/SIGTERM) or, with ``once``, until the first run ends."""
+    own = session is None
+    session = session or open_session(cfg.zenoh)
+    try:
+        worker = Worker(cfg, session)
+        restore = _install_signal_handlers(worker)
+        try:
+            if on_ready is not None:
+                on_ready(worker)
+            return worker.serve()
+        finally:
+            restore()
+    finally:
+        if own:
+            session.close()
+
+
+def _install_signal_handlers(worker: Worker):
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in old:
+        signal.signal(s, lambda signum, frame: worker.stop())
+
+    def restore():
+        for s, h in old.items():
+            signal.signal(s, h)
+
+    return restore
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from dualm.coordinator.service import add_zenoh_arguments
+
+    add_zenoh_arguments(parser)
+    parser.add_argument("--slots", type=int, default=8, help="episodes run in lockstep")
+    parser.add_argument("--prefetch", type=int, default=None,
+                        help="tasks buffered beyond the free slots (default slots/4)")
+    parser.add_argument("--run", default=None, help="join only this run")
+    parser.add_argument("--cache-dir", default=DEFAULT_CACHE, help="bundle cache directory")
+    parser.add_argument("--once", action="store_true", help="exit when the first run joined ends")
+    parser.add_argument("--id", default=None, help="worker id (default host-pid-random)")
+    parser.add_argument("--log-level", default="INFO")
+
+
+def run(args: argparse.Namespace) -> int:
+    from dualm.common.wire import check_run_name, check_worker_id
+
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
+    if args.run:
+        check_run_name(args.run)
+    if args.id:
+        check_worker_id(args.id)
+    cfg = WorkerConfig(
+        zenoh=for_endpoints(args.listen, args.connect, args.zenoh_config),
+        slots=args.slots, prefetch=args.prefetch, run=args.run, cache_dir=args.cache_dir,
+        once=args.once, worker_id=args.id,
+    )
+    return main(cfg)
