@@ -301,6 +301,8 @@ class TaskRequest:
     run: str
     worker_id: str
     max_tasks: int
+    held: int = 0
+    """Tasks the worker has in hand (running or buffered); 0 = idle, eligible for backups."""
     kind: str = field(default="task_request", init=False)
 
     def to_dict(self) -> dict[str, Any]:
@@ -312,6 +314,7 @@ class TaskRequest:
             run=_run(d),
             worker_id=_id(d, "worker_id"),
             max_tasks=_int(d, "max_tasks", 1, MAX_TASKS_PER_MESSAGE),
+            held=_int(d, "held", 0, 1 << 20),
         )
 
 

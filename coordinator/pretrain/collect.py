@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import sys
 from collections import Counter
 from collections.abc import Callable, Iterator
@@ -68,8 +69,8 @@ class CollectJob:
     """Env config (what is rendered) and collect settings (how many, which policies, seed)."""
     out: Path
     """Data folder; the shards, ``dataset.json`` and ``coverage.json`` go here."""
-    workers: int = 2
-    """Worker processes, one episode shard at a time each."""
+    workers: int = 1
+    """Worker processes, one episode shard at a time each (1: collect in this process)."""
     progress: bool = True
     """Show a tqdm progress bar (episodes) on stderr."""
 
@@ -191,7 +192,8 @@ class ShardTask:
 
 
 def _init_worker() -> None:
-    # One core per worker process: torch (imported by callers' pickles) and OpenCV stay serial.
+    # One worker process per core: each keeps torch and OpenCV to one thread, so P workers use
+    # P cores instead of fighting over them.
     import cv2
     import torch
 
@@ -327,7 +329,8 @@ def format_coverage(c: dict) -> str:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
     p.add_argument("--out", type=Path, default=None, help="data folder (default data/<preset>)")
-    p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="worker processes (default: one per core)")
     p.add_argument("--episodes", type=int, default=None, help="override collect.episodes")
     p.add_argument("--max-steps", type=int, default=None, help="override collect.max_steps")
     p.add_argument("--seed", type=int, default=None, help="override collect.seed")

@@ -9,6 +9,7 @@ bundle), ``bundle.pt`` (the complete model bundle), ``figures/`` and ``pipeline.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -84,7 +85,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
     p.add_argument("--data", type=Path, default=None, help="data folder (default data/<preset>)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/pretrain-<preset>)")
-    p.add_argument("--workers", type=int, default=2, help="collector processes (default 2)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="collector processes (default: one per core)")
     p.add_argument("--episodes", type=int, default=None, help="override collect.episodes")
     p.add_argument("--max-steps", type=int, default=None, help="override collect.max_steps")
     p.add_argument("--vae-epochs", type=int, default=None, help="override train.vae_epochs")

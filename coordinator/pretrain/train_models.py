@@ -103,9 +103,12 @@ def evaluate(model: DualModel, w: Windows) -> float:
 
 
 def fit(model: DualModel, name: str, values: np.ndarray, ds: EpisodeDataset, train_eps, val_eps,
-        cfg: TrainConfig, progress: bool) -> dict:
-    """Train one dual model (eq. (2) or (3)); keeps the best weights by validation loss."""
-    rng = np.random.default_rng([cfg.seed, len(name)])
+        cfg: TrainConfig, progress: bool, stream: int) -> dict:
+    """Train one dual model (eq. (2) or (3)); keeps the best weights by validation loss.
+
+    ``stream`` gives each model its own seeded minibatch order.
+    """
+    rng = np.random.default_rng([cfg.seed, stream])
     val = make_windows(values, ds, val_eps, cfg.model_window, cfg.model_window)
     full = make_windows(values, ds, train_eps, cfg.model_window, cfg.model_window)
     m = full.mask
@@ -171,8 +174,9 @@ def main(job: TrainModelsJob) -> dict:
     z = encode_frames(vae_bundle.vae, ds, job.progress)
     started = now_utc()
     records = {}
-    for name, model, values in (("state_model", state_model, ds.states), ("obs_model", obs_model, z)):
-        records[name] = fit(model, name, values, ds, train_eps, val_eps, cfg, job.progress)
+    jobs = (("state_model", state_model, ds.states), ("obs_model", obs_model, z))
+    for stream, (name, model, values) in enumerate(jobs):
+        records[name] = fit(model, name, values, ds, train_eps, val_eps, cfg, job.progress, stream)
         r = records[name]
         r["beats_baseline"] = r["val_loss"] < r["baseline_val_loss"]
         print(f"{name}: validation loss {r['val_loss']:.5f} vs 'next = current' "
