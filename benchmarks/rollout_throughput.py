@@ -5,7 +5,7 @@
 Prints env-steps/s of gymnasium's BipedalWalkerHardcore-v3 without rendering (random actions:
 the ceiling), and of the rollout engine (render -> VAE encoder -> both LSTMs -> policy -> physics)
 at `fast` (64x160) and `paper` (250x600) for B = 1, 8, 32 slots, each with its ratio to the
-ceiling. Episodes restart as they end (continuous batching), so resets are part of the figure,
+ceiling; "random" candidates (short episodes) and "long" ones (near a standing policy). Episodes restart as they end (continuous batching), so resets are part of the figure,
 as they are in evolution. Without --bundle, freshly initialised networks of each preset are
 used (the same cost as trained ones). --profile adds where the time goes per step at B = 32.
 """
@@ -39,11 +39,13 @@ def ceiling(steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def closed_loop(bundle, slots: int, steps: int) -> tuple[float, float]:
+def closed_loop(bundle, slots: int, steps: int, long: bool = False) -> tuple[float, float]:
     """(env-steps/s, mean episode length) of the engine over at least ``steps`` env steps.
 
     Tasks look like a generation's: random candidates, 2 episode seeds shared by 32 candidates
-    (common random numbers), so the engine sees the same course mix as in evolution.
+    (common random numbers). Random candidates fall within ~200 steps, so resets weigh a lot;
+    ``long`` uses candidates near a standing policy (output bias only), whose episodes run long,
+    as they do once evolution has taught the walker not to fall.
     """
     engine = RolloutEngine(bundle, slots=slots)
     rng = np.random.default_rng(0)
@@ -53,7 +55,9 @@ def closed_loop(bundle, slots: int, steps: int) -> tuple[float, float]:
     start = time.perf_counter()
     while done_steps < steps:
         while engine.free_slots:
-            params = (rng.normal(size=n) * 0.3).astype(np.float32)
+            params = (rng.normal(size=n) * (0.01 if long else 0.3)).astype(np.float32)
+            if long:
+                params[-4:] += STAND
             seed = 2 * (next_id // 64) + next_id % 2
             engine.submit(EpisodeTask(next_id, params, seed=seed))
             next_id += 1
@@ -64,6 +68,9 @@ def closed_loop(bundle, slots: int, steps: int) -> tuple[float, float]:
     elapsed = time.perf_counter() - start
     return done_steps / elapsed, done_steps / max(episodes, 1)
 
+
+STAND = np.array([3.0, 0.0, -3.0, 0.0], np.float32)
+"""Output bias of a policy that holds the walker up (actions near [1, 0, -1, 0])."""
 
 # Non-nested functions whose cumulative time is one component of the closed loop.
 GROUPS = {
@@ -109,11 +116,12 @@ def main() -> None:
         bundle = load_bundle(args.bundle) if args.bundle else None
         if bundle is None or bundle.preset.env.image_shape != preset.env.image_shape:
             bundle = build_untrained_bundle(preset, seed=0)
-        for slots in (1, 8, 32):
+        for long, slots in ((False, 1), (False, 8), (False, 32), (True, 8), (True, 32)):
             before = ceiling(args.steps)
-            rate, length = closed_loop(bundle, slots, args.steps)
+            rate, length = closed_loop(bundle, slots, args.steps, long)
             top = (before + ceiling(args.steps)) / 2
-            print(f"DualM closed loop {name:5s} B={slots:<3d} {rate:7.0f} steps/s   ceiling "
+            kind = "long" if long else "random"
+            print(f"DualM closed loop {name:5s} B={slots:<3d} {kind:6s} {rate:7.0f} steps/s   ceiling "
                   f"{top:6.0f} steps/s   ratio {rate / top:4.2f}x   (mean episode {length:.0f} steps)")
         if args.profile and name == "fast":
             profile(bundle, args.steps)

@@ -351,6 +351,9 @@ class TaskBatch:
     """Tasks this worker holds that are already done elsewhere: drop them if not started."""
     finished: bool = False
     """The run is over: no more tasks will come."""
+    queued: int = 0
+    """Tasks still waiting in the coordinator's queue after this reply (a worker prefetches only
+    while plenty are left, so the generation's last tasks go to whichever slot frees first)."""
     kind: str = field(default="task_batch", init=False)
 
     def to_dict(self) -> dict[str, Any]:
@@ -368,6 +371,7 @@ class TaskBatch:
             "tasks": [[t.generation, t.candidate, t.episode, t.seed] for t in self.tasks],
             "cancel": [list(k) for k in self.cancel],
             "finished": self.finished,
+            "queued": self.queued,
         }
 
     @classmethod
@@ -396,6 +400,7 @@ class TaskBatch:
             tasks=tuple(tasks),
             cancel=cancel,
             finished=_bool(d, "finished"),
+            queued=_int(d, "queued", 0, 1 << 40),
         )
 
 

@@ -7,9 +7,11 @@ carries a lease held by that worker. A lease ends when
 * it times out (``expire(now)``), or the worker's liveliness token goes away (``worker_lost``):
   the task goes back to the front of the queue and is handed out again.
 
-When the queue is empty, a worker that asks gets *backup* copies of the oldest outstanding tasks
-it does not hold itself (at most ``max_copies`` holders per task), so a slow or silently dead
-worker cannot hold a generation's tail hostage. When a task completes, its other holders are told
+When the queue is empty, an *idle* worker (one that holds nothing) that asks gets *backup*
+copies of the oldest outstanding tasks it does not hold itself (at most ``max_copies`` holders
+per task), so a slow or silently dead worker cannot hold a generation's tail hostage. A worker
+that still has episodes running gets no backups: an extra episode in its batch would slow its
+own tasks down (the slots share one core) for a result that is most likely not needed. When a task completes, its other holders are told
 to drop it (``take_cancellations``) on their next request.
 
 Time is passed in explicitly (``now``, seconds on any monotonic clock): no clock is read here, so
@@ -38,12 +40,17 @@ class DispatchConfig:
     prefetch buffer."""
     max_copies: int = 2
     """Most workers holding the same task at once (1 = no backup tasks)."""
+    backup_after: float = 2.0
+    """Seconds a task must have been out before a backup copy of it is handed out: only
+    stragglers are worth a second copy, not the tasks a fast fleet is about to finish."""
 
     def __post_init__(self) -> None:
         if self.lease_timeout <= 0:
             raise ValueError(f"lease_timeout must be positive, got {self.lease_timeout}")
         if self.max_copies < 1:
             raise ValueError(f"max_copies must be >= 1, got {self.max_copies}")
+        if self.backup_after < 0:
+            raise ValueError(f"backup_after must be >= 0, got {self.backup_after}")
 
 
 class Outcome(Enum):
@@ -137,8 +144,9 @@ class Dispatcher:
         return set(self._leases.get(key, ()))
 
     # -- the protocol ----------------------------------------------------------------------------
-    def request(self, worker: str, k: int, now: float) -> list[TaskKey]:
-        """Lease up to ``k`` tasks to ``worker``: queued ones first, then backup copies."""
+    def request(self, worker: str, k: int, now: float, idle: bool = True) -> list[TaskKey]:
+        """Lease up to ``k`` tasks to ``worker``: queued ones first, then (only if the worker
+        is ``idle``) backup copies."""
         out: list[TaskKey] = []
         held = self._by_worker.setdefault(worker, set())
         skipped: list[TaskKey] = []
@@ -155,9 +163,9 @@ class Dispatcher:
         for key in reversed(skipped):
             self._pending.appendleft(key)
             self._queued.add(key)
-        if len(out) < k and not self._pending:
-            for key in list(self._first_issue):  # oldest first
-                if len(out) >= k:
+        if len(out) < k and not self._pending and idle and not out:
+            for key, first in list(self._first_issue.items()):  # oldest first
+                if len(out) >= k or now - first < self.cfg.backup_after:
                     break
                 holders = self._leases[key]
                 if worker in holders or len(holders) >= self.cfg.max_copies:
@@ -237,18 +245,29 @@ class Dispatcher:
             heapq.heappop(self._deadlines)
         return None
 
+    def next_backup_time(self) -> float | None:
+        """When the oldest outstanding task becomes old enough for a backup copy (None: none
+        outstanding, or backups off)."""
+        if self.cfg.max_copies < 2 or self._pending:
+            return None
+        for key, first in self._first_issue.items():
+            if len(self._leases.get(key, ())) < self.cfg.max_copies:
+                return first + self.cfg.backup_after
+        return None
+
     def take_cancellations(self, worker: str) -> list[TaskKey]:
         """Tasks ``worker`` holds that were completed by another worker (cleared on read)."""
         return sorted(self._cancel.pop(worker, ()))
 
-    def has_work_for(self, worker: str) -> bool:
-        """Would ``request(worker, 1, now)`` return a task?"""
+    def has_work_for(self, worker: str, now: float, idle: bool = True) -> bool:
+        """Would ``request(worker, 1, now, idle)`` return a task?"""
         held = self._by_worker.get(worker, set())
         if any(k not in self._done and k not in held for k in self._pending):
             return True
-        return any(
-            worker not in h and len(h) < self.cfg.max_copies
-            for h in (self._leases[k] for k in self._first_issue)
+        return idle and any(
+            worker not in self._leases[k] and len(self._leases[k]) < self.cfg.max_copies
+            and now - first >= self.cfg.backup_after
+            for k, first in self._first_issue.items()
         )
 
     # -- internals -------------------------------------------------------------------------------

@@ -138,10 +138,10 @@ class RunOutcome:
 
 
 class _Parked:
-    __slots__ = ("worker", "k", "query", "deadline")
+    __slots__ = ("worker", "k", "idle", "query", "deadline")
 
-    def __init__(self, worker: str, k: int, query: Any, deadline: float):
-        self.worker, self.k, self.query, self.deadline = worker, k, query, deadline
+    def __init__(self, worker: str, k: int, idle: bool, query: Any, deadline: float):
+        self.worker, self.k, self.idle, self.query, self.deadline = worker, k, idle, query, deadline
 
 
 class Coordinator:
@@ -164,6 +164,7 @@ class Coordinator:
         self.live_workers: set[str] = set()
         self.identity = _identity(cfg, bundle_sha256, n_params)
         self._parked: list[_Parked] = []
+        self._backup_armed = True
         self._stop_reason: str | None = None
         self._t_start = time.monotonic()
         self._deadline = self._t_start + cfg.time_budget if cfg.time_budget else None
@@ -252,7 +253,9 @@ class Coordinator:
                 on_ready(self)
             self._stop_reason = self._stop_condition()
             if self._stop_reason is None:
+                t0 = time.perf_counter()
                 self._begin_generation()
+                self._busy += time.perf_counter() - t0
             while self._stop_reason is None:
                 self._step()
             if self.dispatcher.generation == self.evo.generation and not self.dispatcher.done:
@@ -277,8 +280,15 @@ class Coordinator:
         now = time.monotonic()
         if event is not None:
             self._handle(event, now)
+            self._backup_armed = True
         if self.dispatcher.expire(now):
             self._serve_parked(now)
+        elif self._backup_due(now):
+            before = len(self._parked)
+            self._serve_parked(now)
+            # Nothing handed out (no copy fits the parked workers): don't wake for backups
+            # again until something changes, or the loop would spin.
+            self._backup_armed = len(self._parked) < before
         self._expire_parked(now)
         if self._deadline is not None and now >= self._deadline and self._stop_reason is None:
             self._stop_reason = "time_budget"
@@ -286,8 +296,19 @@ class Coordinator:
         if self._stop_reason is None and self.dispatcher.done:
             self._close_generation()
 
+    def _backup_due(self, now: float) -> bool:
+        """An idle worker waits and some task just became old enough for a backup copy."""
+        t = self._next_backup()
+        return t is not None and now >= t
+
+    def _next_backup(self) -> float | None:
+        if not self._backup_armed or not any(p.idle for p in self._parked):
+            return None
+        return self.dispatcher.next_backup_time()
+
     def _wait_for(self, now: float) -> float:
-        deadlines = [d for d in (self.dispatcher.next_deadline(), self._deadline) if d is not None]
+        deadlines = [d for d in (self.dispatcher.next_deadline(), self._deadline,
+                                 self._next_backup()) if d is not None]
         deadlines += [p.deadline for p in self._parked[:1]]
         return max(0.0, min(deadlines) - now) if deadlines else 3600.0
 
@@ -314,19 +335,21 @@ class Coordinator:
 
     def _on_task_request(self, req: TaskRequest, query: Any, now: float) -> None:
         k = min(req.max_tasks, self.cfg.max_batch)
-        keys = self.dispatcher.request(req.worker_id, k, now)
+        idle = req.held == 0
+        keys = self.dispatcher.request(req.worker_id, k, now, idle)
         cancel = self.dispatcher.take_cancellations(req.worker_id)
         if keys or cancel:
             self._reply(query, req.worker_id, keys, cancel)
         else:
-            self._parked.append(_Parked(req.worker_id, k, query, now + self.cfg.park_s))
+            self._parked.append(_Parked(req.worker_id, k, idle, query, now + self.cfg.park_s))
 
     def _reply(self, query: Any, worker: str, keys: list[TaskKey], cancel: list[TaskKey],
                finished: bool = False) -> None:
         pop = self._population
         tasks = tuple(Task(g, c, e, self._seeds[e], pop[c]) for g, c, e in keys)
         batch = TaskBatch(run=self.cfg.run, generation=self.evo.generation, n_params=self.n_params,
-                          tasks=tasks, cancel=tuple(cancel), finished=finished)
+                          tasks=tasks, cancel=tuple(cancel), finished=finished,
+                          queued=self.dispatcher.queued)
         try:
             query.reply(self.keys.tasks, encode(batch), express=True)
         except zenoh.ZError as exc:
@@ -339,7 +362,7 @@ class Coordinator:
     def _serve_parked(self, now: float) -> None:
         still = []
         for p in self._parked:
-            keys = self.dispatcher.request(p.worker, p.k, now)
+            keys = self.dispatcher.request(p.worker, p.k, now, p.idle)
             cancel = self.dispatcher.take_cancellations(p.worker)
             if keys or cancel:
                 self._reply(p.query, p.worker, keys, cancel)
@@ -353,7 +376,11 @@ class Coordinator:
             self._reply(p.query, p.worker, [], self.dispatcher.take_cancellations(p.worker))
 
     def _on_result_batch(self, batch: ResultBatch) -> None:
+        ev = self.cfg.evolution
         for r in batch.results:
+            if r.candidate >= ev.popsize or r.episode >= ev.episodes:
+                self.rejects.note("range", f"result for unknown task {r.key}")
+                continue
             outcome = self.dispatcher.complete(batch.worker_id, r.key)
             if outcome is Outcome.ACCEPTED:
                 self._returns[r.candidate, r.episode] = r.episode_return
@@ -390,6 +417,16 @@ class Coordinator:
         self._serve_parked(self._t_gen)
 
     def _close_generation(self) -> None:
+        """tell; snapshot the state; ask and hand out the next generation; then write.
+
+        The workers' idle time at a boundary is tell + pickling the state + ask: the summary
+        line, the checkpoint file (with their fsyncs) and the publish happen while the next
+        generation runs. The line is appended before the checkpoint, so a kill -9 in between
+        leaves a line that the resume (from the older checkpoint) drops and rewrites -- never a
+        gap; a kill -9 before the checkpoint only costs the generation just finished.
+        Overhead accounting: a generation's ``overhead_s`` is its dispatch work plus its tell
+        and summary; the snapshot, the next ask and the writes count against the next one.
+        """
         t0 = time.perf_counter()
         now = time.monotonic()
         seconds = now - self._t_gen
@@ -403,33 +440,34 @@ class Coordinator:
         left = self.cfg.evolution.generations - self.evo.generation
         eta = left * float(np.mean(self._gen_seconds[-5:])) if self._stop_reason is None else 0.0
         st = self.dispatcher.stats
-        self._boundary_state = self.evo.state_bytes()
-        self._write_checkpoint(partial=False)
-        if self.evo.best_generation == g and self.evo.best_params is not None:
-            _save_npy(self.cfg.run_dir / "best_params.npy", self.evo.best_params)
-        overhead = self._busy + (time.perf_counter() - t0)
         summary = GenerationSummary(
             run=self.cfg.run, generation=g, best=stats.best, mean=stats.mean, median=stats.median,
             std=stats.std, worst=stats.worst, sigma=stats.sigma, best_so_far=stats.best_so_far,
             best_generation=stats.best_generation, evaluations=evaluations, env_steps=steps,
             seconds=seconds, evaluations_per_s=evaluations / max(seconds, 1e-9),
             env_steps_per_s=steps / max(seconds, 1e-9), live_workers=len(self.live_workers),
-            eta_s=eta, overhead_s=overhead, duplicates=st.duplicates + st.stale,
-            rejected=sum(self._rejected_counts().values()), reissued=st.reissued,
-            final=self._stop_reason is not None, stop_reason=self._stop_reason or "",
-            time=time.time(),
+            eta_s=eta, overhead_s=self._busy + (time.perf_counter() - t0),
+            duplicates=st.duplicates + st.stale, rejected=sum(self._rejected_counts().values()),
+            reissued=st.reissued, final=self._stop_reason is not None,
+            stop_reason=self._stop_reason or "", time=time.time(),
         )
+        t1 = time.perf_counter()
         self.summaries.append(summary)
+        self._boundary_state = self.evo.state_bytes()
+        if self._stop_reason is None:
+            self._begin_generation()  # resets self._busy for the new generation
         with open(self.cfg.run_dir / "generations.jsonl", "a") as f:
             f.write(json.dumps(_jsonable(summary)) + "\n")
             f.flush()
             os.fsync(f.fileno())
+        self._write_checkpoint(partial=False, generation=g + 1)
+        if self.evo.best_generation == g and self.evo.best_params is not None:
+            _save_npy(self.cfg.run_dir / "best_params.npy", self.evo.best_params)
         self._publisher.put(encode(summary))
         log.info("gen %d: best %.2f mean %.2f sigma %.4f | %.1f eval/s, %d workers",
                  g, stats.best, stats.mean, stats.sigma, summary.evaluations_per_s,
                  len(self.live_workers))
-        if self._stop_reason is None:
-            self._begin_generation()
+        self._busy += time.perf_counter() - t1
 
     def _stop_condition(self) -> str | None:
         ev = self.cfg.evolution
@@ -443,15 +481,17 @@ class Coordinator:
             return "time_budget"
         return None
 
-    def _write_checkpoint(self, partial: bool) -> Path:
+    def _write_checkpoint(self, partial: bool, generation: int | None = None) -> Path:
         """Boundary checkpoint (after tell), optionally with the current generation's results."""
         got = {}
+        if generation is None:
+            generation = self.evo.generation
         if partial:
             g = self.evo.generation
             for c, e in zip(*np.nonzero(self._got), strict=True):
                 got[(g, int(c), int(e))] = (float(self._returns[c, e]), int(self._steps[c, e]))
         ckpt = Checkpoint(
-            run=self.cfg.run, identity=self.identity.to_dict(), generation=self.evo.generation,
+            run=self.cfg.run, identity=self.identity.to_dict(), generation=generation,
             evolution_state=self._boundary_state, numpy_rng_state=np.random.get_state(),
             best_return=self.evo.best_return, best_params=self.evo.best_params,
             best_generation=self.evo.best_generation,
@@ -546,16 +586,20 @@ def main(cfg: CoordinatorConfig, session: zenoh.Session | None = None,
     """
     from dualm.common.policy import policy_param_count
 
+    run_dir = cfg.run_dir
+    existing = latest_checkpoint(run_dir)
+    if cfg.resume and existing is None:
+        raise CheckpointError(f"--resume: no checkpoint in {run_dir / 'checkpoints'}")
+    if not cfg.resume and existing is not None:
+        raise CheckpointError(
+            f"{run_dir} already has checkpoints: pass --resume to continue it, or choose another --run"
+        )
     data, sha, bundle = load_bundle_bytes(cfg.bundle)
     n_params = policy_param_count(cfg.policy, bundle)
     del bundle
     identity = _identity(cfg, sha, n_params)
-    run_dir = cfg.run_dir
-    existing = latest_checkpoint(run_dir)
     resumed: Checkpoint | None = None
     if cfg.resume:
-        if existing is None:
-            raise CheckpointError(f"--resume: no checkpoint in {run_dir / 'checkpoints'}")
         resumed = load_checkpoint(existing)
         check_resumable(resumed, existing, cfg.run, identity)
         evolution = Evolution.from_state_bytes(resumed.evolution_state, n_params, cfg.evolution)
@@ -564,10 +608,6 @@ def main(cfg: CoordinatorConfig, session: zenoh.Session | None = None,
         log.info("resuming %s at generation %d (%d results of it kept)", run_dir,
                  resumed.generation, len(resumed.partial))
     else:
-        if existing is not None:
-            raise CheckpointError(
-                f"{run_dir} already has checkpoints: pass --resume to continue it, or choose another --run"
-            )
         evolution = Evolution(n_params, cfg.evolution)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_atomic(run_dir / "run.json", json.dumps(
@@ -634,7 +674,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-budget", type=float, metavar="SECONDS")
     parser.add_argument("--max-episode-steps", type=int)
     parser.add_argument("--early-stop-steps", type=int)
-    parser.add_argument("--lease-timeout", type=float, default=DispatchConfig.lease_timeout)
+    parser.add_argument("--lease-timeout", type=float, default=DispatchConfig.lease_timeout,
+                        help="seconds before a held task is handed out again")
+    parser.add_argument("--max-copies", type=int, default=DispatchConfig.max_copies,
+                        help="most workers running one task at once (1 = no backup tasks)")
+    parser.add_argument("--backup-after", type=float, default=DispatchConfig.backup_after,
+                        help="seconds a task must be out before an idle worker gets a backup copy")
     parser.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR",
                         help="continue from the latest checkpoint (of RUN_DIR, or of --runs-dir/--run)")
     parser.add_argument("--log-level", default="INFO")
@@ -650,6 +695,7 @@ def config_from_args(args: argparse.Namespace) -> CoordinatorConfig:
         run, runs_dir = rd.name, str(rd.parent)
     if run is None:
         raise ValueError("--run NAME is required (or --resume RUN_DIR)")
+    check_run_name(run)
     if args.preset or args.config:
         preset = resolve(args.preset, args.config)
     else:
@@ -666,7 +712,8 @@ def config_from_args(args: argparse.Namespace) -> CoordinatorConfig:
         max_episode_steps=args.max_episode_steps, early_stop_steps=args.early_stop_steps,
         resume=bool(args.resume),
         zenoh=for_endpoints(args.listen, args.connect, args.zenoh_config, server=True),
-        dispatch=DispatchConfig(lease_timeout=args.lease_timeout),
+        dispatch=DispatchConfig(lease_timeout=args.lease_timeout, max_copies=args.max_copies,
+                                backup_after=args.backup_after),
     )
 
 

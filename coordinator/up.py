@@ -14,6 +14,7 @@ the service runs end to end, but the walkers learn nothing useful from random ne
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import subprocess
 import sys
@@ -35,6 +36,7 @@ class UpConfig:
     run: str = "local"
     """Run name."""
     runs_dir: str = "runs"
+    """Directory of run directories (checkpoints, generations.jsonl)."""
     preset: str | None = None
     """Preset for the untrained bundle and the evolution defaults (default ``fast``)."""
     slots: int = 8
@@ -50,6 +52,7 @@ class UpConfig:
     cache_dir: str | None = None
     """Workers' bundle cache (default theirs)."""
     extra_env: dict[str, str] = field(default_factory=dict)
+    """Environment variables added for the children (e.g. ``OMP_NUM_THREADS``)."""
 
     def __post_init__(self) -> None:
         if self.workers < 0:
@@ -75,18 +78,18 @@ def _bundle_path(cfg: UpConfig) -> str:
 
 def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
     """Start everything, stream the monitor, shut down cleanly; the coordinator's exit code."""
-    import os
-
     bundle = _bundle_path(cfg)
     endpoint = loopback_endpoint(cfg.port or free_port())
     cli = [sys.executable, "-m", "dualm.common.cli"]
     env = {**os.environ, **cfg.extra_env}
+    # The monitor view is the terminal's display; the children only log warnings and errors.
+    quiet = ["--log-level", "WARNING"] if cfg.monitor else []
     coord_cmd = [*cli, "coordinator", "--bundle", bundle, "--run", cfg.run, "--runs-dir",
-                 cfg.runs_dir, "--listen", endpoint, *cfg.coordinator_args]
+                 cfg.runs_dir, "--listen", endpoint, *quiet, *cfg.coordinator_args]
     if cfg.preset:
         coord_cmd += ["--preset", cfg.preset]
     worker_cmd = [*cli, "worker", "--connect", endpoint, "--run", cfg.run, "--once",
-                  "--slots", str(cfg.slots)]
+                  "--slots", str(cfg.slots), *quiet]
     if cfg.cache_dir:
         worker_cmd += ["--cache-dir", cfg.cache_dir]
     started: list[subprocess.Popen] = []

@@ -16,25 +16,26 @@ DUALM=${DUALM:-$PWD/.venv/bin/dualm}
 PORT=${PORT:-7447}
 HEAD=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)
 # The head node's address on the cluster network (the first one `hostname -I` lists there).
-HEAD_ADDR=$(srun --nodes=1 --ntasks=1 -w "$HEAD" hostname -I | awk '{print $1}')
+HEAD_ADDR=$(srun --overlap --nodes=1 --ntasks=1 -w "$HEAD" hostname -I | awk '{print $1}')
 ENDPOINT="tcp/${HEAD_ADDR}:${PORT}"
 echo "router and coordinator on $HEAD ($ENDPOINT)"
 
 # Router on the head node; everyone else is its client.
-srun --nodes=1 --ntasks=1 -w "$HEAD" --cpus-per-task=1 --exclusive \
+srun --nodes=1 --ntasks=1 -w "$HEAD" --cpus-per-task=1 --overlap \
   "$DUALM" router --listen "$ENDPOINT" &
 ROUTER=$!
 
 # Coordinator on the head node (resumes the run if it has a checkpoint).
 RESUME=()
 [ -d "runs/$RUN/checkpoints" ] && RESUME=(--resume)
-srun --nodes=1 --ntasks=1 -w "$HEAD" --cpus-per-task=1 --exclusive \
-  "$DUALM" coordinator --bundle "$BUNDLE" --run "$RUN" --connect "$ENDPOINT" "${RESUME[@]}" &
+srun --nodes=1 --ntasks=1 -w "$HEAD" --cpus-per-task=1 --overlap \
+  "$DUALM" coordinator --bundle "$BUNDLE" --run "$RUN" --connect "$ENDPOINT" ${RESUME[@]+"${RESUME[@]}"} &
 COORD=$!
 
 # One worker process per core on every node (the engine runs torch single-threaded).
+# Steps share the allocation (--overlap, Slurm >= 20.11): router and coordinator are mostly idle.
 # The head node keeps two cores for the router and the coordinator.
-srun --nodes="$SLURM_JOB_NUM_NODES" --ntasks-per-node=1 --cpus-per-task="$SLURM_CPUS_PER_TASK" \
+srun --overlap --nodes="$SLURM_JOB_NUM_NODES" --ntasks-per-node=1 --cpus-per-task="$SLURM_CPUS_PER_TASK" \
   bash -c 'n=$SLURM_CPUS_PER_TASK; [ "$(hostname)" = "'"$HEAD"'" ] && n=$((n - 2));
            for i in $(seq 1 "$n"); do
              OMP_NUM_THREADS=1 "'"$DUALM"'" worker --connect "'"$ENDPOINT"'" --run "'"$RUN"'" --once --id "$(hostname)-$i" &

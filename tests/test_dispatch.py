@@ -11,8 +11,9 @@ def keys(g: int, n: int, episodes: int = 1):
     return [(g, c, e) for c in range(n) for e in range(episodes)]
 
 
-def make(n=6, lease=10.0, copies=2, g=0) -> Dispatcher:
-    d = Dispatcher(DispatchConfig(lease_timeout=lease, max_copies=copies))
+def make(n=6, lease=10.0, copies=2, g=0, backup_after=0.0) -> Dispatcher:
+    d = Dispatcher(DispatchConfig(lease_timeout=lease, max_copies=copies,
+                                  backup_after=backup_after))
     d.start_generation(g, keys(g, n))
     return d
 
@@ -71,7 +72,7 @@ def test_backups_when_queue_empty_oldest_first_and_bounded():
     # every task has max_copies holders or is held by the asker: nothing for a or c
     assert d.request("c", 5, now=3) == [(0, 2, 0)]
     assert d.request("a", 5, now=3) == []
-    assert not d.has_work_for("a")
+    assert not d.has_work_for("a", now=3)
     assert d.holders((0, 0, 0)) == {"a", "c"}
 
 
@@ -124,3 +125,26 @@ def test_config_is_validated():
         DispatchConfig(lease_timeout=0)
     with pytest.raises(ValueError):
         DispatchConfig(max_copies=0)
+
+
+def test_only_idle_workers_get_backups():
+    d = make(3, copies=2)
+    d.request("a", 2, now=0)
+    assert d.request("b", 5, now=1) == [(0, 2, 0)]  # the last queued task, no backups on top
+    assert d.request("b", 5, now=2, idle=False) == []  # busy: no backup copies
+    assert not d.has_work_for("b", 2, idle=False) and d.has_work_for("b", 2, idle=True)
+    assert d.request("b", 5, now=3, idle=True) == [(0, 0, 0), (0, 1, 0)]
+
+
+def test_backups_only_for_tasks_out_long_enough():
+    d = make(2, copies=2, backup_after=5.0)
+    d.request("a", 1, now=0)
+    d.request("a", 1, now=3)
+    assert d.next_backup_time() == 5.0
+    assert d.request("b", 5, now=4) == []
+    assert d.request("b", 5, now=5) == [(0, 0, 0)]  # the older one only
+    assert d.next_backup_time() == 8.0
+    assert d.request("c", 5, now=8) == [(0, 1, 0)]
+    assert d.next_backup_time() is None  # every task has its max_copies holders
+    with pytest.raises(ValueError):
+        DispatchConfig(backup_after=-1)

@@ -30,7 +30,9 @@ from dualm.coordinator.evolution import Evolution, episode_seeds
 from dualm.coordinator.service import CoordinatorConfig
 from dualm.coordinator.service import main as coordinator_main
 
-pytestmark = pytest.mark.timeout(120)
+# method="thread": a test blocked inside a native Zenoh call still ends (the signal method would
+# wait for the call to return).
+pytestmark = pytest.mark.timeout(120, method="thread")
 
 CLI = [sys.executable, "-m", "dualm.common.cli"]
 EVO = EvolutionConfig(popsize=6, sigma0=0.1, episodes=1, generations=4, cma="sep", seed=7)
@@ -66,11 +68,10 @@ class Procs:
         self.started: list[subprocess.Popen] = []
 
     def spawn(self, args: list[str], name: str) -> subprocess.Popen:
-        log = open(self.logdir / f"{name}.log", "wb")
-        p = subprocess.Popen([*CLI, *args], stdout=log, stderr=subprocess.STDOUT,
-                             stdin=subprocess.DEVNULL)
+        with open(self.logdir / f"{name}.log", "wb") as log:
+            p = subprocess.Popen([*CLI, *args], stdout=log, stderr=subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL)
         p.log_path = self.logdir / f"{name}.log"  # type: ignore[attr-defined]
-        log.close()
         self.started.append(p)
         return p
 
@@ -128,12 +129,16 @@ class CoordinatorThread:
         self.coord = None
         self.outcome = None
         self.error: BaseException | None = None
+        self.summaries: queue.SimpleQueue = queue.SimpleQueue()
+        """Every published GenerationSummary (subscribed before the first generation starts)."""
         self.thread = threading.Thread(target=self._run, args=(cfg,), daemon=True)
         self.thread.start()
 
     def _run(self, cfg):
         def on_ready(c):
             self.coord = c
+            self._sub = c.session.declare_subscriber(c.keys.stream, lambda x: self.summaries.put(
+                wire.decode(x.payload.to_bytes(), "generation_summary")))
             self.ready.set()
 
         try:
@@ -187,17 +192,11 @@ def test_kill_9_of_a_worker_mid_generation_loses_nothing(
     endpoint = loopback_endpoint(free_port())
     victim = procs.worker(endpoint, tmp_path / "cache", "victim")
     ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "kill-w", tmp_path, endpoint))
-    assert ct.ready.wait(60)
-    with open_session(ZenohConfig(mode="client", connect=(endpoint,))) as s:
-        summaries: queue.SimpleQueue = queue.SimpleQueue()
-        sub = s.declare_subscriber(wire.Keys("kill-w").stream, lambda x: summaries.put(
-            wire.decode(x.payload.to_bytes(), "generation_summary")))
-        # Generation 0 done by the victim alone: generation 1 is being handed to it right now.
-        assert summaries.get(timeout=60).generation == 0
-        victim.send_signal(signal.SIGKILL)
-        procs.worker(endpoint, tmp_path / "cache", "survivor")
-        out = ct.result()
-        sub.undeclare()
+    # Generation 0 done by the victim alone: generation 1 is being handed to it right now.
+    assert ct.summaries.get(timeout=60).generation == 0
+    victim.send_signal(signal.SIGKILL)
+    procs.worker(endpoint, tmp_path / "cache", "survivor")
+    out = ct.result()
     st = ct.coord.dispatcher.stats
     assert victim.wait(5) == -signal.SIGKILL
     assert st.lost > 0 and st.reissued > 0  # it held leases when it died; they were re-issued
@@ -212,11 +211,14 @@ def test_kill_9_of_the_coordinator_then_resume_is_identical(
             str(tmp_path), "--listen", fleet, "--popsize", str(EVO.popsize), "--episodes",
             str(EVO.episodes), "--generations", str(EVO.generations), "--seed", str(EVO.seed),
             "--sigma0", str(EVO.sigma0), "--cma", EVO.cma, "--max-episode-steps", str(MAX_STEPS)]
-    with open_session(ZenohConfig(mode="client", connect=(fleet,))) as s:
+    # The test listens and the coordinator connects to it as well as listening for the fleet:
+    # the subscription is in place before the coordinator starts, so no summary is missed.
+    watch = loopback_endpoint(free_port())
+    with open_session(ZenohConfig(mode="peer", listen=(watch,))) as s:
         summaries: queue.SimpleQueue = queue.SimpleQueue()
         sub = s.declare_subscriber(wire.Keys("kill-c").stream, lambda x: summaries.put(
             wire.decode(x.payload.to_bytes(), "generation_summary")))
-        first = procs.spawn(args, "coordinator-1")
+        first = procs.spawn([*args, "--connect", watch], "coordinator-1")
         while summaries.get(timeout=60).generation < 1:
             pass
         first.send_signal(signal.SIGKILL)
@@ -231,6 +233,61 @@ def test_kill_9_of_the_coordinator_then_resume_is_identical(
     mean = Evolution.from_state_bytes(ck.evolution_state, ck.identity["n_params"], EVO).mean
     assert np.array_equal(mean, reference_means[-1])
     assert [r["generation"] for r in history(tmp_path / "kill-c")] == list(range(EVO.generations))
+
+
+def test_stop_mid_generation_keeps_partial_results_and_resume_is_identical(
+        tiny_bundle_path, tmp_path, fleet, reference_means):
+    ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "part", tmp_path, fleet))
+    assert ct.ready.wait(60)
+    coord = ct.coord
+    handle = coord._on_result_batch
+
+    def stop_inside_generation_2(batch):
+        # In the coordinator's thread: a stop right after the first results of generation 2
+        # (a batch holds at most one worker's 4 slots, fewer than the generation's 6 tasks).
+        handle(batch)
+        if any(r.generation == 2 for r in batch.results):
+            coord._stop_reason = "test"
+
+    coord._on_result_batch = stop_inside_generation_2
+    out = ct.result()
+    assert out.stop_reason == "test" and out.generation == 2
+    ck = load_checkpoint(latest_checkpoint(tmp_path / "part"))
+    assert ck.generation == 2 and 1 <= len(ck.partial) < EVO.popsize
+    resumed = CoordinatorThread(coord_cfg(tiny_bundle_path, "part", tmp_path, fleet, resume=True))
+    out = resumed.result()
+    assert np.array_equal(out.mean, reference_means[-1])
+    # the partial results were used, not recomputed
+    assert resumed.coord.dispatcher.stats.completed == 2 * EVO.popsize - len(ck.partial)
+    assert out.evaluations == EVO.generations * EVO.popsize
+
+
+def test_target_return_and_time_budget_stop_the_run(tiny_bundle_path, tmp_path, fleet):
+    out = CoordinatorThread(coord_cfg(tiny_bundle_path, "target", tmp_path, fleet,
+                                      generations=50, target_return=-1000.0)).result()
+    assert out.stop_reason == "target_return" and out.generation == 1
+    lonely = loopback_endpoint(free_port())  # no worker there: nothing completes
+    out = CoordinatorThread(coord_cfg(tiny_bundle_path, "budget", tmp_path, lonely,
+                                      time_budget=0.5)).result()
+    assert out.stop_reason == "time_budget" and out.generation == 0
+    assert load_checkpoint(latest_checkpoint(tmp_path / "budget")).generation == 0
+
+
+def test_coordinator_exits_cleanly_on_sigterm(tiny_bundle_path, tmp_path, procs):
+    watch = loopback_endpoint(free_port())
+    with open_session(ZenohConfig(mode="peer", listen=(watch,))) as s:
+        up: queue.SimpleQueue = queue.SimpleQueue()
+        live = s.liveliness().declare_subscriber(wire.Keys("term").coordinator,
+                                                 lambda x: up.put(x.kind), history=True)
+        coord = procs.spawn(["coordinator", "--bundle", str(tiny_bundle_path), "--run", "term",
+                             "--runs-dir", str(tmp_path), "--listen",
+                             loopback_endpoint(free_port()), "--connect", watch], "coordinator")
+        up.get(timeout=60)  # declared (signal handlers are in place before that)
+        coord.send_signal(signal.SIGTERM)
+        assert coord.wait(30) == 0, coord.log_path.read_text()
+        live.undeclare()
+    assert "stopped by sigterm" in coord.log_path.read_text()
+    assert load_checkpoint(latest_checkpoint(tmp_path / "term")).generation == 0
 
 
 def test_bad_messages_are_rejected_counted_and_change_nothing(
@@ -274,12 +331,16 @@ def test_multi_host_shape_router_and_clients_on_loopback(
     endpoint = loopback_endpoint(free_port())
     router = procs.spawn(["router", "--listen", endpoint], "router")
     procs.worker(endpoint, tmp_path / "cache", "remote", "--once")
-    monitor = procs.spawn(["monitor", "--connect", endpoint, "--run", "mh"], "monitor")
+    monitor = subprocess.Popen([*CLI, "monitor", "--connect", endpoint, "--run", "mh"],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    procs.started.append(monitor)
+    assert monitor.stdout.readline().startswith("watching")  # subscribed: no row can be missed
     out = CoordinatorThread(coord_cfg(tiny_bundle_path, "mh", tmp_path, endpoint, connect=True,
                                       generations=2)).result()
     assert np.array_equal(out.mean, reference_means[1])
-    assert monitor.wait(30) == 0
-    rows = [ln for ln in monitor.log_path.read_text().splitlines() if ln.startswith("mh ")]
+    text, _ = monitor.communicate(timeout=30)
+    assert monitor.returncode == 0, text
+    rows = [ln for ln in text.splitlines() if ln.startswith("mh ")]
     assert len(rows) == 2 and "[generations]" in rows[-1]
     router.send_signal(signal.SIGTERM)
     assert router.wait(10) == 0
@@ -321,7 +382,9 @@ def test_cli_up_runs_and_resume_refuses_other_settings_then_plot(tiny_bundle_pat
               "--max-episode-steps", "30"]
     again = cli(*common, "--popsize", "4")
     assert again.returncode == 2 and "--resume" in again.stderr
-    other = cli(*common, "--popsize", "5", "--resume")
+    other = cli("coordinator", "--bundle", str(tiny_bundle_path), "--listen",
+                loopback_endpoint(free_port()), "--episodes", "1", "--max-episode-steps", "30",
+                "--popsize", "5", "--resume", str(tmp_path / "upr"))
     assert other.returncode == 2 and "popsize" in other.stderr
     assert other.stderr.strip().count("\n") == 0
     plot = cli("plot", str(tmp_path / "upr"))
@@ -336,3 +399,26 @@ def test_cli_router_stops_on_sigterm(tmp_path, procs):
         assert s.info.routers_zid()
     router.send_signal(signal.SIGTERM)
     assert router.wait(10) == 0
+
+
+def test_cli_up_ctrl_c_stops_everything_with_a_final_checkpoint(tiny_bundle_path, tmp_path,
+                                                                 procs):
+    up = subprocess.Popen(
+        [*CLI, "up", "--workers", "1", "--bundle", str(tiny_bundle_path), "--run", "ctrlc",
+         "--runs-dir", str(tmp_path), "--slots", str(SLOTS), "--popsize", "4", "--episodes", "1",
+         "--generations", "1000", "--max-episode-steps", "30", "--cache-dir",
+         str(tmp_path / "cache")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    procs.started.append(up)
+    for line in up.stdout:  # the monitor view: wait for a second generation row
+        if line.startswith("ctrlc ") and int(line.split()[1]) >= 1:
+            break
+    up.send_signal(signal.SIGINT)
+    out, err = up.communicate(timeout=60)
+    assert up.returncode == 0, err[-2000:]
+    assert "stopped by SIGINT" in err
+    started = json.loads(err.split("workers ")[1].splitlines()[0])  # "... workers [pid]"
+    pids = [int(err.split("coordinator pid ")[1].split(",")[0]), *started]
+    for pid in pids:  # every child it started is gone (reaped by `up`)
+        assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text()
+    ck = load_checkpoint(latest_checkpoint(tmp_path / "ctrlc"))
+    assert ck.generation >= 2

@@ -70,7 +70,9 @@ class WorkerConfig:
     """Episodes run in lockstep (the engine's batch)."""
     prefetch: int | None = None
     """Tasks kept buffered beyond the free slots, so a slot that frees is refilled at once
-    (default: a quarter of the slots, at least 1)."""
+    (default: a quarter of the slots, at least 1). Used only while the coordinator's queue
+    holds at least ``slots`` tasks; near a generation's end a freed slot asks instead, so the
+    last tasks go to whichever worker is free."""
     run: str | None = None
     """Join only this run (default: any run whose coordinator is up)."""
     cache_dir: str = DEFAULT_CACHE
@@ -247,9 +249,7 @@ class Worker:
         if len(data) != info.bundle_size:
             raise ValueError(f"bundle is {len(data)} bytes, the run info says {info.bundle_size}")
         bundle = bundle_from_bytes(data, expected_sha256=sha, source=keys.bundle(sha))
-        from dualm.coordinator.checkpoint import write_atomic
-
-        write_atomic(path, data)
+        _write_cache(path, data)
         log.info("worker %s: bundle %s... fetched (%d bytes), cached at %s",
                  self.worker_id, sha[:12], len(data), path)
         return bundle
@@ -268,6 +268,20 @@ class Worker:
         return engine
 
 
+def _write_cache(path: Path, data: bytes) -> None:
+    """Atomically (temp file, fsync, rename): a worker killed mid-write leaves no torn bundle."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 class _RunLoop:
     """The rollout loop of one joined run."""
 
@@ -282,7 +296,7 @@ class _RunLoop:
         self.got_reply = False
         self.retry_at = 0.0
         self.backoff = 0.1
-        self.target = worker.cfg.slots + worker.cfg.prefetch_tasks
+        self.queued = 0  # the coordinator's queue length, as of the last reply
         self.publisher = worker.session.declare_publisher(
             keys.results, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
 
@@ -360,6 +374,7 @@ class _RunLoop:
             cancel = set(batch.cancel)
             self.buffer = deque(t for t in self.buffer if t.key not in cancel)
         self.buffer.extend(t for t in batch.tasks if t.generation >= self.generation)
+        self.queued = batch.queued
         if batch.finished:
             raise _Leave("run finished", finished=True)
 
@@ -368,15 +383,23 @@ class _RunLoop:
 
         while self.buffer and self.engine.free_slots:
             t = self.buffer.popleft()
-            self.engine.submit(EpisodeTask(t.key, t.params, t.seed))
+            try:
+                self.engine.submit(EpisodeTask(t.key, t.params, t.seed))
+            except ValueError as exc:  # the engine's own check of the parameter vector
+                self.w.rejects.note("params", f"task {t.key}: {exc}")
 
     def _maybe_request(self) -> None:
         if self.in_flight or time.monotonic() < self.retry_at:
             return
-        want = self.target - len(self.buffer) - self.engine.live
+        cfg = self.w.cfg
+        # Prefetch only while the coordinator's queue is long: near a generation's end the last
+        # tasks should go to whichever slot frees first, not wait in one worker's buffer.
+        prefetch = cfg.prefetch_tasks if self.queued >= cfg.slots else 0
+        want = cfg.slots + prefetch - len(self.buffer) - self.engine.live
         if want <= 0:
             return
-        req = TaskRequest(run=self.keys.run, worker_id=self.w.worker_id, max_tasks=want)
+        held = len(self.buffer) + self.engine.live
+        req = TaskRequest(run=self.keys.run, worker_id=self.w.worker_id, max_tasks=want, held=held)
         self.in_flight = True
         self.got_reply = False
         self.w.session.get(
@@ -436,7 +459,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(parser)
     parser.add_argument("--slots", type=int, default=8, help="episodes run in lockstep")
     parser.add_argument("--prefetch", type=int, default=None,
-                        help="tasks buffered beyond the free slots (default slots/4)")
+                        help="tasks buffered beyond the free slots (default slots/4, used while the queue is long)")
     parser.add_argument("--run", default=None, help="join only this run")
     parser.add_argument("--cache-dir", default=DEFAULT_CACHE, help="bundle cache directory")
     parser.add_argument("--once", action="store_true", help="exit when the first run joined ends")

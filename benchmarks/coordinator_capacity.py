@@ -1,0 +1,231 @@
+"""How much the coordinator can dispatch, and what it costs per generation.
+
+1. Capacity: a real coordinator process (CMA-ES over the 3,044-parameter policy, checkpoints
+   every generation) against many *no-op* worker sessions that answer every task at once
+   (benchmark-only responders speaking the real protocol: TaskRequest -> TaskBatch with float32
+   parameter bytes -> ResultBatch). Reported: tasks/s inside generations (dispatch + collect) and
+   end to end (including tell, ask, checkpoint at every boundary). Target >= 10,000 tasks/s.
+2. Overhead at popsize 64: ask + tell + checkpoint + dispatch/encode/decode of one generation,
+   timed in-process, as a share of a real generation (2 real worker processes, the engine);
+   also the coordinator's own accounting (``overhead_s`` of each generation summary). Target <= 2%.
+
+    .venv/bin/python benchmarks/coordinator_capacity.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import queue
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dualm.common import wire
+from dualm.common.zenoh_config import ZenohConfig, free_port, loopback_endpoint, open_session
+
+CLI = [sys.executable, "-m", "dualm.common.cli"]
+
+
+# -- no-op responders ------------------------------------------------------------------------------
+def _responder(endpoint: str, run: str, sessions: int, k: int, stop: mp.Event) -> None:
+    """``sessions`` worker sessions in threads, each: ask for k tasks, answer them all at once."""
+    keys = wire.Keys(run)
+
+    def loop(i: int) -> None:
+        worker_id = f"noop-{mp.current_process().pid}-{i}"
+        with open_session(ZenohConfig(mode="client", connect=(endpoint,))) as s:
+            token = s.liveliness().declare_token(keys.worker(worker_id))
+            pub = s.declare_publisher(keys.results, express=True)
+            req = wire.encode(wire.TaskRequest(run, worker_id, k, held=0))
+            while not stop.is_set():
+                for reply in s.get(keys.tasks, payload=req, timeout=10.0):
+                    if reply.ok is None:
+                        continue
+                    batch = wire.decode(reply.ok.payload.to_bytes(), "task_batch", run)
+                    if batch.finished:
+                        stop.set()
+                    if batch.tasks:
+                        results = tuple(wire.Result(*t.key, episode_return=0.0, steps=1)
+                                        for t in batch.tasks)
+                        pub.put(wire.encode(wire.ResultBatch(run, worker_id, results)))
+            token.undeclare()
+
+    threads = [threading.Thread(target=loop, args=(i,), daemon=True) for i in range(sessions)]
+    for t in threads:
+        t.start()
+    stop.wait()
+    for t in threads:
+        t.join(timeout=15)
+
+
+def capacity(bundle: Path, work: Path, popsize: int, episodes: int, generations: int,
+             procs: int, sessions: int, k: int) -> dict:
+    endpoint = loopback_endpoint(free_port())
+    run = "capacity"
+    summaries: queue.SimpleQueue = queue.SimpleQueue()
+    watch = loopback_endpoint(free_port())
+    with open_session(ZenohConfig(mode="peer", listen=(watch,))) as s:
+        sub = s.declare_subscriber(wire.Keys(run).stream, lambda x: summaries.put(
+            wire.decode(x.payload.to_bytes(), "generation_summary")))
+        coord = subprocess.Popen(
+            [*CLI, "coordinator", "--bundle", str(bundle), "--run", run, "--runs-dir",
+             str(work / "runs"), "--listen", endpoint, "--connect", watch, "--popsize",
+             str(popsize), "--episodes", str(episodes), "--generations", str(generations),
+             "--log-level", "WARNING"])
+        ctx = mp.get_context("spawn")
+        stop = ctx.Event()
+        responders = [ctx.Process(target=_responder, args=(endpoint, run, sessions, k, stop))
+                      for _ in range(procs)]
+        for p in responders:
+            p.start()
+        got = [summaries.get(timeout=300) for _ in range(generations)]
+        rc = coord.wait(timeout=120)
+        stop.set()
+        for p in responders:
+            p.join(timeout=20)
+            if p.is_alive():
+                p.terminate()
+        sub.undeclare()
+    if rc != 0:
+        raise SystemExit(f"coordinator exited with {rc}")
+    timed = got[1:]
+    tasks = sum(g.evaluations for g in timed)
+    return {
+        "in_generation": tasks / sum(g.seconds for g in timed),
+        "end_to_end": tasks / (got[-1].time - got[0].time),
+        "tasks_per_generation": popsize * episodes,
+        "overhead_s": float(np.mean([g.overhead_s for g in timed])),
+        "gen_s": float(np.mean([g.seconds for g in timed])),
+        "duplicates": got[-1].duplicates,
+        "sessions": procs * sessions,
+    }
+
+
+# -- overhead at popsize 64 ------------------------------------------------------------------------
+def component_overhead(n_params: int, popsize: int, episodes: int, work: Path, reps: int = 5):
+    """Seconds per generation of ask+tell, checkpoint, and dispatch (+ wire encode/decode)."""
+    from dualm.common.config import EvolutionConfig
+    from dualm.coordinator.checkpoint import Checkpoint, save_checkpoint
+    from dualm.coordinator.dispatch import Dispatcher
+    from dualm.coordinator.evolution import Evolution
+
+    evo = Evolution(n_params, EvolutionConfig(popsize=popsize, episodes=episodes, cma="sep"))
+    rng = np.random.default_rng(0)
+    t_cma = t_ckpt = t_disp = 0.0
+    for g in range(reps):
+        t = time.perf_counter()
+        pop = evo.ask()
+        evo.tell(rng.normal(size=(popsize, episodes)))
+        t_cma += time.perf_counter() - t
+        t = time.perf_counter()
+        ck = Checkpoint(run="bench", identity={}, generation=g + 1,
+                        evolution_state=evo.state_bytes(), numpy_rng_state=np.random.get_state(),
+                        best_return=evo.best_return, best_params=evo.best_params,
+                        best_generation=evo.best_generation, elapsed_s=0.0, evaluations=0)
+        save_checkpoint(work / "ckpt-bench", ck)
+        t_ckpt += time.perf_counter() - t
+        t = time.perf_counter()
+        d = Dispatcher()
+        keys = [(g, c, e) for c in range(popsize) for e in range(episodes)]
+        d.start_generation(g, keys)
+        for i in range(0, len(keys), 10):  # workers ask for ~10 tasks at a time
+            got = d.request(f"w{i % 2}", 10, now=0.0)
+            batch = wire.TaskBatch("bench", g, n_params,
+                                   tuple(wire.Task(*key, 1, pop[key[1]]) for key in got))
+            wire.decode(wire.encode(batch), "task_batch", "bench")
+            res = wire.ResultBatch("bench", "w", tuple(wire.Result(*key, 1.0, 100) for key in got))
+            for r in wire.decode(wire.encode(res), "result_batch", "bench").results:
+                d.complete("w", r.key)
+        t_disp += time.perf_counter() - t
+    return t_cma / reps, t_ckpt / reps, t_disp / reps
+
+
+def real_generation(bundle: Path, work: Path, popsize: int, episodes: int, generations: int,
+                    max_steps: int, workers: int) -> list:
+    from dualm.common.config import EvolutionConfig
+    from dualm.coordinator.service import CoordinatorConfig
+    from dualm.coordinator.service import main as coordinator_main
+
+    endpoint = loopback_endpoint(free_port())
+    procs = [subprocess.Popen([*CLI, "worker", "--connect", endpoint, "--once", "--cache-dir",
+                               str(work / "cache"), "--log-level", "WARNING"])
+             for _ in range(workers)]
+    holder = {}
+    try:
+        cfg = CoordinatorConfig(
+            bundle=str(bundle), run="overhead", runs_dir=str(work / "runs"),
+            evolution=EvolutionConfig(popsize=popsize, episodes=episodes,
+                                      generations=generations, cma="sep"),
+            max_episode_steps=max_steps, zenoh=ZenohConfig(mode="peer", listen=(endpoint,)))
+        coordinator_main(cfg, on_ready=lambda c: holder.setdefault("c", c))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+            p.wait(timeout=20)
+    return holder["c"].summaries
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--bundle", default=None, help="model bundle (default: untrained fast)")
+    ap.add_argument("--popsize", type=int, default=128, help="capacity run popsize")
+    ap.add_argument("--episodes", type=int, default=32, help="capacity run episodes/candidate")
+    ap.add_argument("--generations", type=int, default=6)
+    ap.add_argument("--responder-procs", type=int, default=2)
+    ap.add_argument("--sessions", type=int, default=4, help="no-op sessions per responder process")
+    ap.add_argument("--k", type=int, default=512, help="tasks asked for per query")
+    ap.add_argument("--overhead-generations", type=int, default=3)
+    ap.add_argument("--overhead-max-steps", type=int, default=200)
+    ap.add_argument("--skip-real", action="store_true", help="skip the run with real workers")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        bundle = Path(args.bundle) if args.bundle else work / "untrained-fast.pt"
+        if not args.bundle:
+            from dualm.common.bundle import build_untrained_bundle
+            from dualm.common.config import load_preset
+
+            build_untrained_bundle(load_preset("fast"), seed=0).save(bundle)
+        from dualm.common.bundle import load_bundle
+        from dualm.common.policy import policy_param_count
+
+        b = load_bundle(bundle)
+        n_params = policy_param_count(b.preset.policy, b)
+        cap = capacity(bundle, work, args.popsize, args.episodes, args.generations,
+                       args.responder_procs, args.sessions, args.k)
+        print(f"capacity: {cap['sessions']} no-op sessions, {cap['tasks_per_generation']} tasks "
+              f"per generation ({args.popsize} candidates x {args.episodes} episodes, "
+              f"{n_params} float32 parameters each), {args.k} tasks per query")
+        print(f"  dispatched+collected inside generations: {cap['in_generation']:,.0f} tasks/s "
+              f"(target >= 10,000)")
+        print(f"  end to end incl. tell/ask/checkpoint:   {cap['end_to_end']:,.0f} tasks/s")
+        print(f"  generation {cap['gen_s'] * 1000:.1f} ms, coordinator overhead "
+              f"{cap['overhead_s'] * 1000:.1f} ms; duplicates {cap['duplicates']}")
+        t_cma, t_ckpt, t_disp = component_overhead(n_params, 64, 2, work)
+        total = t_cma + t_ckpt + t_disp
+        print(f"overhead at popsize 64 x 2 episodes, {n_params} parameters (sep-CMA): ask+tell "
+              f"{t_cma * 1000:.1f} ms, checkpoint {t_ckpt * 1000:.1f} ms, dispatch+wire "
+              f"{t_disp * 1000:.1f} ms = {total * 1000:.1f} ms per generation")
+        if not args.skip_real:
+            sums = real_generation(bundle, work, 64, 2, args.overhead_generations,
+                                   args.overhead_max_steps, workers=2)[1:]
+            gen_s = float(np.mean([s.seconds for s in sums]))
+            wall = (sums[-1].time - sums[0].time) / max(1, len(sums) - 1) if len(sums) > 1 else gen_s
+            ovh = float(np.mean([s.overhead_s for s in sums]))
+            print(f"  real generation (2 workers, <= {args.overhead_max_steps} steps): "
+                  f"{gen_s:.2f} s; components / generation = {100 * total / gen_s:.2f}% "
+                  f"(target <= 2%)")
+            print(f"  coordinator's own accounting: {ovh * 1000:.1f} ms per generation = "
+                  f"{100 * ovh / wall:.2f}% of the generation cycle")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
