@@ -3,6 +3,8 @@ PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
+# Wall-clock budget of the CMA-ES stage of `make run` (Algorithm 1 step 4).
+EVOLVE_SECONDS ?= 300
 
 .PHONY: run test lint bench clean
 
@@ -17,7 +19,7 @@ $(STAMP): $(BIN)/python pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/dualm pipeline --preset fast
+	$(BIN)/dualm pipeline --preset fast --evolve-seconds $(EVOLVE_SECONDS)
 
 test: $(STAMP)
 	$(BIN)/ruff check .

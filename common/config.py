@@ -197,19 +197,30 @@ class EvolutionConfig:
     """CMA-ES over the policy parameters (Algorithm 1, step 4)."""
 
     popsize: int = 32
+    """Candidates per generation (lambda)."""
     sigma0: float = 0.1
+    """Initial CMA-ES step size around x0 = 0."""
     episodes: int = 2
-    """Episodes per candidate; fitness is their mean return."""
+    """Episodes per candidate; fitness is their mean return (seeds shared within a generation)."""
     generations: int = 100
+    """Stop after this many generations (the whole run, resumes included)."""
     cma: str = "sep"
     """``full`` covariance or ``sep`` (diagonal, linear cost in the parameter count)."""
     seed: int = 0
+    """Run seed: CMA-ES sampling and the episode seeds."""
+    early_stop_steps: int = 0
+    """End an episode after this many steps without forward progress (0: never). Saves the
+    2000-step episodes of walkers that learned to stand still; a stalled walker keeps its return."""
+    max_episode_steps: int = 0
+    """Episode length cap during evolution (0: the env's limit, 2000)."""
 
     def __post_init__(self) -> None:
         if self.cma not in ("full", "sep"):
             raise ConfigError(f"evolution.cma must be 'full' or 'sep', got {self.cma!r}")
         if self.popsize < 2 or self.episodes < 1 or self.sigma0 <= 0:
             raise ConfigError("evolution: popsize >= 2, episodes >= 1 and sigma0 > 0 are required")
+        if self.early_stop_steps < 0 or self.max_episode_steps < 0:
+            raise ConfigError("evolution: early_stop_steps and max_episode_steps must be >= 0")
 
 
 @dataclass(frozen=True)

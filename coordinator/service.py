@@ -709,7 +709,9 @@ def config_from_args(args: argparse.Namespace) -> CoordinatorConfig:
     return CoordinatorConfig(
         bundle=args.bundle, run=run, runs_dir=runs_dir, evolution=evolution, policy=policy,
         target_return=args.target_return, time_budget=args.time_budget,
-        max_episode_steps=args.max_episode_steps, early_stop_steps=args.early_stop_steps,
+        # Flags win over the preset; 0 in the preset means "off / the env's limit".
+        max_episode_steps=args.max_episode_steps or evolution.max_episode_steps or None,
+        early_stop_steps=args.early_stop_steps or evolution.early_stop_steps or None,
         resume=bool(args.resume),
         zenoh=for_endpoints(args.listen, args.connect, args.zenoh_config, server=True),
         dispatch=DispatchConfig(lease_timeout=args.lease_timeout, max_copies=args.max_copies,

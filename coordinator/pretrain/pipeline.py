@@ -1,9 +1,13 @@
-"""`dualm pipeline`: Algorithm 1 steps 1-3 in one go -- collect, train-vae, train-models, figures.
+"""`dualm pipeline`: the whole of Algorithm 1 in one go -- collect, train-vae, train-models,
+figures (steps 1-3), then evolve the policy with CMA-ES over the Zenoh service (step 4).
 
-The preset sets the budget (``fast``, the default, is sized to finish in about ten minutes on two
-cores); flags override the few numbers a smoke run needs. Data go to ``data/<preset>`` (kept and
-resumed by later runs), everything else to ``runs/pretrain-<preset>/``: ``vae.pt`` (VAE-stage
-bundle), ``bundle.pt`` (the complete model bundle), ``figures/`` and ``pipeline.json`` (timings).
+The preset sets the budget (``fast``, the default, is sized to finish pretraining in about ten
+minutes on two cores); flags override the few numbers a smoke run needs. Data go to
+``data/<preset>`` (kept and resumed by later runs), everything else to ``runs/pretrain-<preset>/``:
+``vae.pt`` (VAE-stage bundle), ``bundle.pt`` (the complete model bundle), ``figures/`` and
+``pipeline.json`` (timings). The evolution stage runs ``dualm up`` (coordinator + one worker per
+core on loopback) for ``--evolve-seconds`` into ``runs/evolve-<preset>-<bundle sha[:8]>/``; a
+later pipeline run with the same bundle resumes that run instead of starting over.
 """
 
 from __future__ import annotations
@@ -34,6 +38,10 @@ class PipelineJob:
     """Collector processes."""
     progress: bool = True
     """Show tqdm progress bars on stderr."""
+    evolve_seconds: float = 0.0
+    """Wall-clock budget of the evolution stage (0 skips it)."""
+    evolve_workers: int = 2
+    """Worker processes of the evolution stage (one per core)."""
 
     @property
     def vae_path(self) -> Path:
@@ -67,6 +75,9 @@ def main(job: PipelineJob) -> dict:
     lap("train-models")
     paths = figures.main(figures.FiguresJob(job.bundle_path, job.run_dir / "figures"))
     lap("figures")
+    evolution = _evolve(job, provenance_sha=_bundle_sha(job.bundle_path)) if job.evolve_seconds > 0 else None
+    if evolution is not None:
+        lap("evolve")
     seconds["total"] = round(time.perf_counter() - start, 1)
     summary = {
         "preset": job.preset.name, "data": str(job.data), "bundle": str(job.bundle_path),
@@ -76,9 +87,41 @@ def main(job: PipelineJob) -> dict:
         **{f"{n}_val_loss": provenance[n]["val_loss"] for n in ("state_model", "obs_model")},
         **{f"{n}_baseline_val_loss": provenance[n]["baseline_val_loss"]
            for n in ("state_model", "obs_model")},
+        "evolution": evolution,
     }
     write_json(job.run_dir / "pipeline.json", summary)
     return summary
+
+
+def _bundle_sha(path: Path) -> str:
+    from dualm.common.bundle import load_bundle
+
+    return load_bundle(path).sha256
+
+
+def _evolve(job: PipelineJob, provenance_sha: str) -> dict:
+    """Algorithm 1 step 4 on this machine: `dualm up` for ``evolve_seconds``, then the plot."""
+    from dualm.coordinator import up
+    from dualm.coordinator.plot import PlotConfig, read_history
+    from dualm.coordinator.plot import main as plot_main
+
+    runs_dir = job.run_dir.parent
+    run = f"evolve-{job.preset.name}-{provenance_sha[:8]}"
+    resume = (runs_dir / run).is_dir()
+    args = ("--time-budget", str(job.evolve_seconds), *(("--resume",) if resume else ()))
+    print(f"[pipeline] evolving for {job.evolve_seconds:.0f} s with {job.evolve_workers} workers "
+          f"({'resuming' if resume else 'new run'} {runs_dir / run})")
+    rc = up.main(up.UpConfig(workers=job.evolve_workers, bundle=str(job.bundle_path), run=run,
+                             runs_dir=str(runs_dir), preset=job.preset.name, coordinator_args=args))
+    if rc != 0:
+        raise RuntimeError(f"evolution stage failed (coordinator exit code {rc}); "
+                           f"its checkpoints are in {runs_dir / run}")
+    history = read_history(runs_dir / run)
+    plot = plot_main(PlotConfig(str(runs_dir / run)))
+    best = max((row.get("best_so_far", row.get("best", float("-inf"))) for row in history),
+               default=None)
+    return {"run_dir": str(runs_dir / run), "generations": len(history), "best_return": best,
+            "plot": str(plot)}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -94,6 +137,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="override train.vae_frames_per_epoch")
     p.add_argument("--model-epochs", type=int, default=None, help="override train.model_epochs")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--evolve-seconds", type=float, default=0.0,
+                   help="then evolve the policy for this many seconds (0: pretraining only)")
+    p.add_argument("--evolve-workers", type=int, default=os.cpu_count() or 1,
+                   help="worker processes of the evolution stage (default: one per core)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -102,8 +149,11 @@ def run(args: argparse.Namespace) -> int:
     preset = override(preset, "train", vae_epochs=args.vae_epochs, model_epochs=args.model_epochs,
                       vae_frames_per_epoch=args.frames_per_epoch)
     data, run_dir = train_vae.default_paths(preset)
+    if args.evolve_seconds < 0 or args.evolve_workers < 1:
+        raise ValueError("--evolve-seconds must be >= 0 and --evolve-workers >= 1")
     job = PipelineJob(preset, args.data or data, args.out or run_dir, args.workers,
-                      progress=not args.no_progress)
+                      progress=not args.no_progress, evolve_seconds=args.evolve_seconds,
+                      evolve_workers=args.evolve_workers)
     s = main(job)
     print(f"[pipeline] {s['seconds']['total']:.0f} s in all; validation losses: "
           f"state model {s['state_model_val_loss']:.4f} (next = current "
@@ -112,4 +162,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"model bundle: {s['bundle']}")
     for path in s["figures"]:
         print(f"figure: {path}")
+    if s["evolution"]:
+        e = s["evolution"]
+        print(f"evolution: {e['generations']} generations, best mean return {e['best_return']:.2f}; "
+              f"run {e['run_dir']} (resume: dualm up --run {Path(e['run_dir']).name} --resume); "
+              f"plot: {e['plot']}")
     return 0
