@@ -15,6 +15,7 @@ import queue
 import signal
 import sys
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import TextIO
 
@@ -62,6 +63,10 @@ def _eta(s: float) -> str:
     return f"{s // 3600:d}:{s // 60 % 60:02d}:{s % 60:02d}".rjust(8)
 
 
+GONE_GRACE_S = 2.0
+"""How long the monitor still listens for summaries after the followed coordinator left."""
+
+
 def format_row(s: GenerationSummary) -> str:
     return (f"{s.run[:12]:<12} {s.generation:>5d} {_f(s.best, 8)} {_f(s.mean, 8)} "
             f"{_f(s.median, 8)} {_f(s.std, 7)} {_f(s.sigma, 8, 4)} {_f(s.evaluations_per_s, 8, 1)} "
@@ -101,16 +106,22 @@ def main(cfg: MonitorConfig, out: TextIO = sys.stdout, stop: threading.Event | N
     print(f"watching {stream_key} (Ctrl-C to quit)", file=out, flush=True)
     print(HEADER, file=out, flush=True)
     seen = 0
+    deadline = None  # set when the followed coordinator is gone
     try:
         while True:
-            ev = inbox.get()
+            try:
+                ev = inbox.get(timeout=None if deadline is None else max(deadline - time.monotonic(), 0))
+            except queue.Empty:
+                break
             if ev[0] == "stop":
                 break
             if ev[0] == "coordinator":
                 state = "up" if ev[2] else "gone"
                 print(f"-- coordinator of run {ev[1]} {state}", file=out, flush=True)
                 if not ev[2] and cfg.run and not cfg.follow:
-                    break
+                    # The token's DELETE can overtake the last summary (another path through a
+                    # router): wait a moment for it before leaving.
+                    deadline = time.monotonic() + GONE_GRACE_S
                 continue
             s: GenerationSummary = ev[1]
             print(format_row(s), file=out, flush=True)

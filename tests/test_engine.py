@@ -132,3 +132,18 @@ def test_bad_tasks_are_rejected_with_clear_errors(bundle):
         engine.submit(EpisodeTask(1, np.zeros(n, np.float32), 0))
     with pytest.raises(ValueError, match="slots must be at least 1"):
         RolloutEngine(bundle, slots=0)
+
+
+def test_cancel_frees_the_slot_and_drops_the_episode(bundle):
+    engine = RolloutEngine(bundle, slots=2, max_episode_steps=STEPS)
+    params = candidates(bundle, 2, seed=4)
+    engine.submit(EpisodeTask("keep", params[0], 1))
+    engine.submit(EpisodeTask("drop", params[1], 2))
+    engine.step()
+    assert sorted(engine.running) == ["drop", "keep"]
+    assert engine.cancel(["drop", "unknown"]) == 1
+    assert engine.free_slots == 1 and engine.running == ["keep"]
+    results = []
+    while engine.live:
+        results += engine.step()
+    assert [r.task_id for r in results] == ["keep"]

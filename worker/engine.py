@@ -133,6 +133,11 @@ class RolloutEngine:
     def live(self) -> int:
         return len(self._slots) - self.free_slots
 
+    @property
+    def running(self) -> list[Hashable]:
+        """Task ids of the episodes in flight."""
+        return [s.task.task_id for s in self._slots if s is not None]
+
     # ---------------------------------------------------------------------------------- control
     def submit(self, task: EpisodeTask, row: int | None = None) -> int:
         """Start ``task`` in slot ``row`` (default: the lowest free one); return the slot index."""
@@ -144,6 +149,15 @@ class RolloutEngine:
         elif self._slots[row] is not None:
             raise ValueError(f"slot {row} is busy")
         return self._start(row, EpisodeTask(task.task_id, params, int(task.seed)))
+
+    def cancel(self, task_ids) -> int:
+        """Abandon the episodes of ``task_ids`` (a backup someone else finished, a closed
+        generation) and free their slots; returns how many were running."""
+        ids = set(task_ids)
+        hit = [r for r, s in enumerate(self._slots) if s is not None and s.task.task_id in ids]
+        for r in hit:
+            self._slots[r] = None
+        return len(hit)
 
     def _start(self, row: int, task: EpisodeTask) -> int:
         env = self.envs[row]

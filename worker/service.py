@@ -370,9 +370,12 @@ class _RunLoop:
             old = [t for t in self.buffer if t.generation < self.generation]
             if old:
                 self.buffer = deque(t for t in self.buffer if t.generation >= self.generation)
+            # Episodes of a closed generation would only be dropped: free their slots now.
+            self.engine.cancel([k for k in self.engine.running if k[0] < self.generation])
         if batch.cancel:
             cancel = set(batch.cancel)
             self.buffer = deque(t for t in self.buffer if t.key not in cancel)
+            self.engine.cancel(cancel)
         self.buffer.extend(t for t in batch.tasks if t.generation >= self.generation)
         self.queued = batch.queued
         if batch.finished:
