@@ -22,7 +22,6 @@ import datetime as dt
 import hashlib
 import io
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from dualm.common.atomic import write_atomic
 from dualm.common.config import ConfigError, Preset, preset_from_dict
 from dualm.common.dual_models import ObservationModel, StateModel
 from dualm.common.vae import VAE
@@ -151,17 +151,7 @@ def bundle_to_bytes(preset: Preset, vae, state_model, obs_model, provenance: dic
 def save_bundle(preset: Preset, vae, state_model, obs_model, provenance: dict, path: str | Path) -> str:
     """Write the bundle atomically (temp file, fsync, rename); returns its sha256."""
     payload, sha = _payload(preset, vae, state_model, obs_model, provenance)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_atomic(path, lambda f: torch.save(payload, f))
     return sha
 
 

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from dualm.common.atomic import write_atomic
 from dualm.common.config import EvolutionConfig, PolicyConfig, resolve
 from dualm.common.wire import (
     GenerationSummary,
@@ -63,7 +64,6 @@ from dualm.coordinator.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
     save_checkpoint,
-    write_atomic,
 )
 from dualm.coordinator.dispatch import DispatchConfig, Dispatcher, Outcome
 from dualm.coordinator.evolution import Evolution, episode_seeds

@@ -37,6 +37,7 @@ from typing import Any
 
 import zenoh
 
+from dualm.common.atomic import write_atomic
 from dualm.common.wire import (
     ALL_COORDINATORS,
     Keys,
@@ -249,7 +250,7 @@ class Worker:
         if len(data) != info.bundle_size:
             raise ValueError(f"bundle is {len(data)} bytes, the run info says {info.bundle_size}")
         bundle = bundle_from_bytes(data, expected_sha256=sha, source=keys.bundle(sha))
-        _write_cache(path, data)
+        write_atomic(path, data)  # a worker killed mid-write leaves no torn bundle
         log.info("worker %s: bundle %s... fetched (%d bytes), cached at %s",
                  self.worker_id, sha[:12], len(data), path)
         return bundle
@@ -266,20 +267,6 @@ class Worker:
             raise ValueError(f"the bundle's policy has {engine.n_params} parameters, the run "
                              f"info says {info.n_params}")
         return engine
-
-
-def _write_cache(path: Path, data: bytes) -> None:
-    """Atomically (temp file, fsync, rename): a worker killed mid-write leaves no torn bundle."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 class _RunLoop:

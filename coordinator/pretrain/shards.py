@@ -49,6 +49,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from dualm.common.atomic import write_atomic
+
 FORMAT = "dualm-shards"
 VERSION = 1
 SHARD_GLOB = "shard-*.npz"
@@ -95,21 +97,8 @@ def episode_offsets(lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # --------------------------------------------------------------------------------------- writing
-def atomic_write_bytes(path: Path, write) -> None:
-    """Call ``write(file)`` on a temp file beside ``path``, fsync, then rename it into place."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def write_json(path: Path, data: Any) -> None:
-    atomic_write_bytes(path, lambda f: f.write((json.dumps(data, indent=2) + "\n").encode()))
+    write_atomic(path, lambda f: f.write((json.dumps(data, indent=2) + "\n").encode()))
 
 
 def pack_shard(episodes: Sequence[Episode], kinds: Sequence[str], frames: Sequence[int]) -> dict:
@@ -144,7 +133,7 @@ def pack_shard(episodes: Sequence[Episode], kinds: Sequence[str], frames: Sequen
 
 def write_shard(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """Write one shard atomically: a crash leaves no file that looks complete."""
-    atomic_write_bytes(path, lambda f: np.savez_compressed(f, **arrays))
+    write_atomic(path, lambda f: np.savez_compressed(f, **arrays))
 
 
 # --------------------------------------------------------------------------------------- reading
@@ -288,7 +277,7 @@ def _build_cache(cache: Path, shards: list[Path]) -> None:
     del images
     os.replace(tmp, cache / "images.npy")
     small = {k: np.concatenate(v) for k, v in parts.items()}
-    atomic_write_bytes(cache / "arrays.npz", lambda f: np.savez(f, **small))
+    write_atomic(cache / "arrays.npz", lambda f: np.savez(f, **small))
 
 
 def open_dataset(root: str | Path) -> EpisodeDataset:
