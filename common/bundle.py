@@ -64,6 +64,13 @@ class ModelBundle:
     sha256: str
     """Hex sha256 of the content (see the module docstring)."""
 
+    @property
+    def n_params(self) -> int:
+        """Parameter count of the bundle's policy config (``preset.policy``), section III.B."""
+        from dualm.common.policy import policy_param_count
+
+        return policy_param_count(self.preset.policy, self.preset)
+
     def to_bytes(self) -> bytes:
         return bundle_to_bytes(self.preset, self.vae, self.state_model, self.obs_model, self.provenance)
 

@@ -7,6 +7,7 @@ import io
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -197,11 +198,18 @@ def test_cli_chain_collect_train_vae_train_models_figures(tmp_path):
 def test_cli_pipeline_tiny_budget(tmp_path):
     r = dualm("pipeline", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"),
               "--episodes", "3", "--max-steps", "25", "--vae-epochs", "1", "--model-epochs", "1",
-              "--workers", "1", "--no-progress")
+              "--workers", "1", "--no-progress", "--evolve-seconds", "25", "--evolve-workers", "1")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "model bundle:" in r.stdout and (tmp_path / "r" / "bundle.pt").is_file()
     summary = json.loads((tmp_path / "r" / "pipeline.json").read_text())
-    assert set(summary["seconds"]) == {"collect", "train-vae", "train-models", "figures", "total"}
+    assert set(summary["seconds"]) == {"collect", "train-vae", "train-models", "figures", "evolve",
+                                       "total"}
+    # Algorithm 1 step 4 ran over the service: generations logged, a checkpoint, a plot.
+    evolution = summary["evolution"]
+    run_dir = tmp_path / Path(evolution["run_dir"]).name
+    assert evolution["generations"] >= 1 and Path(evolution["plot"]).is_file()
+    assert (run_dir / "generations.jsonl").is_file() and any((run_dir / "checkpoints").iterdir())
+    assert "evolution:" in r.stdout
 
 
 def test_cli_bad_inputs_are_one_line_errors(tmp_path):

@@ -134,6 +134,10 @@ def test_bad_tasks_are_rejected_with_clear_errors(bundle):
         RolloutEngine(bundle, slots=0)
 
 
+def test_bundle_knows_its_policy_parameter_count(bundle):
+    assert bundle.n_params == RolloutEngine(bundle, slots=1).n_params == 3044
+
+
 def test_cancel_frees_the_slot_and_drops_the_episode(bundle):
     engine = RolloutEngine(bundle, slots=2, max_episode_steps=STEPS)
     params = candidates(bundle, 2, seed=4)

@@ -164,7 +164,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"figure: {path}")
     if s["evolution"]:
         e = s["evolution"]
-        print(f"evolution: {e['generations']} generations, best mean return {e['best_return']:.2f}; "
+        best = "none yet" if e["best_return"] is None else f"{e['best_return']:.2f}"
+        print(f"evolution: {e['generations']} generations, best mean return {best}; "
               f"run {e['run_dir']} (resume: dualm up --run {Path(e['run_dir']).name} --resume); "
               f"plot: {e['plot']}")
     return 0
