@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
+from collections.abc import Callable
 
 # name -> (module, one-line help). Order is the order of Algorithm 1.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -65,6 +68,22 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``--preset`` / ``--config`` pair every entry point takes."""
     parser.add_argument("--preset", default=None, help="embedded preset: fast (default) or paper")
     parser.add_argument("--config", default=None, help="TOML config file (wins over --preset)")
+
+
+def on_stop_signals(callback: Callable[[str], None]) -> Callable[[], None]:
+    """Route SIGINT/SIGTERM to ``callback(signal name)``; returns a function restoring the old
+    handlers. Services stop through their own loop (finishing any write) instead of dying."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in old:
+        signal.signal(s, lambda signum, frame: callback(signal.Signals(signum).name.lower()))
+
+    def restore() -> None:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+    return restore
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import math
 import queue
-import signal
 import sys
 import threading
 import time
@@ -21,6 +20,7 @@ from typing import TextIO
 
 import zenoh
 
+from dualm.common.cli import on_stop_signals
 from dualm.common.wire import (
     ALL_COORDINATORS,
     PREFIX,
@@ -98,7 +98,7 @@ def main(cfg: MonitorConfig, out: TextIO = sys.stdout, stop: threading.Event | N
 
     own = session is None
     session = session or open_session(cfg.zenoh)
-    restore = _on_signals(lambda: inbox.put(("stop",)))
+    restore = on_stop_signals(lambda _name: inbox.put(("stop",)))
     if stop is not None:
         threading.Thread(target=lambda: (stop.wait(), inbox.put(("stop",))), daemon=True).start()
     sub = session.declare_subscriber(stream_key, on_summary)
@@ -137,20 +137,6 @@ def main(cfg: MonitorConfig, out: TextIO = sys.stdout, stop: threading.Event | N
         if own:
             session.close()
     return 0
-
-
-def _on_signals(callback):
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    for s in old:
-        signal.signal(s, lambda signum, frame: callback())
-
-    def restore():
-        for s, h in old.items():
-            signal.signal(s, h)
-
-    return restore
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -27,8 +27,6 @@ import math
 import os
 import queue
 import secrets
-import signal
-import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -38,6 +36,7 @@ import numpy as np
 import zenoh
 
 from dualm.common.atomic import write_atomic
+from dualm.common.cli import on_stop_signals
 from dualm.common.config import EvolutionConfig, PolicyConfig, resolve
 from dualm.common.wire import (
     GenerationSummary,
@@ -618,7 +617,7 @@ def main(cfg: CoordinatorConfig, session: zenoh.Session | None = None,
     own = session is None
     session = session or open_session(cfg.zenoh)
     coord = Coordinator(cfg, session, data, sha, n_params, evolution, resumed)
-    restore = _install_signal_handlers(coord)
+    restore = on_stop_signals(coord.stop)  # the loop finishes any write first
     try:
         return coord.serve(on_ready)
     finally:
@@ -627,26 +626,7 @@ def main(cfg: CoordinatorConfig, session: zenoh.Session | None = None,
             session.close()
 
 
-def _install_signal_handlers(coord: Coordinator):
-    """SIGINT/SIGTERM ask the loop to stop; the loop finishes any write first, then exits."""
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 
-    def handler(signum, frame):
-        coord.stop(signal.Signals(signum).name.lower())
-
-    for s in old:
-        signal.signal(s, handler)
-
-    def restore():
-        for s, h in old.items():
-            signal.signal(s, h)
-
-    return restore
-
-
-# -- command line ----------------------------------------------------------------------------------
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",
                         help="zenoh endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7447")

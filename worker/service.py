@@ -26,9 +26,7 @@ import os
 import queue
 import re
 import secrets
-import signal
 import socket
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -38,6 +36,7 @@ from typing import Any
 import zenoh
 
 from dualm.common.atomic import write_atomic
+from dualm.common.cli import on_stop_signals
 from dualm.common.wire import (
     ALL_COORDINATORS,
     Keys,
@@ -417,7 +416,7 @@ def main(cfg: WorkerConfig, session: zenoh.Session | None = None,
     session = session or open_session(cfg.zenoh)
     try:
         worker = Worker(cfg, session)
-        restore = _install_signal_handlers(worker)
+        restore = on_stop_signals(lambda _name: worker.stop())
         try:
             if on_ready is not None:
                 on_ready(worker)
@@ -427,20 +426,6 @@ def main(cfg: WorkerConfig, session: zenoh.Session | None = None,
     finally:
         if own:
             session.close()
-
-
-def _install_signal_handlers(worker: Worker):
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    for s in old:
-        signal.signal(s, lambda signum, frame: worker.stop())
-
-    def restore():
-        for s, h in old.items():
-            signal.signal(s, h)
-
-    return restore
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
