@@ -166,6 +166,7 @@ def run(args: argparse.Namespace) -> int:
         e = s["evolution"]
         best = "none yet" if e["best_return"] is None else f"{e['best_return']:.2f}"
         print(f"evolution: {e['generations']} generations, best mean return {best}; "
-              f"run {e['run_dir']} (resume: dualm up --run {Path(e['run_dir']).name} --resume); "
+              f"run {e['run_dir']} (continue: dualm up --bundle {s['bundle']} --runs-dir "
+              f"{Path(e['run_dir']).parent} --run {Path(e['run_dir']).name} --resume); "
               f"plot: {e['plot']}")
     return 0
