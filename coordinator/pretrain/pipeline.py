@@ -6,8 +6,8 @@ minutes on two cores); flags override the few numbers a smoke run needs. Data go
 ``data/<preset>`` (kept and resumed by later runs), everything else to ``runs/pretrain-<preset>/``:
 ``vae.pt`` (VAE-stage bundle), ``bundle.pt`` (the complete model bundle), ``figures/`` and
 ``pipeline.json`` (timings). The evolution stage runs ``dualm up`` (coordinator + one worker per
-core on loopback) for ``--evolve-seconds`` into ``runs/evolve-<preset>-<bundle sha[:8]>/``; a
-later pipeline run with the same bundle resumes that run instead of starting over.
+core on loopback) for ``--evolve-seconds`` into ``runs/evolve-<preset>-<bundle sha[:8]>/``; if
+that run directory exists already (same bundle), it is resumed instead of refused.
 """
 
 from __future__ import annotations
