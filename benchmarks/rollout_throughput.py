@@ -79,7 +79,7 @@ GROUPS = {
     "terrain strip drawing (per new course)": ("env.py", "_draw_terrain"),
     "render (slice strip + draw walker)": ("env.py", "_frame"),
     "VAE encoder": ("vae.py", "encode_mean"),
-    "LSTM steps (both models)": ("dual_models.py", "step"),
+    "LSTM steps (both models)": ("dual_models.py", "advance"),
     "policy (batched matmul)": ("policy.py", "forward"),
 }
 

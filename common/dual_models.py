@@ -66,10 +66,16 @@ class DualModel(nn.Module):
         return x + self.head(out) * self.delta_scale, (h.squeeze(0), c.squeeze(0))
 
     def step(self, x: Tensor, a: Tensor, hc: HiddenState) -> tuple[Tensor, HiddenState]:
-        """One-step form: x [B, n_x], a [B, n_action], (h, c) -> (prediction [B, n_x], (h', c')).
+        """One-step form: x [B, n_x], a [B, n_action], (h, c) -> (prediction [B, n_x], (h', c'))."""
+        h, c = self.advance(x, a, hc)
+        return x + self.head(h) * self.delta_scale, (h, c)
+
+    def advance(self, x: Tensor, a: Tensor, hc: HiddenState) -> HiddenState:
+        """The recurrent update alone: (h, c) -> (h', c'), each [B, hidden].
 
         The LSTM cell's equations on ``self.lstm``'s own weights (gate order i, f, g, o, as
-        ``nn.LSTM`` stores them); no sequence machinery per step.
+        ``nn.LSTM`` stores them); no sequence machinery per step. Rollouts call this: the
+        policy reads the hidden state, not the prediction (Fig. 2).
         """
         h, c = hc
         lstm = self.lstm
@@ -78,7 +84,7 @@ class DualModel(nn.Module):
         i, f, g, o = gates.chunk(4, dim=1)
         c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
         h = torch.sigmoid(o) * torch.tanh(c)
-        return x + self.head(h) * self.delta_scale, (h, c)
+        return h, c
 
 
 class StateModel(DualModel):

@@ -4,8 +4,8 @@ The closed loop per environment step t, for every live slot at once:
 
     o_t --VAE encoder--> z_t                                   (one batched call)
     a_t = policy(s_t, z_t, h_sm_t, h_om_t)                      (one batched matmul per layer)
-    h_sm_{t+1} = StateModel.step(s_t, a_t, h_sm_t)              (one batched LSTM step)
-    h_om_{t+1} = ObservationModel.step(z_t, a_t, h_om_t)        (one batched LSTM step)
+    h_sm_{t+1} = StateModel.advance(s_t, a_t, h_sm_t)           (one batched LSTM step)
+    h_om_{t+1} = ObservationModel.advance(z_t, a_t, h_om_t)     (one batched LSTM step)
     s_{t+1}, o_{t+1}, r_t = env.step(a_t)                       (one env per slot)
 
 Slots are filled from a task queue and refilled as soon as an episode ends (continuous batching),
@@ -197,9 +197,9 @@ class RolloutEngine:
             a = self._weights.forward(x, rows)
             if self.shape.uses_hidden_states:
                 # The hidden states the policy sees at t+1 summarise (s, z, a) up to t (Fig. 2).
-                _, (h, c) = b.state_model.step(s, a, (self._h_sm[rows], self._c_sm[rows]))
+                h, c = b.state_model.advance(s, a, (self._h_sm[rows], self._c_sm[rows]))
                 self._h_sm[rows], self._c_sm[rows] = h, c
-                _, (h, c) = b.obs_model.step(z, a, (self._h_om[rows], self._c_om[rows]))
+                h, c = b.obs_model.advance(z, a, (self._h_om[rows], self._c_om[rows]))
                 self._h_om[rows], self._c_om[rows] = h, c
         return a.numpy()
 
