@@ -19,6 +19,7 @@ import time
 
 import gymnasium as gym
 import numpy as np
+from env_throughput import steps_per_second  # the sibling script (benchmarks/ is on sys.path)
 
 from dualm.common.bundle import build_untrained_bundle, load_bundle
 from dualm.common.config import load_preset
@@ -26,17 +27,10 @@ from dualm.worker.engine import EpisodeTask, RolloutEngine
 
 
 def ceiling(steps: int) -> float:
+    """Physics-only steps/s: gymnasium's hardcore walker, no render, seeded random actions."""
     env = gym.make("BipedalWalkerHardcore-v3").unwrapped
     actions = np.random.default_rng(0).uniform(-1, 1, (steps, 4)).astype(np.float32)
-    env.reset(seed=0)
-    episodes = 0
-    start = time.perf_counter()
-    for a in actions:
-        _, _, terminated, truncated, _ = env.step(a)
-        if terminated or truncated:
-            episodes += 1
-            env.reset(seed=episodes)
-    return steps / (time.perf_counter() - start)
+    return steps_per_second(env, actions)
 
 
 def closed_loop(bundle, slots: int, steps: int, long: bool = False) -> tuple[float, float]:
