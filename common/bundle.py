@@ -32,14 +32,20 @@ from torch import nn
 from dualm.common.atomic import write_atomic
 from dualm.common.config import ConfigError, Preset, preset_from_dict
 from dualm.common.dual_models import ObservationModel, StateModel
+from dualm.common.policy_inputs import PolicyInputs
+from dualm.common.spaces import N_ACTION, N_STATE
 from dualm.common.vae import VAE
 
 MAGIC = "dualm-bundle"
-FORMAT_VERSION = 1
-N_STATE, N_ACTION = 14, 4
-"""The walker's state and action sizes (``dualm.common.env``; repeated so that loading a bundle
-does not import the physics engine)."""
-NETWORKS = ("vae", "state_model", "obs_model")
+FORMAT_VERSION = 2
+"""2: adds ``policy_inputs`` (the standardisation of the policy's inputs)."""
+NETWORKS = ("vae", "state_model", "obs_model", "policy_inputs")
+READABLE_VERSIONS = (1, 2)
+"""Version 1 bundles (no input standardisation) still load, with the identity transform."""
+
+
+def _networks_of(version: int) -> tuple[str, ...]:
+    return NETWORKS if version >= 2 else NETWORKS[:3]
 REQUIRED_KEYS = ("magic", "format_version", "sha256", "preset", "provenance", "weights")
 
 
@@ -63,6 +69,12 @@ class ModelBundle:
     """Data set, frame count, losses and baselines, dates, seeds; ``stage`` says how far trained."""
     sha256: str
     """Hex sha256 of the content (see the module docstring)."""
+    policy_inputs: PolicyInputs
+    """Mean and std of the policy's inputs on the collected data (identity until measured)."""
+
+    @property
+    def networks(self) -> tuple[VAE, StateModel, ObservationModel, PolicyInputs]:
+        return self.vae, self.state_model, self.obs_model, self.policy_inputs
 
     @property
     def n_params(self) -> int:
@@ -72,19 +84,26 @@ class ModelBundle:
         return policy_param_count(self.preset.policy, self.preset)
 
     def to_bytes(self) -> bytes:
-        return bundle_to_bytes(self.preset, self.vae, self.state_model, self.obs_model, self.provenance)
+        return bundle_to_bytes(self.preset, self.networks, self.provenance)
 
     def save(self, path: str | Path) -> str:
-        return save_bundle(self.preset, self.vae, self.state_model, self.obs_model, self.provenance, path)
+        return save_bundle(self.preset, self.networks, self.provenance, path)
 
 
 # ---------------------------------------------------------------------------------- construction
-def build_networks(preset: Preset) -> tuple[VAE, StateModel, ObservationModel]:
-    """Freshly initialised networks of the preset's sizes (uses torch's global RNG)."""
+Networks = tuple[VAE, StateModel, ObservationModel, PolicyInputs]
+"""The bundle's modules in the order of NETWORKS."""
+
+
+def build_networks(preset: Preset) -> Networks:
+    """Freshly initialised networks of the preset's sizes (uses torch's global RNG); the input
+    standardisation starts as the identity."""
     vae = VAE(preset.env.image_shape, preset.vae)
     state_model = StateModel(N_STATE, N_ACTION, preset.models)
     obs_model = ObservationModel(preset.vae.n_z, N_ACTION, preset.models)
-    return vae, state_model, obs_model
+    m = preset.models
+    inputs = PolicyInputs(N_STATE + preset.vae.n_z + m.state_hidden + m.obs_hidden)
+    return vae, state_model, obs_model, inputs
 
 
 def freeze(*modules: nn.Module) -> None:
@@ -101,13 +120,17 @@ def build_untrained_bundle(preset: Preset, seed: int = 0) -> ModelBundle:
     """A bundle of freshly initialised networks (for tests and smoke runs), marked untrained."""
     with torch.random.fork_rng(devices=[]):  # leave the caller's RNG stream untouched
         torch.manual_seed(seed)
-        vae, state_model, obs_model = build_networks(preset)
-    freeze(vae, state_model, obs_model)
+        nets = build_networks(preset)
+    freeze(*nets)
     # No date: the same preset and seed give the same bundle, hash included.
     provenance = {"stage": "untrained", "trained": False, "seed": seed}
-    weights = _weights(vae, state_model, obs_model)
-    sha = content_sha256(preset.to_dict(), _plain(provenance), weights)
-    return ModelBundle(preset, vae, state_model, obs_model, _plain(provenance), sha)
+    sha = content_sha256(preset.to_dict(), _plain(provenance), _weights(nets))
+    return _assemble(preset, nets, _plain(provenance), sha)
+
+
+def _assemble(preset: Preset, nets: Networks, provenance: dict, sha: str) -> ModelBundle:
+    vae, state_model, obs_model, inputs = nets
+    return ModelBundle(preset, vae, state_model, obs_model, provenance, sha, inputs)
 
 
 # ---------------------------------------------------------------------------------------- saving
@@ -119,19 +142,19 @@ def _plain(provenance: dict) -> dict:
         raise ValueError(f"bundle provenance must be plain JSON data: {exc}") from None
 
 
-def _weights(vae: nn.Module, state_model: nn.Module, obs_model: nn.Module) -> dict:
-    nets = dict(zip(NETWORKS, (vae, state_model, obs_model)))
+def _weights(nets: Networks) -> dict:
     return {name: {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
-            for name, net in nets.items()}
+            for name, net in zip(NETWORKS, nets, strict=True)}
 
 
-def content_sha256(preset: dict, provenance: dict, weights: dict[str, dict[str, torch.Tensor]]) -> str:
+def content_sha256(preset: dict, provenance: dict, weights: dict[str, dict[str, torch.Tensor]],
+                   version: int = FORMAT_VERSION) -> str:
     """sha256 over the format tag, preset, provenance and tensors in a canonical order."""
     h = hashlib.sha256()
-    header = {"magic": MAGIC, "format_version": FORMAT_VERSION, "preset": preset,
+    header = {"magic": MAGIC, "format_version": version, "preset": preset,
               "provenance": provenance}
     h.update(json.dumps(header, sort_keys=True).encode())
-    for net in NETWORKS:
+    for net in _networks_of(version):
         for key in sorted(weights[net]):
             t = weights[net][key].contiguous()
             h.update(f"{net}.{key}:{t.dtype}:{tuple(t.shape)}".encode())
@@ -139,25 +162,25 @@ def content_sha256(preset: dict, provenance: dict, weights: dict[str, dict[str, 
     return h.hexdigest()
 
 
-def _payload(preset: Preset, vae, state_model, obs_model, provenance: dict) -> tuple[dict, str]:
-    preset_dict, prov, weights = preset.to_dict(), _plain(provenance), _weights(vae, state_model, obs_model)
+def _payload(preset: Preset, nets: Networks, provenance: dict) -> tuple[dict, str]:
+    preset_dict, prov, weights = preset.to_dict(), _plain(provenance), _weights(nets)
     sha = content_sha256(preset_dict, prov, weights)
     payload = {"magic": MAGIC, "format_version": FORMAT_VERSION, "sha256": sha,
                "preset": preset_dict, "provenance": prov, "weights": weights}
     return payload, sha
 
 
-def bundle_to_bytes(preset: Preset, vae, state_model, obs_model, provenance: dict) -> bytes:
+def bundle_to_bytes(preset: Preset, nets: Networks, provenance: dict) -> bytes:
     """The bundle file's bytes (what a coordinator serves to workers)."""
-    payload, _ = _payload(preset, vae, state_model, obs_model, provenance)
+    payload, _ = _payload(preset, nets, provenance)
     buf = io.BytesIO()
     torch.save(payload, buf)
     return buf.getvalue()
 
 
-def save_bundle(preset: Preset, vae, state_model, obs_model, provenance: dict, path: str | Path) -> str:
+def save_bundle(preset: Preset, nets: Networks, provenance: dict, path: str | Path) -> str:
     """Write the bundle atomically (temp file, fsync, rename); returns its sha256."""
-    payload, sha = _payload(preset, vae, state_model, obs_model, provenance)
+    payload, sha = _payload(preset, nets, provenance)
     write_atomic(path, lambda f: torch.save(payload, f))
     return sha
 
@@ -187,10 +210,10 @@ def bundle_from_bytes(
         nets = build_networks(preset)
     except ValueError as exc:
         raise BundleError(f"bundle {source}: preset does not build: {exc}") from None
-    for name, net in zip(NETWORKS, nets):
+    for name, net in zip(_networks_of(payload["format_version"]), nets):
         _load_weights(net, payload["weights"][name], f"bundle {source}: {name}")
     freeze(*nets)
-    return ModelBundle(preset, *nets, provenance=payload["provenance"], sha256=sha)
+    return _assemble(preset, nets, payload["provenance"], sha)
 
 
 def _first_line(exc: BaseException) -> str:
@@ -207,15 +230,17 @@ def _read_payload(data: bytes, source: str) -> dict:
         raise BundleError(f"bundle {source}: unreadable, truncated or corrupt ({_first_line(exc)})") from None
     if not isinstance(payload, dict) or payload.get("magic") != MAGIC:
         raise BundleError(f"bundle {source}: not a DualM model bundle (magic {MAGIC!r} missing)")
-    if payload.get("format_version") != FORMAT_VERSION:
-        raise BundleError(f"bundle {source}: format version {payload.get('format_version')!r}, "
-                          f"this code reads version {FORMAT_VERSION}")
+    version = payload.get("format_version")
+    if version not in READABLE_VERSIONS:
+        raise BundleError(f"bundle {source}: format version {version!r}, this code reads "
+                          f"versions {', '.join(map(str, READABLE_VERSIONS))}")
     missing = [k for k in REQUIRED_KEYS if k not in payload]
     if missing:
         raise BundleError(f"bundle {source}: missing key {missing[0]!r}")
     weights = payload["weights"]
-    if not isinstance(weights, dict) or any(not isinstance(weights.get(n), dict) for n in NETWORKS):
-        raise BundleError(f"bundle {source}: weights must hold {', '.join(NETWORKS)}")
+    nets = _networks_of(version)
+    if not isinstance(weights, dict) or any(not isinstance(weights.get(n), dict) for n in nets):
+        raise BundleError(f"bundle {source}: weights must hold {', '.join(nets)}")
     if not isinstance(payload["preset"], dict) or not isinstance(payload["provenance"], dict):
         raise BundleError(f"bundle {source}: preset and provenance must be tables")
     return payload
@@ -223,7 +248,8 @@ def _read_payload(data: bytes, source: str) -> dict:
 
 def _check_sha(payload: dict, expected: str | None, source: str) -> str:
     try:
-        sha = content_sha256(payload["preset"], payload["provenance"], payload["weights"])
+        sha = content_sha256(payload["preset"], payload["provenance"], payload["weights"],
+                             payload["format_version"])
     except (AttributeError, TypeError, RuntimeError, ValueError) as exc:
         raise BundleError(f"bundle {source}: malformed content ({_first_line(exc)})") from None
     if sha != payload["sha256"]:

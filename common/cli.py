@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "pipeline": ("dualm.coordinator.pretrain.pipeline", "collect, train-vae, train-models, figures in one go"),
     "coordinator": ("dualm.coordinator.service", "run CMA-ES over Zenoh: hand out episodes, collect returns (Alg. 1 step 4)"),
     "worker": ("dualm.worker.service", "evaluate episodes for whatever run a coordinator offers"),
+    "evaluate": ("dualm.worker.evaluate", "score a run's policies on held-out terrains (full episodes)"),
     "monitor": ("dualm.coordinator.monitor", "live terminal view of a run's generation stream"),
     "plot": ("dualm.coordinator.plot", "draw a run's evolution curves to a PNG"),
     "up": ("dualm.coordinator.up", "coordinator + N workers + monitor on this machine, over loopback"),

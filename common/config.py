@@ -114,6 +114,9 @@ class PolicyConfig:
     """``dualm``: input (s, z, h_sm, h_om); ``so``: the "Control with S and O" ablation, (s, z)."""
     hidden: int = 32
     """Width of the first fully connected layer."""
+    standardise_inputs: bool = False
+    """Feed the policy (x - mean) / std of its inputs, measured on the collected data and stored
+    in the bundle (a deviation from the paper, which feeds them raw)."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("dualm", "so"):
@@ -213,10 +216,29 @@ class EvolutionConfig:
     2000-step episodes of walkers that learned to stand still; a stalled walker keeps its return."""
     max_episode_steps: int = 0
     """Episode length cap during evolution (0: the env's limit, 2000)."""
+    init_scale: str = "uniform"
+    """Initial step size per parameter: ``uniform`` (sigma0 for every one) or ``fan_in`` (sigma0
+    divided by the square root of the layer's fan-in, so every layer starts at the same scale
+    whatever its width -- the usual initialisation of a network, as CMA-ES's ``CMA_stds``)."""
+    obstacle_starts: float = 0.0
+    """Share of training episodes that start on the grass just before an obstacle instead of on
+    the start pad (a deviation from the paper: more obstacle encounters per episode)."""
+    train_fall_penalty: float = -10.0
+    """The fall reward CMA-ES ranks with; evaluation always uses the paper's -10."""
+    held_out_every: int = 0
+    """Every this many generations, also score the CMA mean on held-out terrains (0: never)."""
+    held_out_episodes: int = 16
+    """Full held-out episodes per such score."""
 
     def __post_init__(self) -> None:
         if self.cma not in ("full", "sep"):
             raise ConfigError(f"evolution.cma must be 'full' or 'sep', got {self.cma!r}")
+        if self.init_scale not in ("uniform", "fan_in"):
+            raise ConfigError(f"evolution.init_scale must be 'uniform' or 'fan_in', got {self.init_scale!r}")
+        if not 0.0 <= self.obstacle_starts <= 1.0:
+            raise ConfigError(f"evolution.obstacle_starts must be in [0, 1], got {self.obstacle_starts}")
+        if self.held_out_every < 0 or self.held_out_episodes < 1:
+            raise ConfigError("evolution: held_out_every >= 0 and held_out_episodes >= 1 are required")
         if self.popsize < 2 or self.episodes < 1 or self.sigma0 <= 0:
             raise ConfigError("evolution: popsize >= 2, episodes >= 1 and sigma0 > 0 are required")
         if self.early_stop_steps < 0 or self.max_episode_steps < 0:

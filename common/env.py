@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from typing import Any
+from typing import Any, NamedTuple
 
 import Box2D
 import cv2
@@ -24,11 +24,7 @@ from gymnasium.envs.box2d import bipedal_walker as bw
 
 from dualm.common import ENV_ID  # noqa: F401  (registered on package import)
 from dualm.common.config import EnvConfig
-
-N_STATE = 14
-N_ACTION = 4
-FALL_PENALTY = -10.0
-"""The paper's fall reward: a fall gives -10 and ends the episode."""
+from dualm.common.spaces import FALL_PENALTY, N_ACTION, N_STATE
 
 VIEW_H, VIEW_W = bw.VIEWPORT_H, bw.VIEWPORT_W  # gymnasium's 400x600 third-person view
 CROP_H = 250  # the paper keeps the lower 250 rows of the grey view (Fig. 4)
@@ -36,6 +32,9 @@ START_X = bw.TERRAIN_STEP * bw.TERRAIN_STARTPAD / 2
 END_X = (bw.TERRAIN_LENGTH - bw.TERRAIN_GRASS) * bw.TERRAIN_STEP
 """gymnasium ends an episode once the hull passes this x (world units)."""
 COURSE_LENGTH = bw.TERRAIN_LENGTH * bw.TERRAIN_STEP
+START_BEFORE = (0.6, 1.6)
+"""A start before an obstacle lies this many world units (uniform range) before it: on the grass
+gap (2.3 to 4.2 units long), so the walker lands on flat ground with the obstacle in view."""
 
 # gymnasium's obstacle codes in `_generate_terrain`; it picks one with integers(1, _STATES_).
 _GYM_CODE = {"stump": 1, "stairs_up": 2, "stairs_down": 2, "pit": 3}
@@ -46,6 +45,15 @@ SKY = (215, 215, 255)
 GROUND = (102, 153, 76)
 OBSTACLE_FILL, OBSTACLE_EDGE = (255, 255, 255), (153, 153, 153)
 FLAG = (230, 51, 0)
+
+
+class Obstacle(NamedTuple):
+    """One obstacle of a course: kind (``stairs_up``, ``stairs_down``, ``pit``, ``stump``) and the
+    world x where it starts and where the grass after it begins."""
+
+    kind: str
+    start: float
+    end: float
 
 
 def _grey(rgb: tuple[int, int, int]) -> int:
@@ -97,8 +105,14 @@ class _CourseRandom:
         self._walker = walker
         self._stairs_up: bool | None = None
         self.course: list[tuple[str, float]] = []
+        self.ends: list[float] = []
+        """World x where each obstacle of ``course`` ends (the grass after it begins)."""
 
     def integers(self, low, high=None, *args, **kwargs):
+        if low == bw.TERRAIN_GRASS // 2 and len(self.ends) < len(self.course):
+            # gymnasium draws the next grass length when an obstacle's counter runs out: the
+            # obstacle ends here and the grass begins at the next terrain index.
+            self.ends.append(len(self._walker.terrain_x) * bw.TERRAIN_STEP)
         if low == 1 and high == _N_GYM_STATES and not args and not kwargs:
             kind = self._obstacles[int(self._rng.integers(len(self._obstacles)))]
             if kind.startswith("stairs"):
@@ -130,6 +144,7 @@ class _CourseWalker(bw.BipedalWalker):
         super().__init__(render_mode=None, hardcore=bool(obstacles))
         self.obstacles = obstacles
         self.course: list[tuple[str, float]] = []
+        self.course_ends: list[float] = []
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         # A fresh Box2D world per episode: a reused world keeps broad-phase state from the bodies
@@ -150,6 +165,8 @@ class _CourseWalker(bw.BipedalWalker):
         finally:
             self._np_random = real
         self.course = steer.course
+        # An obstacle still running at the end of the terrain ends with it.
+        self.course_ends = steer.ends + [COURSE_LENGTH] * (len(steer.course) - len(steer.ends))
 
 
 class _Camera:
@@ -195,7 +212,8 @@ class DualMWalker(gym.Env):
     truncated at ``max_episode_steps``.
 
     ``reset(options={"start_x": x})`` starts the walker at world x instead of the start pad
-    (used for data collection coverage).
+    (used for data collection coverage); ``reset(options={"start": "obstacle"})`` starts it on
+    the grass just before an obstacle of the course, both drawn from the episode seed.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": bw.FPS}
@@ -247,8 +265,9 @@ class DualMWalker(gym.Env):
         # so the same seed gives the same course and the same first image.
         walker_seed = int(self.np_random.integers(2**31))
         full, _ = self.walker.reset(seed=walker_seed)
-        if options and "start_x" in options:
-            full = self._move_to(float(options["start_x"]))
+        start_x = self._start_x(options or {})
+        if start_x is not None:
+            full = self._move_to(start_x)
         self._x = float(self.walker.hull.position.x)
         self._steps = 0
         self._sprite = _WalkerSprite(self.walker)
@@ -291,12 +310,34 @@ class DualMWalker(gym.Env):
         """Obstacles of the current course as (kind, world x where it starts)."""
         return list(self.walker.course)
 
+    @property
+    def obstacles(self) -> list[Obstacle]:
+        """Obstacles of the current course with where each starts and ends (world x)."""
+        return [Obstacle(k, x0, x1) for (k, x0), x1 in zip(self.walker.course, self.walker.course_ends)]
+
     def _info(self, fell: bool) -> dict[str, Any]:
         return {"hull_x": self._x, "fell": fell, "steps": self._steps}
 
     def _observation(self, full: np.ndarray) -> dict[str, np.ndarray]:
         image = self._frame(self._grey_cam, self._grey_strip, grey=True)
         return {"state": np.asarray(full[:N_STATE], dtype=np.float32), "image": image}
+
+    def _start_x(self, options: dict) -> float | None:
+        """World x of a start away from the pad, or None (the pad)."""
+        if "start_x" in options:
+            return float(options["start_x"])
+        start = options.get("start", "pad")
+        if start == "pad":
+            return None
+        if start != "obstacle":
+            raise ValueError(f"reset option 'start' must be 'pad' or 'obstacle', got {start!r}")
+        # Drawn from the env's own seeded generator after the walker's seed: the course is the
+        # same as the pad start's, and the same seed always picks the same obstacle and gap.
+        index, before = self.np_random.random(), self.np_random.uniform(*START_BEFORE)
+        course = self.walker.course
+        if not course:
+            return None
+        return course[int(index * len(course))][1] - before
 
     def _move_to(self, x: float) -> np.ndarray:
         """Shift the freshly reset walker to world x, standing on the highest ground nearby."""

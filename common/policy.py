@@ -47,6 +47,14 @@ def policy_shape(policy: PolicyConfig, preset: Preset) -> PolicyShape:
     return PolicyShape(kind=policy.kind, n_in=n_in, hidden=policy.hidden)
 
 
+def fan_in_scales(shape: PolicyShape) -> np.ndarray:
+    """Per-parameter 1 / sqrt(fan-in) in the flat layout: W1 and b1 get 1/sqrt(n_in), W2 and b2
+    1/sqrt(hidden) (``EvolutionConfig.init_scale = "fan_in"``)."""
+    h, n_in, n_out = shape.hidden, shape.n_in, shape.n_out
+    first, second = 1.0 / np.sqrt(n_in), 1.0 / np.sqrt(h)
+    return np.concatenate([np.full(h * n_in + h, first), np.full(n_out * h + n_out, second)])
+
+
 def policy_param_count(policy: PolicyConfig, preset_or_bundle) -> int:
     preset = getattr(preset_or_bundle, "preset", preset_or_bundle)
     return policy_shape(policy, preset).n_params

@@ -38,7 +38,9 @@ from typing import Any
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: tasks carry their start and full-episode flag, results whether the walker fell and how far
+it got, the run info the input standardisation, summaries the held-out curve."""
 PREFIX = "dualm"
 ALL_COORDINATORS = f"{PREFIX}/*/coordinator"
 """Liveliness key expression matching every run's coordinator token (worker discovery)."""
@@ -60,6 +62,9 @@ SIZE_LIMITS = {
     "generation_summary": 1 << 20,
 }
 """Largest encoded payload accepted per message kind (bytes), checked before unpacking."""
+
+START_CODES = ("pad", "obstacle")
+"""A task's start kind travels as its index here."""
 
 TaskKey = tuple[int, int, int]
 """(generation, candidate, episode index): the identity of one episode of one candidate."""
@@ -262,6 +267,8 @@ class RunInfo:
     n_params: int
     popsize: int
     episodes: int
+    policy_standardise: bool = False
+    """The policy sees standardised inputs (the bundle's measured mean and std)."""
     max_episode_steps: int | None = None
     """Episode length cap for this run (None: the bundle preset's limit)."""
     early_stop_steps: int | None = None
@@ -289,6 +296,7 @@ class RunInfo:
             n_params=_int(d, "n_params", 1, MAX_PARAMS),
             popsize=_int(d, "popsize", 1, 1 << 20),
             episodes=_int(d, "episodes", 1, 1 << 16),
+            policy_standardise=_bool(d, "policy_standardise"),
             max_episode_steps=_opt_int(d, "max_episode_steps", 1, MAX_STEPS),
             early_stop_steps=_opt_int(d, "early_stop_steps", 1, MAX_STEPS),
         )
@@ -328,6 +336,10 @@ class Task:
     seed: int
     params: np.ndarray = field(compare=False, repr=False)
     """float32[n_params]"""
+    start: str = "pad"
+    """``pad`` or ``obstacle`` (``DualMWalker.reset``'s start option)."""
+    full: bool = False
+    """A held-out evaluation episode: no early stop, no training cap."""
 
     @property
     def key(self) -> TaskKey:
@@ -368,7 +380,8 @@ class TaskBatch:
             "generation": self.generation,
             "n_params": self.n_params,
             "params": [[g, c, b] for (g, c), b in params.items()],
-            "tasks": [[t.generation, t.candidate, t.episode, t.seed] for t in self.tasks],
+            "tasks": [[t.generation, t.candidate, t.episode, t.seed, START_CODES.index(t.start),
+                       t.full] for t in self.tasks],
             "cancel": [list(k) for k in self.cancel],
             "finished": self.finished,
             "queued": self.queued,
@@ -385,13 +398,16 @@ class TaskBatch:
             params[(g, c)] = params_from_bytes(item[2], n_params)
         tasks = []
         for item in _list(d, "tasks", MAX_TASKS_PER_MESSAGE):
-            if not isinstance(item, list) or len(item) != 4:
-                raise WireError("malformed", "tasks entries must be [generation, candidate, episode, seed]")
+            if not isinstance(item, list) or len(item) != 6:
+                raise WireError("malformed", "tasks entries must be [generation, candidate, "
+                                "episode, seed, start, full]")
             g, c, e = _key_tuple(item[:3], "tasks")
             seed = _as_int(item[3], "seed", 0, MAX_SEED)
+            start = START_CODES[_as_int(item[4], "start", 0, len(START_CODES) - 1)]
+            full = _bool({"full": item[5]}, "full")
             if (g, c) not in params:
                 raise WireError("malformed", f"task ({g}, {c}, {e}) has no parameter vector")
-            tasks.append(Task(g, c, e, seed, params[(g, c)]))
+            tasks.append(Task(g, c, e, seed, params[(g, c)], start, full))
         cancel = tuple(_key_tuple(k, "cancel") for k in _list(d, "cancel", 1 << 20))
         return cls(
             run=_run(d),
@@ -414,6 +430,9 @@ class Result:
     episode_return: float
     """NaN when the engine's return was not finite (sent as nil)."""
     steps: int
+    fell: bool = False
+    distance: float = 0.0
+    """Furthest hull x reached minus the start x (world units)."""
 
     @property
     def key(self) -> TaskKey:
@@ -436,7 +455,8 @@ class ResultBatch:
             "run": self.run,
             "worker_id": self.worker_id,
             "results": [
-                [r.generation, r.candidate, r.episode, _ser_float(r.episode_return), r.steps]
+                [r.generation, r.candidate, r.episode, _ser_float(r.episode_return), r.steps,
+                 r.fell, _ser_float(r.distance)]
                 for r in self.results
             ],
         }
@@ -445,14 +465,15 @@ class ResultBatch:
     def from_dict(cls, d: dict) -> ResultBatch:
         results = []
         for item in _list(d, "results", MAX_RESULTS_PER_MESSAGE):
-            if not isinstance(item, list) or len(item) != 5:
-                raise WireError(
-                    "malformed", "results entries must be [generation, candidate, episode, return, steps]"
-                )
+            if not isinstance(item, list) or len(item) != 7:
+                raise WireError("malformed", "results entries must be [generation, candidate, "
+                                "episode, return, steps, fell, distance]")
             g, c, e = _key_tuple(item[:3], "results")
             ret = _opt_float({"episode_return": item[3]}, "episode_return")
             steps = _as_int(item[4], "steps", 0, MAX_STEPS)
-            results.append(Result(g, c, e, ret, steps))
+            fell = _bool({"fell": item[5]}, "fell")
+            distance = _float({"distance": item[6]}, "distance")
+            results.append(Result(g, c, e, ret, steps, fell, distance))
         return cls(run=_run(d), worker_id=_id(d, "worker_id"), results=tuple(results))
 
 
@@ -492,6 +513,21 @@ class GenerationSummary:
     """Messages rejected so far (malformed, oversized, NaN, wrong run, stale, ...)."""
     reissued: int
     """Tasks handed out again so far (lease timeout or lost worker)."""
+    total_episodes: int = 0
+    """Training episodes of the run up to and including this generation (resumes included)."""
+    elapsed_s: float = 0.0
+    """Coordinator wall time of the run up to this generation's close (resumes included)."""
+    held_out_episodes: int = 0
+    """Held-out episodes run this generation (0: none; every ``held_out_every`` generations).
+    They score the CMA mean that generated this generation, i.e. the policy after
+    ``total_episodes - evaluations`` training episodes, and never enter CMA-ES."""
+    held_out_mean: float = math.nan
+    """Mean return of those full episodes on held-out terrains."""
+    held_out_ci95: float = math.nan
+    held_out_fell: float = math.nan
+    """Share of those episodes that fell."""
+    held_out_distance: float = math.nan
+    """Their mean distance walked (world units)."""
     final: bool = False
     """The run stops after this generation."""
     stop_reason: str = ""
@@ -500,9 +536,10 @@ class GenerationSummary:
     kind: str = field(default="generation_summary", init=False)
 
     _FLOATS = ("best", "mean", "median", "std", "worst", "sigma", "best_so_far", "seconds",
-               "evaluations_per_s", "env_steps_per_s", "eta_s", "overhead_s", "time")
+               "evaluations_per_s", "env_steps_per_s", "eta_s", "overhead_s", "time", "elapsed_s",
+               "held_out_mean", "held_out_ci95", "held_out_fell", "held_out_distance")
     _INTS = ("generation", "evaluations", "env_steps", "live_workers", "duplicates", "rejected",
-             "reissued")
+             "reissued", "total_episodes", "held_out_episodes")
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in fields(self)}

@@ -29,7 +29,7 @@ import numpy as np
 from dualm.common.atomic import write_atomic
 from dualm.common.wire import TaskKey
 
-FORMAT = "dualm-checkpoint/1"
+FORMAT = "dualm-checkpoint/2"
 _NAME = re.compile(r"^gen-(\d{6,})\.ckpt$")
 
 
@@ -52,6 +52,12 @@ class RunIdentity:
     seed: int
     max_episode_steps: int | None
     early_stop_steps: int | None
+    policy_standardise: bool = False
+    init_scale: str = "uniform"
+    obstacle_starts: float = 0.0
+    train_fall_penalty: float = -10.0
+    held_out_every: int = 0
+    held_out_episodes: int = 16
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -82,8 +88,8 @@ class Checkpoint:
     """Coordinator wall time over all invocations up to this checkpoint."""
     evaluations: int
     """Episodes accepted over all generations up to this checkpoint."""
-    partial: dict[TaskKey, tuple[float, int]] = field(default_factory=dict)
-    """(return, steps) of tasks of generation ``generation`` already received."""
+    partial: dict[TaskKey, tuple[float, int, bool, float]] = field(default_factory=dict)
+    """(return, steps, fell, distance) of tasks of generation ``generation`` already received."""
     format: str = FORMAT
 
 

@@ -13,7 +13,8 @@ Decisions made here and nowhere else:
 * **x0 = zeros**: the policy's output layer then gives zero actions; CMA's first generation
   explores around it with ``sigma0``. No random init, so x0 needs no seed.
 * **Common random numbers**: all candidates of a generation run on the same episode seeds,
-  derived from (run seed, generation, episode index) by :func:`episode_seeds`.
+  derived from (run seed, generation, episode index) by ``common.seeds.episode_seeds``, a
+  stream disjoint from the held-out evaluation seeds.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import cma
 import numpy as np
 
 from dualm.common.config import EvolutionConfig
+from dualm.common.seeds import episode_seeds  # noqa: F401  (the coordinator's seed stream)
 
 WORST_FITNESS = 1.0e9
 """Fitness of a candidate whose mean return is not finite: worse than any real walker's
@@ -48,19 +50,6 @@ def fitness_from_returns(returns: np.ndarray) -> np.ndarray:
 def mean_returns(returns: np.ndarray) -> np.ndarray:
     """(K, E) episode returns -> (K,) mean return per candidate (NaN where any episode is NaN)."""
     return np.asarray(returns, dtype=np.float64).mean(axis=1)
-
-
-def episode_seeds(run_seed: int, generation: int, episodes: int) -> list[int]:
-    """The episode seeds every candidate of ``generation`` shares (common random numbers).
-
-    Seed i = first 31-bit word of ``SeedSequence(run_seed, spawn_key=(generation, i))``: distinct
-    streams per (run, generation, index), independent of the population size.
-    """
-    return [
-        int(np.random.SeedSequence(run_seed, spawn_key=(generation, i)).generate_state(1)[0])
-        & 0x7FFFFFFF
-        for i in range(episodes)
-    ]
 
 
 @dataclass(frozen=True)
@@ -92,7 +81,8 @@ class Evolution:
     the same population); ``tell(returns)`` takes the (popsize, episodes) episode returns.
     """
 
-    def __init__(self, n_params: int, cfg: EvolutionConfig):
+    def __init__(self, n_params: int, cfg: EvolutionConfig, stds: np.ndarray | None = None):
+        """``stds``: per-parameter multipliers of sigma0 (pycma's ``CMA_stds``), or None."""
         if n_params <= 0:
             raise ValueError(f"n_params must be positive, got {n_params}")
         self.n_params = int(n_params)
@@ -114,6 +104,10 @@ class Evolution:
             "verb_log": 0,
             "verb_filenameprefix": "",
         }
+        if stds is not None:
+            if np.shape(stds) != (self.n_params,):
+                raise ValueError(f"stds must have {self.n_params} entries, got {np.shape(stds)}")
+            opts["CMA_stds"] = np.asarray(stds, np.float64)
         self._es = cma.CMAEvolutionStrategy(np.zeros(self.n_params), cfg.sigma0, opts)
 
     # -- ask / tell ------------------------------------------------------------------------------

@@ -35,7 +35,8 @@ from dualm.common.wire import (
 from dualm.common.zenoh_config import ZenohConfig, for_endpoints, open_session
 
 HEADER = (f"{'run':<12} {'gen':>5} {'best':>8} {'mean':>8} {'median':>8} {'std':>7} "
-          f"{'sigma':>8} {'eval/s':>8} {'steps/s':>9} {'wrk':>4} {'best-so-far':>12} {'eta':>8}")
+          f"{'sigma':>8} {'eval/s':>8} {'steps/s':>9} {'wrk':>4} {'best-so-far':>12} {'eta':>8}"
+          f" {'episodes':>9} {'held-out':>8}")
 
 
 @dataclass(frozen=True)
@@ -71,7 +72,8 @@ def format_row(s: GenerationSummary) -> str:
     return (f"{s.run[:12]:<12} {s.generation:>5d} {_f(s.best, 8)} {_f(s.mean, 8)} "
             f"{_f(s.median, 8)} {_f(s.std, 7)} {_f(s.sigma, 8, 4)} {_f(s.evaluations_per_s, 8, 1)} "
             f"{_f(s.env_steps_per_s, 9, 0)} {s.live_workers:>4d} "
-            f"{_f(s.best_so_far, 8)}@{s.best_generation:<3d} {_eta(s.eta_s)}"
+            f"{_f(s.best_so_far, 8)}@{s.best_generation:<3d} {_eta(s.eta_s)} {s.total_episodes:>9d} "
+            f"{_f(s.held_out_mean if s.held_out_episodes else None, 8)}"
             + (f"  [{s.stop_reason}]" if s.final else ""))
 
 

@@ -1,7 +1,9 @@
 """`dualm plot RUN_DIR`: the evolution curves of a run, from ``RUN_DIR/generations.jsonl``, as PNG.
 
-Top: best, mean and median of the candidates' mean returns per generation (mean +- std shaded)
-and the best so far. Bottom: CMA's step size sigma, and evaluations/s on a second axis.
+Top: best, mean and median of the candidates' mean (training) returns per generation (mean +- std
+shaded) and the best so far. Middle: CMA's step size sigma, and evaluations/s on a second axis.
+Bottom, when the run scores its CMA mean on held-out terrains (``held_out_every``): that held-out
+return (+- 95% CI) against training episodes, with wall-clock minutes on the top axis.
 """
 
 from __future__ import annotations
@@ -58,15 +60,18 @@ def main(cfg: PlotConfig) -> Path:
 
     rows = read_history(cfg.run_dir)
     g = [r["generation"] for r in rows]
+    held = [r for r in rows if r.get("held_out_episodes")]
     mean, std = np.array(_col(rows, "mean")), np.array(_col(rows, "std"))
-    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True,
-                                  gridspec_kw={"height_ratios": [3, 1.4]})
+    n_panels = 3 if held else 2
+    fig, axes = plt.subplots(n_panels, 1, figsize=(8, 3.2 * n_panels),
+                             gridspec_kw={"height_ratios": [3, 1.4, 3][:n_panels]})
+    ax, ax2 = axes[0], axes[1]
     ax.fill_between(g, mean - std, mean + std, alpha=0.2, label="mean ± std")
     ax.plot(g, _col(rows, "best"), label="best")
     ax.plot(g, mean, label="mean")
     ax.plot(g, _col(rows, "median"), label="median", linestyle=":")
     ax.plot(g, _col(rows, "best_so_far"), label="best so far", color="k", linewidth=1)
-    ax.set_ylabel("mean episode return")
+    ax.set_ylabel("training return (candidates)")
     ax.set_title(f"{rows[-1].get('run', Path(cfg.run_dir).name)}: CMA-ES over the policy")
     ax.legend(loc="lower right", fontsize=8)
     ax.grid(alpha=0.3)
@@ -77,12 +82,39 @@ def main(cfg: PlotConfig) -> Path:
     ax3 = ax2.twinx()
     ax3.plot(g, _col(rows, "evaluations_per_s"), color="tab:gray", linewidth=0.8)
     ax3.set_ylabel("evaluations/s", color="tab:gray")
+    if held:
+        _held_out_panel(axes[2], held)
     fig.tight_layout()
     out = cfg.out_path
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def held_out_curve(rows: list[dict]) -> tuple[list[float], list[float], list[float], list[float]]:
+    """(training episodes, wall seconds, held-out mean, 95% CI) of the rows that scored the CMA
+    mean. The mean scored in generation g was fit on the episodes before g."""
+    held = [r for r in rows if r.get("held_out_episodes")]
+    episodes = [float(r["total_episodes"] - r["evaluations"]) for r in held]
+    wall = [float(r["elapsed_s"] - r["seconds"]) for r in held]
+    return episodes, wall, _col(held, "held_out_mean"), _col(held, "held_out_ci95")
+
+
+def _held_out_panel(ax, held: list[dict]) -> None:
+    import numpy as np
+
+    episodes, wall, m, ci = (np.array(v) for v in held_out_curve(held))
+    ax.fill_between(episodes, m - ci, m + ci, alpha=0.2, color="tab:green")
+    ax.plot(episodes, m, "o-", color="tab:green", markersize=3,
+            label=f"CMA mean, held-out ({held[-1]['held_out_episodes']} full episodes)")
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("held-out return")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    top = ax.secondary_xaxis("top", functions=(
+        lambda e: np.interp(e, episodes, wall / 60), lambda w: np.interp(w, wall / 60, episodes)))
+    top.set_xlabel("wall-clock minutes of evolution")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -44,7 +44,6 @@ from dualm.common.wire import (
     RejectCounter,
     ResultBatch,
     RunInfo,
-    Task,
     TaskBatch,
     TaskKey,
     TaskRequest,
@@ -65,7 +64,8 @@ from dualm.coordinator.checkpoint import (
     save_checkpoint,
 )
 from dualm.coordinator.dispatch import DispatchConfig, Dispatcher, Outcome
-from dualm.coordinator.evolution import Evolution, episode_seeds
+from dualm.coordinator.evolution import Evolution
+from dualm.coordinator.generation import Generation
 
 log = logging.getLogger("dualm.coordinator")
 
@@ -173,18 +173,15 @@ class Coordinator:
         self._boundary_state = evolution.state_bytes()
         self._gen_seconds: list[float] = []
         self._busy = 0.0
-        self._population: np.ndarray | None = None
-        self._seeds: list[int] = []
-        self._returns = np.zeros((0, 0))
-        self._steps = np.zeros((0, 0), np.int64)
-        self._got = np.zeros((0, 0), bool)
+        self._gen: Generation | None = None
         self._t_gen = 0.0
         self.summaries: list[GenerationSummary] = []
         self._info = RunInfo(
             run=cfg.run, coordinator_id=self.coordinator_id, bundle_sha256=bundle_sha256,
             bundle_size=len(bundle_bytes), policy_kind=cfg.policy.kind,
             policy_hidden=cfg.policy.hidden, n_params=n_params, popsize=cfg.evolution.popsize,
-            episodes=cfg.evolution.episodes, max_episode_steps=cfg.max_episode_steps,
+            episodes=cfg.evolution.episodes, policy_standardise=cfg.policy.standardise_inputs,
+            max_episode_steps=cfg.max_episode_steps,
             early_stop_steps=cfg.early_stop_steps,
         )
         self._info_bytes = encode(self._info)
@@ -344,8 +341,7 @@ class Coordinator:
 
     def _reply(self, query: Any, worker: str, keys: list[TaskKey], cancel: list[TaskKey],
                finished: bool = False) -> None:
-        pop = self._population
-        tasks = tuple(Task(g, c, e, self._seeds[e], pop[c]) for g, c, e in keys)
+        tasks = tuple(self._gen.task(k) for k in keys)
         batch = TaskBatch(run=self.cfg.run, generation=self.evo.generation, n_params=self.n_params,
                           tasks=tasks, cancel=tuple(cancel), finished=finished,
                           queued=self.dispatcher.queued)
@@ -375,16 +371,14 @@ class Coordinator:
             self._reply(p.query, p.worker, [], self.dispatcher.take_cancellations(p.worker))
 
     def _on_result_batch(self, batch: ResultBatch) -> None:
-        ev = self.cfg.evolution
+        gen = self._gen
         for r in batch.results:
-            if r.candidate >= ev.popsize or r.episode >= ev.episodes:
+            if gen is not None and r.generation == gen.index and not gen.is_task(r.key):
                 self.rejects.note("range", f"result for unknown task {r.key}")
                 continue
             outcome = self.dispatcher.complete(batch.worker_id, r.key)
-            if outcome is Outcome.ACCEPTED:
-                self._returns[r.candidate, r.episode] = r.episode_return
-                self._steps[r.candidate, r.episode] = r.steps
-                self._got[r.candidate, r.episode] = True
+            if outcome is Outcome.ACCEPTED and gen is not None:
+                gen.accept(r)
             elif outcome is Outcome.UNKNOWN:
                 self.rejects.note("range", f"result for unknown task {r.key}")
             elif outcome is Outcome.STALE and r.generation > (self.dispatcher.generation or 0):
@@ -394,23 +388,11 @@ class Coordinator:
 
     # -- generations -----------------------------------------------------------------------------
     def _begin_generation(self) -> None:
-        g = self.evo.generation
-        ev = self.cfg.evolution
-        self._population = self.evo.ask()
-        self._seeds = episode_seeds(ev.seed, g, ev.episodes)
-        self._returns = np.full((ev.popsize, ev.episodes), np.nan)
-        self._steps = np.zeros((ev.popsize, ev.episodes), np.int64)
-        self._got = np.zeros((ev.popsize, ev.episodes), bool)
-        keys = [(g, c, e) for c in range(ev.popsize) for e in range(ev.episodes)]
-        done = []
-        for key, (ret, steps) in self._partial.items():
-            if key[0] == g:
-                self._returns[key[1], key[2]] = ret
-                self._steps[key[1], key[2]] = steps
-                self._got[key[1], key[2]] = True
-                done.append(key)
+        mean = self.evo.mean  # before ask: the mean this generation's candidates are drawn around
+        self._gen = Generation(self.evo.generation, self.cfg.evolution, self.evo.ask(), mean)
+        done = self._gen.restore(self._partial)
         self._partial = {}
-        self.dispatcher.start_generation(g, keys, done)
+        self.dispatcher.start_generation(self._gen.index, self._gen.keys(), done)
         self._t_gen = time.monotonic()
         self._busy = 0.0
         self._serve_parked(self._t_gen)
@@ -429,10 +411,12 @@ class Coordinator:
         t0 = time.perf_counter()
         now = time.monotonic()
         seconds = now - self._t_gen
-        g = self.evo.generation
-        steps = int(self._steps.sum())
-        evaluations = int(self._steps.size)
-        stats = self.evo.tell(self._returns)
+        gen = self._gen
+        g = gen.index
+        steps = gen.training_steps()
+        evaluations = gen.training_episodes
+        stats = self.evo.tell(gen.training_returns())
+        held = gen.held_out_score()
         self._evaluations += evaluations
         self._gen_seconds.append(seconds)
         self._stop_reason = self._stop_condition()
@@ -447,7 +431,8 @@ class Coordinator:
             env_steps_per_s=steps / max(seconds, 1e-9), live_workers=len(self.live_workers),
             eta_s=eta, overhead_s=self._busy + (time.perf_counter() - t0),
             duplicates=st.duplicates + st.stale, rejected=sum(self._rejected_counts().values()),
-            reissued=st.reissued, final=self._stop_reason is not None,
+            reissued=st.reissued, total_episodes=self._evaluations, elapsed_s=self._elapsed(),
+            **_held_out_fields(held), final=self._stop_reason is not None,
             stop_reason=self._stop_reason or "", time=time.time(),
         )
         t1 = time.perf_counter()
@@ -460,12 +445,13 @@ class Coordinator:
             f.flush()
             os.fsync(f.fileno())
         self._write_checkpoint(partial=False, generation=g + 1)
+        _save_params(self.cfg.run_dir, "mean", self.evo.mean, g + 1)
         if self.evo.best_generation == g and self.evo.best_params is not None:
-            _save_npy(self.cfg.run_dir / "best_params.npy", self.evo.best_params)
+            _save_params(self.cfg.run_dir, "best", self.evo.best_params, g)
         self._publisher.put(encode(summary))
-        log.info("gen %d: best %.2f mean %.2f sigma %.4f | %.1f eval/s, %d workers",
+        log.info("gen %d: best %.2f mean %.2f sigma %.4f | %.1f eval/s, %d workers%s",
                  g, stats.best, stats.mean, stats.sigma, summary.evaluations_per_s,
-                 len(self.live_workers))
+                 len(self.live_workers), f" | held-out {held.mean:.2f}" if held else "")
         self._busy += time.perf_counter() - t1
 
     def _stop_condition(self) -> str | None:
@@ -480,22 +466,20 @@ class Coordinator:
             return "time_budget"
         return None
 
+    def _elapsed(self) -> float:
+        return self._elapsed_before + time.monotonic() - self._t_start
+
     def _write_checkpoint(self, partial: bool, generation: int | None = None) -> Path:
         """Boundary checkpoint (after tell), optionally with the current generation's results."""
-        got = {}
         if generation is None:
             generation = self.evo.generation
-        if partial:
-            g = self.evo.generation
-            for c, e in zip(*np.nonzero(self._got), strict=True):
-                got[(g, int(c), int(e))] = (float(self._returns[c, e]), int(self._steps[c, e]))
+        got = self._gen.partial() if partial and self._gen is not None else {}
         ckpt = Checkpoint(
             run=self.cfg.run, identity=self.identity.to_dict(), generation=generation,
             evolution_state=self._boundary_state, numpy_rng_state=np.random.get_state(),
             best_return=self.evo.best_return, best_params=self.evo.best_params,
             best_generation=self.evo.best_generation,
-            elapsed_s=self._elapsed_before + time.monotonic() - self._t_start,
-            evaluations=self._evaluations, partial=got,
+            elapsed_s=self._elapsed(), evaluations=self._evaluations, partial=got,
         )
         return save_checkpoint(self.cfg.run_dir, ckpt, self.cfg.keep_checkpoints)
 
@@ -532,7 +516,10 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         bundle_sha256=sha, n_params=n_params, policy_kind=cfg.policy.kind,
         policy_hidden=cfg.policy.hidden, popsize=ev.popsize, sigma0=float(ev.sigma0),
         episodes=ev.episodes, cma=ev.cma, seed=ev.seed, max_episode_steps=cfg.max_episode_steps,
-        early_stop_steps=cfg.early_stop_steps,
+        early_stop_steps=cfg.early_stop_steps, policy_standardise=cfg.policy.standardise_inputs,
+        init_scale=ev.init_scale, obstacle_starts=float(ev.obstacle_starts),
+        train_fall_penalty=float(ev.train_fall_penalty), held_out_every=ev.held_out_every,
+        held_out_episodes=ev.held_out_episodes,
     )
 
 
@@ -541,12 +528,25 @@ def _jsonable(summary: GenerationSummary) -> dict[str, Any]:
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
 
 
-def _save_npy(path: Path, arr: np.ndarray) -> None:
+def _held_out_fields(held) -> dict[str, Any]:
+    if held is None:
+        return {}
+    return {"held_out_episodes": held.episodes, "held_out_mean": held.mean,
+            "held_out_ci95": held.ci95, "held_out_fell": held.fell,
+            "held_out_distance": held.distance}
+
+
+def _save_params(run_dir: Path, name: str, params: np.ndarray, generation: int) -> None:
+    """``<name>_params.npy`` (what `dualm evaluate` scores) and its generation beside it.
+
+    ``mean`` is the CMA mean after ``generation`` generations; ``best`` the best candidate, found
+    in ``generation``."""
     import io
 
     buf = io.BytesIO()
-    np.save(buf, arr)
-    write_atomic(path, buf.getvalue())
+    np.save(buf, np.asarray(params))
+    write_atomic(run_dir / f"{name}_params.npy", buf.getvalue())
+    write_atomic(run_dir / f"{name}_params.json", json.dumps({"generation": generation}).encode())
 
 
 def _truncate_history(path: Path, generation: int) -> None:
@@ -583,7 +583,7 @@ def main(cfg: CoordinatorConfig, session: zenoh.Session | None = None,
     ``cfg.zenoh`` and closed at the end. ``on_ready(coordinator)`` is called once the run's keys
     are declared.
     """
-    from dualm.common.policy import policy_param_count
+    from dualm.common.policy import fan_in_scales, policy_param_count, policy_shape
 
     run_dir = cfg.run_dir
     existing = latest_checkpoint(run_dir)
@@ -595,6 +595,8 @@ def main(cfg: CoordinatorConfig, session: zenoh.Session | None = None,
         )
     data, sha, bundle = load_bundle_bytes(cfg.bundle)
     n_params = policy_param_count(cfg.policy, bundle)
+    stds = fan_in_scales(policy_shape(cfg.policy, bundle.preset)) \
+        if cfg.evolution.init_scale == "fan_in" else None
     del bundle
     identity = _identity(cfg, sha, n_params)
     resumed: Checkpoint | None = None
@@ -607,11 +609,13 @@ def main(cfg: CoordinatorConfig, session: zenoh.Session | None = None,
         log.info("resuming %s at generation %d (%d results of it kept)", run_dir,
                  resumed.generation, len(resumed.partial))
     else:
-        evolution = Evolution(n_params, cfg.evolution)
+        evolution = Evolution(n_params, cfg.evolution, stds)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_atomic(run_dir / "run.json", json.dumps(
         {"run": cfg.run, "bundle": str(cfg.bundle), "identity": identity.to_dict(),
-         "evolution": asdict(cfg.evolution), "target_return": cfg.target_return,
+         "evolution": asdict(cfg.evolution), "policy": asdict(cfg.policy),
+         "max_episode_steps": cfg.max_episode_steps, "early_stop_steps": cfg.early_stop_steps,
+         "target_return": cfg.target_return,
          "time_budget": cfg.time_budget, "started": time.time(), "resumed": resumed is not None},
         indent=2).encode())
     own = session is None
@@ -636,6 +640,24 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
                         help="zenoh JSON5 config (deploy/*.json5); --listen/--connect override it")
 
 
+LEARNING_FLAGS = {
+    "init_scale": ("--init-scale", str, ("uniform", "fan_in")),
+    "obstacle_starts": ("--obstacle-starts", float, None),
+    "train_fall_penalty": ("--train-fall-penalty", float, None),
+    "held_out_every": ("--held-out-every", int, None),
+    "held_out_episodes": ("--held-out-episodes", int, None),
+}
+"""EvolutionConfig fields of the learning study, as flags (``[evolution]`` in the preset)."""
+
+
+def add_learning_arguments(parser: argparse.ArgumentParser) -> None:
+    for name, (flag, typ, choices) in LEARNING_FLAGS.items():
+        parser.add_argument(flag, type=typ, choices=choices, default=None,
+                            help=f"override evolution.{name} of the preset")
+    parser.add_argument("--standardise-inputs", choices=("on", "off"), default=None,
+                        help="override policy.standardise_inputs of the preset")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from dualm.common.cli import add_config_arguments
 
@@ -654,6 +676,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-budget", type=float, metavar="SECONDS")
     parser.add_argument("--max-episode-steps", type=int)
     parser.add_argument("--early-stop-steps", type=int)
+    add_learning_arguments(parser)
     parser.add_argument("--lease-timeout", type=float, default=DispatchConfig.lease_timeout,
                         help="seconds before a held task is handed out again")
     parser.add_argument("--max-copies", type=int, default=DispatchConfig.max_copies,
@@ -682,10 +705,12 @@ def config_from_args(args: argparse.Namespace) -> CoordinatorConfig:
         from dualm.common.bundle import load_bundle
 
         preset = load_bundle(args.bundle).preset if Path(args.bundle).is_file() else resolve()
-    over = {k: getattr(args, k) for k in ("popsize", "sigma0", "episodes", "generations", "seed", "cma")
-            if getattr(args, k) is not None}
+    names = ("popsize", "sigma0", "episodes", "generations", "seed", "cma", *LEARNING_FLAGS)
+    over = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
     evolution = replace(preset.evolution, **over)
     policy = replace(preset.policy, kind=args.policy) if args.policy else preset.policy
+    if args.standardise_inputs is not None:
+        policy = replace(policy, standardise_inputs=args.standardise_inputs == "on")
     return CoordinatorConfig(
         bundle=args.bundle, run=run, runs_dir=runs_dir, evolution=evolution, policy=policy,
         target_return=args.target_return, time_budget=args.time_budget,

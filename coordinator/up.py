@@ -175,13 +175,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         parser.add_argument(flag, type=typ, default=None)
     parser.add_argument("--cma", choices=("full", "sep"))
     parser.add_argument("--policy", choices=("dualm", "so"))
+    from dualm.coordinator.service import add_learning_arguments
+
+    add_learning_arguments(parser)
     parser.add_argument("--resume", action="store_true", help="continue the run's last checkpoint")
 
 
 def run(args: argparse.Namespace) -> int:
     extra: list[str] = []
+    from dualm.coordinator.service import LEARNING_FLAGS
+
     for name in ("popsize", "sigma0", "episodes", "generations", "seed", "target_return",
-                 "time_budget", "max_episode_steps", "early_stop_steps", "cma", "policy"):
+                 "time_budget", "max_episode_steps", "early_stop_steps", "cma", "policy",
+                 *LEARNING_FLAGS, "standardise_inputs"):
         v = getattr(args, name)
         if v is not None:
             extra += [f"--{name.replace('_', '-')}", str(v)]

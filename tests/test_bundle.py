@@ -58,7 +58,7 @@ def test_hash_depends_on_content_only():
     a, b = build_untrained_bundle(fast, seed=0), build_untrained_bundle(fast, seed=1)
     assert a.sha256 != b.sha256
     assert a.sha256 == build_untrained_bundle(fast, seed=0).sha256  # same seed, same bundle
-    data = bundle_to_bytes(a.preset, a.vae, a.state_model, a.obs_model, a.provenance)
+    data = bundle_to_bytes(a.preset, a.networks, a.provenance)
     assert bundle_from_bytes(data).sha256 == a.sha256
 
 

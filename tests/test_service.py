@@ -298,17 +298,17 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(
     keys = wire.Keys("bad")
 
     def results(rows, run="bad", **over):
-        return msgpack.packb({"kind": "result_batch", "version": 1, "run": run,
+        return msgpack.packb({"kind": "result_batch", "version": wire.SCHEMA_VERSION, "run": run,
                               "worker_id": "intruder", "results": rows, **over})
 
     junk = {
         "malformed": [b"\xc1 not msgpack", msgpack.packb([1, 2]), results([[0, 0, 0, 1.0]])],
         "oversized": [b"\x00" * (wire.SIZE_LIMITS["result_batch"] + 1)],
-        "nonfinite": [results([[0, c, 0, float("nan"), 60] for c in range(6)])],
-        "run": [results([[0, 0, 0, 99.0, 60]], run="other")],
-        "stale": [results([[50, 0, 0, 99.0, 60]])],
-        "range": [results([[0, 99, 0, 99.0, 60]])],
-        "version": [results([[0, 0, 0, 99.0, 60]], version=2)],
+        "nonfinite": [results([[0, c, 0, float("nan"), 60, False, 0.0] for c in range(6)])],
+        "run": [results([[0, 0, 0, 99.0, 60, False, 0.0]], run="other")],
+        "stale": [results([[50, 0, 0, 99.0, 60, False, 0.0]])],
+        "range": [results([[0, 99, 0, 99.0, 60, False, 0.0]])],
+        "version": [results([[0, 0, 0, 99.0, 60, False, 0.0]], version=wire.SCHEMA_VERSION + 1)],
     }
     with open_session(ZenohConfig(mode="client", connect=(fleet,))) as s:
         for payloads in junk.values():
@@ -316,7 +316,8 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(
                 s.put(keys.results, p)
         # bad task queries: garbage, wrong run, wrong-length request; none may get tasks
         for payload in (b"garbage", wire.encode(wire.TaskRequest("other", "intruder", 4)),
-                        msgpack.packb({"kind": "task_request", "version": 1, "run": "bad"})):
+                        msgpack.packb({"kind": "task_request", "version": wire.SCHEMA_VERSION,
+                                       "run": "bad"})):
             replies = list(s.get(keys.tasks, payload=payload, timeout=2.0))
             assert not [r for r in replies if r.ok is not None]
         out = ct.result()

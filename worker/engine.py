@@ -22,6 +22,7 @@ and who shares its block; ``tests/test_engine.py`` checks this bit for bit.
 
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
@@ -47,6 +48,12 @@ class EpisodeTask:
     """float32[n_params] policy parameters."""
     seed: int
     """Episode seed: terrain and the walker's initial push."""
+    start: str = "pad"
+    """Where the walker starts: ``pad`` (the course's start) or ``obstacle`` (on the grass just
+    before an obstacle drawn from the seed; see ``DualMWalker.reset``)."""
+    full: bool = False
+    """A full episode (held-out evaluation): the env's own step limit, no early stop and no
+    training cap, whatever the engine's settings."""
 
 
 @dataclass(frozen=True)
@@ -55,6 +62,10 @@ class EpisodeResult:
     episode_return: float
     steps: int
     fell: bool = False
+    start_x: float = 0.0
+    """Hull x (world units) at the start."""
+    max_x: float = 0.0
+    """Furthest hull x reached."""
 
 
 class Evaluation(NamedTuple):
@@ -67,12 +78,14 @@ class Evaluation(NamedTuple):
 class _Slot:
     """Book-keeping of the episode running in one slot (the tensors live in the engine)."""
 
-    __slots__ = ("task", "episode_return", "steps", "best_x", "stalled")
+    __slots__ = ("task", "episode_return", "steps", "start_x", "max_x", "best_x", "stalled")
 
     def __init__(self, task: EpisodeTask, x0: float):
         self.task = task
         self.episode_return = 0.0
         self.steps = 0
+        self.start_x = x0
+        self.max_x = x0
         self.best_x = x0
         self.stalled = 0
 
@@ -91,7 +104,9 @@ class RolloutEngine:
         slots: int = 8,
         early_stop_steps: int | None = None,
         max_episode_steps: int | None = None,
+        render: bool = False,
     ):
+        """``render``: the envs also draw gymnasium's colour view (``envs[i].render()``), for videos."""
         if slots < 1:
             raise ValueError(f"slots must be at least 1, got {slots}")
         if early_stop_steps is not None and early_stop_steps < 1:
@@ -99,12 +114,15 @@ class RolloutEngine:
         torch.set_num_threads(1)
         preset = bundle.preset
         self.bundle = bundle
-        self.shape = policy_shape(policy or preset.policy, preset)
+        policy = policy or preset.policy
+        self.shape = policy_shape(policy, preset)
+        self.standardise = policy.standardise_inputs
         self.early_stop_steps = early_stop_steps
+        # The envs keep the preset's limit (full episodes); the training cap is the engine's.
+        self.max_episode_steps = max_episode_steps
         env_cfg = preset.env
-        if max_episode_steps is not None:
-            env_cfg = type(env_cfg)(**{**env_cfg.__dict__, "max_episode_steps": max_episode_steps})
-        self.envs: list[DualMWalker] = [make_env(env_cfg) for _ in range(slots)]
+        mode = "rgb_array" if render else None
+        self.envs: list[DualMWalker] = [make_env(env_cfg, mode) for _ in range(slots)]
         rows = -(-slots // KERNEL_BATCH) * KERNEL_BATCH
         h, w = env_cfg.image_shape
         # numpy arrays the envs write into, with torch views on the same memory.
@@ -133,6 +151,13 @@ class RolloutEngine:
     def live(self) -> int:
         return len(self._slots) - self.free_slots
 
+    def partial_return(self, row: int) -> float:
+        """Return so far of the episode running in slot ``row``."""
+        slot = self._slots[row]
+        if slot is None:
+            raise ValueError(f"slot {row} is idle")
+        return slot.episode_return
+
     @property
     def running(self) -> list[Hashable]:
         """Task ids of the episodes in flight."""
@@ -148,7 +173,8 @@ class RolloutEngine:
             row = self._slots.index(None)
         elif self._slots[row] is not None:
             raise ValueError(f"slot {row} is busy")
-        return self._start(row, EpisodeTask(task.task_id, params, int(task.seed)))
+        return self._start(row, EpisodeTask(task.task_id, params, int(task.seed), task.start,
+                                            task.full))
 
     def cancel(self, task_ids) -> int:
         """Abandon the episodes of ``task_ids`` (a backup someone else finished, a closed
@@ -161,7 +187,7 @@ class RolloutEngine:
 
     def _start(self, row: int, task: EpisodeTask) -> int:
         env = self.envs[row]
-        obs, _ = env.reset(seed=task.seed)
+        obs, _ = env.reset(seed=task.seed, options={"start": task.start})
         self._state[row] = obs["state"]
         self._image[row] = obs["image"]
         for t in (self._h_sm, self._c_sm, self._h_om, self._c_om):
@@ -194,6 +220,8 @@ class RolloutEngine:
                 x = torch.cat([s, z, self._h_sm[rows], self._h_om[rows]], dim=1)
             else:
                 x = torch.cat([s, z], dim=1)
+            if self.standardise:
+                x = b.policy_inputs(x)
             a = self._weights.forward(x, rows)
             if self.shape.uses_hidden_states:
                 # The hidden states the policy sees at t+1 summarise (s, z, a) up to t (Fig. 2).
@@ -211,20 +239,25 @@ class RolloutEngine:
         slot.steps += 1
         self._state[row] = obs["state"]
         self._image[row] = obs["image"]
-        if self.early_stop_steps is not None and not (terminated or truncated):
-            truncated = self._stalled(slot, info["hull_x"])
+        stalled = self._progress(slot, info["hull_x"])
+        if not (terminated or truncated or slot.task.full):
+            cap = self.max_episode_steps
+            truncated = stalled or (cap is not None and slot.steps >= cap)
         if not (terminated or truncated):
             return None
         self._slots[row] = None
-        return EpisodeResult(slot.task.task_id, slot.episode_return, slot.steps, bool(info["fell"]))
+        return EpisodeResult(slot.task.task_id, slot.episode_return, slot.steps, bool(info["fell"]),
+                             slot.start_x, slot.max_x)
 
-    def _stalled(self, slot: _Slot, x: float) -> bool:
-        """Early stop: no new forward progress (beyond 1 cm) for ``early_stop_steps`` steps."""
+    def _progress(self, slot: _Slot, x: float) -> bool:
+        """Track the furthest x; True when the early-stop rule fires: no new forward progress
+        (beyond 1 cm) for ``early_stop_steps`` steps."""
+        slot.max_x = max(slot.max_x, x)
         if x > slot.best_x + 0.01:
             slot.best_x, slot.stalled = x, 0
         else:
             slot.stalled += 1
-        return slot.stalled >= self.early_stop_steps
+        return self.early_stop_steps is not None and slot.stalled >= self.early_stop_steps
 
     def run(self, tasks: Sequence[EpisodeTask]) -> list[EpisodeResult]:
         """Run all ``tasks`` to completion with continuous batching; results in task order."""
@@ -235,9 +268,9 @@ class RolloutEngine:
         while pending or self.live:
             while pending and self.free_slots:
                 i, task = pending.popleft()
-                self.submit(EpisodeTask(i, task.params, task.seed))
+                self.submit(dataclasses.replace(task, task_id=i))
             for r in self.step():
-                done[r.task_id] = EpisodeResult(tasks[r.task_id].task_id, r.episode_return, r.steps, r.fell)
+                done[r.task_id] = dataclasses.replace(r, task_id=tasks[r.task_id].task_id)
         return done  # type: ignore[return-value]
 
 

@@ -258,7 +258,8 @@ class Worker:
         from dualm.common.config import PolicyConfig
         from dualm.worker.engine import RolloutEngine
 
-        policy = PolicyConfig(kind=info.policy_kind, hidden=info.policy_hidden)
+        policy = PolicyConfig(kind=info.policy_kind, hidden=info.policy_hidden,
+                              standardise_inputs=info.policy_standardise)
         engine = RolloutEngine(bundle, policy, slots=self.cfg.slots,
                                early_stop_steps=info.early_stop_steps,
                                max_episode_steps=info.max_episode_steps)
@@ -373,7 +374,7 @@ class _RunLoop:
         while self.buffer and self.engine.free_slots:
             t = self.buffer.popleft()
             try:
-                self.engine.submit(EpisodeTask(t.key, t.params, t.seed))
+                self.engine.submit(EpisodeTask(t.key, t.params, t.seed, t.start, t.full))
             except ValueError as exc:  # the engine's own check of the parameter vector
                 self.w.rejects.note("params", f"task {t.key}: {exc}")
 
@@ -400,7 +401,8 @@ class _RunLoop:
         if not finished:
             return
         results = tuple(
-            Result(*r.task_id, episode_return=r.episode_return, steps=r.steps)
+            Result(*r.task_id, episode_return=r.episode_return, steps=r.steps, fell=r.fell,
+                   distance=r.max_x - r.start_x)
             for r in finished
             if r.task_id[0] >= self.generation  # older generations are closed already
         )

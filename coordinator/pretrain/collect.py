@@ -52,9 +52,7 @@ from dualm.coordinator.pretrain.shards import (
     write_shard,
 )
 
-START_BEFORE = (0.6, 1.6)
-"""A random start lies this many world units (uniform range) before its obstacle: on the grass
-gap (2.3 to 4.2 units long), so the walker lands on flat ground with the obstacle in view."""
+START_BEFORE = env_module.START_BEFORE
 VIEW_WIDTH = env_module.VIEW_W / env_module.bw.SCALE
 """World units across the camera's view (600 px at 30 px per unit)."""
 VIEW_LEFT = VIEW_WIDTH / 5

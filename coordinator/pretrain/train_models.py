@@ -27,6 +27,7 @@ from dualm.common.bundle import ModelBundle, build_networks, load_bundle, now_ut
 from dualm.common.cli import add_config_arguments
 from dualm.common.config import Preset, TrainConfig, resolve
 from dualm.common.dual_models import DualModel, squared_error
+from dualm.common.policy_inputs import PolicyInputs
 from dualm.common.vae import VAE
 from dualm.coordinator.pretrain import override
 from dualm.coordinator.pretrain.shards import EpisodeDataset, open_dataset, split_episodes
@@ -151,6 +152,31 @@ def train_epoch(model: DualModel, opt, w: Windows, batch_size: int, rng) -> floa
     return total / int(w.mask.sum())
 
 
+def hidden_states_seen(model: DualModel, values: np.ndarray, ds: EpisodeDataset,
+                       episodes: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """(x_t [N, n_x], h_t [N, hidden]) at every step t of ``episodes``, as the policy sees them.
+
+    h_0 = 0 and h_{t+1} = advance(x_t, a_t, h_t) (Fig. 2), i.e. the LSTM's output at t - 1.
+    """
+    longest = int(ds.episode_lengths[episodes].max())
+    w = make_windows(values, ds, episodes, longest, longest)  # one window per episode, from t = 0
+    with torch.inference_mode():
+        out, _ = model.lstm(model._inputs(w.x, w.a))
+    h = torch.cat([torch.zeros_like(out[:, :1]), out[:, :-1]], dim=1)
+    return w.x[w.mask], h[w.mask]
+
+
+def measure_policy_inputs(state_model: DualModel, obs_model: DualModel, states: np.ndarray,
+                          z: np.ndarray, ds: EpisodeDataset, episodes: np.ndarray) -> PolicyInputs:
+    """Mean and std of (s, z, h_sm, h_om) over the steps of the training episodes."""
+    s, h_sm = hidden_states_seen(state_model, states, ds, episodes)
+    z_t, h_om = hidden_states_seen(obs_model, z, ds, episodes)
+    x = torch.cat([s, z_t, h_sm, h_om], dim=1)
+    inputs = PolicyInputs(x.shape[1])
+    inputs.fit(x)
+    return inputs
+
+
 def load_vae_bundle(path: Path, preset: Preset) -> ModelBundle:
     vae_bundle = load_bundle(path)
     for section in ("env", "vae"):
@@ -170,7 +196,7 @@ def main(job: TrainModelsJob) -> dict:
     check_dataset(ds, job.preset)
     train_eps, val_eps = split_episodes(ds.n_episodes, cfg.val_fraction, cfg.seed)
     torch.manual_seed(cfg.seed)
-    _, state_model, obs_model = build_networks(job.preset)  # the fresh VAE is not used
+    _, state_model, obs_model, _ = build_networks(job.preset)  # the fresh VAE is not used
     z = encode_frames(vae_bundle.vae, ds, job.progress)
     started = now_utc()
     records = {}
@@ -182,11 +208,14 @@ def main(job: TrainModelsJob) -> dict:
         print(f"{name}: validation loss {r['val_loss']:.5f} vs 'next = current' "
               f"{r['baseline_val_loss']:.5f} (best epoch {r['best_epoch']}/{cfg.model_epochs})"
               + ("" if r["beats_baseline"] else "  WARNING: no better than the baseline"))
+    inputs = measure_policy_inputs(state_model, obs_model, ds.states, z, ds, train_eps)
     provenance = dict(vae_bundle.provenance)
     provenance.update(stage="complete", trained=True, created=now_utc(), vae_bundle_sha256=vae_bundle.sha256)
     for name, r in records.items():
         provenance[name] = {**r, "seed": cfg.seed, "started": started, "finished": now_utc()}
-    save_bundle(job.preset, vae_bundle.vae, state_model, obs_model, provenance, job.out)
+    provenance["policy_inputs"] = {"steps": int(ds.episode_lengths[train_eps].sum()),
+                                   "mean": inputs.shift.tolist(), "std": inputs.scale.tolist()}
+    save_bundle(job.preset, (vae_bundle.vae, state_model, obs_model, inputs), provenance, job.out)
     return provenance
 
 

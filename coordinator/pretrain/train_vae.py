@@ -100,7 +100,8 @@ def main(job: TrainVAEJob) -> dict:
     val_rows = np.sort(rng.choice(val_rows, min(cfg.vae_val_frames, len(val_rows)), replace=False))
     per_epoch = min(cfg.vae_frames_per_epoch or len(train_rows), len(train_rows))
     torch.manual_seed(cfg.seed)
-    vae, state_model, obs_model = build_networks(job.preset)
+    nets = build_networks(job.preset)
+    vae = nets[0]
     opt = torch.optim.Adam(vae.parameters(), lr=cfg.vae_lr)
     record = {
         "seed": cfg.seed, "started": now_utc(), "epochs": cfg.vae_epochs, "frames_per_epoch": per_epoch,
@@ -122,13 +123,13 @@ def main(job: TrainVAEJob) -> dict:
         if val["loss"] < record["best_val_loss"]:
             record.update(best_val_loss=val["loss"], best_epoch=epoch, best_val=val)
             best = copy.deepcopy(vae.state_dict())
-            save_bundle(job.preset, vae, state_model, obs_model, provenance, job.out)  # crash-safe
+            save_bundle(job.preset, nets, provenance, job.out)  # crash-safe
     if "best_epoch" not in record:
         raise ValueError(f"VAE training diverged: validation loss {val['loss']} in every epoch")
     # Written once more so the bundle holds the whole history (Fig. 3), with the best weights.
     vae.load_state_dict(best)
     record["finished"] = now_utc()
-    save_bundle(job.preset, vae, state_model, obs_model, provenance, job.out)
+    save_bundle(job.preset, nets, provenance, job.out)
     return record
 
 

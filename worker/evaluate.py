@@ -1,0 +1,317 @@
+"""`dualm evaluate`: how well a policy walks, on held-out terrains (never on training returns).
+
+The candidates' training returns are selection-biased (the best of a generation won on the two
+terrains it was picked on) and early-stopped, so learning is judged here instead: full episodes
+(the env's 2,000-step limit, no early stop, start pad) on terrain seeds from the held-out stream,
+which evolution never draws from (``common/seeds.py``), or on the seeds of ``--seed-file``.
+
+``dualm evaluate RUN_DIR`` scores the run's current CMA mean and its best-so-far candidate;
+``--params FILE.npy --bundle B`` scores a bare parameter vector. Episodes are batched through the
+rollout engine and spread over ``--workers`` processes; a return depends only on (bundle,
+parameters, seed), so the numbers do not depend on the worker count.
+
+Reported per policy: mean return with a 95% confidence interval, median and quartiles, the share
+of episodes that fell and that reached the end of the course, the mean distance walked, and per
+obstacle kind the pass rate: of the obstacles the walker reached, the share it got past.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import sys
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dualm.common.config import PolicyConfig
+from dualm.common.seeds import held_out_seeds
+
+EVAL_EPISODES = 64
+REACH_MARGIN = 0.5
+"""An obstacle counts as reached once the hull came within this many world units of its start."""
+PASS_MARGIN = 0.5
+"""... and as passed once the hull got this far beyond its end (onto the grass after it)."""
+OBSTACLE_KINDS = ("stairs_up", "stairs_down", "pit", "stump")
+
+
+@dataclass(frozen=True)
+class PolicyToScore:
+    """One parameter vector and what it is called in the report."""
+
+    name: str
+    params: np.ndarray = field(repr=False)
+    generation: int | None = None
+    """Generation the vector comes from, where known."""
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """What one `dualm evaluate` run scores, on which terrains, how."""
+
+    bundle: str
+    """Model bundle the policies run with."""
+    policy: PolicyConfig
+    """The policy network (kind, hidden width, input standardisation)."""
+    policies: tuple[PolicyToScore, ...]
+    """The parameter vectors to score."""
+    seeds: tuple[int, ...]
+    """Terrain seeds (the held-out stream unless ``--seed-file``)."""
+    workers: int = 1
+    """Processes the episodes are spread over."""
+    slots: int = 16
+    """Episodes in lockstep per process."""
+
+
+# ------------------------------------------------------------------------------------ episodes
+def _run_share(args: tuple[str, PolicyConfig, np.ndarray, list[int], int]) -> list[dict]:
+    """One process's share of the episodes: [(return, steps, fell, start_x, max_x)] as dicts."""
+    from dualm.common.bundle import load_bundle
+    from dualm.worker.engine import EpisodeTask, RolloutEngine
+
+    bundle_path, policy, params, seeds, slots = args
+    bundle = load_bundle(bundle_path)
+    engine = RolloutEngine(bundle, policy, slots=min(slots, max(len(seeds), 1)))
+    tasks = [EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)]
+    return [{"return": r.episode_return, "steps": r.steps, "fell": r.fell, "start_x": r.start_x,
+             "max_x": r.max_x} for r in engine.run(tasks)]
+
+
+def run_episodes(bundle: str, policy: PolicyConfig, params: np.ndarray, seeds: Sequence[int],
+                 workers: int = 1, slots: int = 16) -> list[dict]:
+    """Full held-out episodes of one policy, in seed order, spread over ``workers`` processes."""
+    seeds = [int(s) for s in seeds]
+    shares = [seeds[i::workers] for i in range(workers)] if workers > 1 else [seeds]
+    jobs = [(bundle, policy, params, share, slots) for share in shares if share]
+    if len(jobs) == 1:
+        parts = [_run_share(jobs[0])]
+    else:
+        with mp.get_context("spawn").Pool(len(jobs)) as pool:
+            parts = pool.map(_run_share, jobs)
+    out: list[dict] = [{}] * len(seeds)
+    for w, part in enumerate(parts):
+        for j, row in enumerate(part):
+            out[w + j * len(jobs) if len(jobs) > 1 else j] = row
+    return out
+
+
+def course_of(env_cfg, seed: int):
+    """The obstacles of the course a seed gives (kind, start, end), without running it."""
+    from dualm.common.env import make_env
+
+    env = make_env(env_cfg)
+    env.reset(seed=int(seed))
+    course = env.obstacles
+    env.close()
+    return course
+
+
+# ------------------------------------------------------------------------------------- report
+def summarise(episodes: list[dict], courses: list[list], end_x: float) -> dict[str, Any]:
+    """The report's numbers for one policy from its episodes and their courses (same order)."""
+    r = np.array([e["return"] for e in episodes], np.float64)
+    n = len(r)
+    distance = np.array([e["max_x"] - e["start_x"] for e in episodes])
+    fell = np.array([e["fell"] for e in episodes], bool)
+    reached_end = np.array([e["max_x"] >= end_x and not e["fell"] for e in episodes], bool)
+    ci = 1.96 * r.std(ddof=1) / math.sqrt(n) if n > 1 else math.nan
+    q25, median, q75 = np.percentile(r, [25, 50, 75])
+    obstacles = {}
+    for kind in OBSTACLE_KINDS:
+        reached = passed = 0
+        for e, course in zip(episodes, courses, strict=True):
+            for o in course:
+                if o.kind != kind or o.start >= end_x:
+                    continue
+                if e["max_x"] >= o.start - REACH_MARGIN:
+                    reached += 1
+                    passed += int(e["max_x"] >= o.end + PASS_MARGIN)
+        if reached or any(o.kind == kind for c in courses for o in c):
+            obstacles[kind] = {"reached": reached, "passed": passed,
+                               "pass_rate": passed / reached if reached else None}
+    return {
+        "episodes": n, "mean": float(r.mean()), "ci95": float(ci), "std": float(r.std()),
+        "median": float(median), "q25": float(q25), "q75": float(q75),
+        "min": float(r.min()), "max": float(r.max()),
+        "fell": float(fell.mean()), "reached_end": float(reached_end.mean()),
+        "mean_distance": float(distance.mean()), "mean_steps": float(np.mean([e["steps"] for e in episodes])),
+        "obstacles": obstacles,
+    }
+
+
+def format_report(name: str, s: dict) -> str:
+    lines = [
+        f"{name}: held-out return {s['mean']:.2f} ± {s['ci95']:.2f} (95% CI, {s['episodes']} episodes)",
+        f"  median {s['median']:.2f}  quartiles [{s['q25']:.2f}, {s['q75']:.2f}]  range "
+        f"[{s['min']:.2f}, {s['max']:.2f}]",
+        f"  fell {100 * s['fell']:.0f}%  reached the end {100 * s['reached_end']:.0f}%  mean distance "
+        f"{s['mean_distance']:.2f}  mean steps {s['mean_steps']:.0f}",
+    ]
+    parts = [f"{k} {v['passed']}/{v['reached']}" + (f" ({100 * v['pass_rate']:.0f}%)" if v["reached"] else "")
+             for k, v in s["obstacles"].items()]
+    if parts:
+        lines.append("  obstacles passed/reached: " + ", ".join(parts))
+    return "\n".join(lines)
+
+
+def main(cfg: EvaluateConfig) -> dict[str, Any]:
+    """Score every policy of ``cfg``; returns the report (what ``--json`` prints)."""
+    from dualm.common.bundle import load_bundle
+    from dualm.common.env import END_X
+
+    preset = load_bundle(cfg.bundle).preset
+    courses = [course_of(preset.env, s) for s in cfg.seeds]
+    report: dict[str, Any] = {
+        "bundle": cfg.bundle, "policy": asdict(cfg.policy), "seeds": list(cfg.seeds),
+        "seed_stream": "held-out" if cfg.seeds == tuple(held_out_seeds(len(cfg.seeds))) else "file",
+        "policies": {},
+    }
+    for p in cfg.policies:
+        episodes = run_episodes(cfg.bundle, cfg.policy, p.params, cfg.seeds, cfg.workers, cfg.slots)
+        summary = summarise(episodes, courses, END_X)
+        report["policies"][p.name] = {"generation": p.generation, **summary,
+                                      "returns": [e["return"] for e in episodes]}
+    return report
+
+
+# ------------------------------------------------------------------------------------- inputs
+def read_seed_file(path: str | Path) -> tuple[int, ...]:
+    """One integer a line (blank lines and # comments ignored)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"seed file not found: {p}")
+    seeds = []
+    for i, line in enumerate(p.read_text().splitlines(), 1):
+        text = line.split("#", 1)[0].strip()
+        if not text:
+            continue
+        try:
+            seed = int(text)
+        except ValueError:
+            raise ValueError(f"{p} line {i}: not an integer seed: {text!r}") from None
+        if not 0 <= seed < 2**31:
+            raise ValueError(f"{p} line {i}: seed {seed} is outside [0, 2^31)")
+        seeds.append(seed)
+    if not seeds:
+        raise ValueError(f"{p} holds no seeds")
+    return tuple(seeds)
+
+
+def load_params(path: str | Path) -> np.ndarray:
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"parameter file not found: {p}")
+    try:
+        arr = np.load(p, allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise ValueError(f"{p} is not a .npy parameter vector ({exc})") from None
+    if arr.ndim != 1 or not np.issubdtype(arr.dtype, np.floating):
+        raise ValueError(f"{p}: a policy parameter vector is a 1-D float array, got "
+                         f"{arr.dtype} of shape {arr.shape}")
+    return arr
+
+
+def run_policies(run_dir: Path, which: Sequence[str]) -> tuple[str, PolicyConfig, list[PolicyToScore]]:
+    """(bundle path, policy config, vectors) of a run directory: the CMA mean and the best."""
+    meta_path = run_dir / "run.json"
+    if not meta_path.is_file():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no run.json)")
+    try:
+        meta = json.loads(meta_path.read_text())
+        policy = PolicyConfig(**meta["policy"])
+        bundle = str(meta["bundle"])
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"{meta_path} is not a readable run description ({exc})") from None
+    files = {"mean": "mean_params.npy", "best": "best_params.npy"}
+    found = []
+    for name in which:
+        path = run_dir / files[name]
+        if path.is_file():
+            found.append(PolicyToScore(name, load_params(path), _generation_of(run_dir, name)))
+    if not found:
+        raise FileNotFoundError(f"{run_dir} has no {' or '.join(files[w] for w in which)} yet")
+    return bundle, policy, found
+
+
+def _generation_of(run_dir: Path, name: str) -> int | None:
+    side = run_dir / f"{name}_params.json"
+    try:
+        return int(json.loads(side.read_text())["generation"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", nargs="?", help="run directory (scores its CMA mean and best)")
+    p.add_argument("--params", help="a bare policy parameter vector (.npy) instead of a run")
+    p.add_argument("--bundle", help="model bundle (required with --params; overrides the run's)")
+    p.add_argument("--policy", choices=("dualm", "so"), help="policy kind of --params "
+                   "(default: the bundle preset's)")
+    p.add_argument("--which", choices=("mean", "best", "both"), default="both",
+                   help="which of the run's vectors to score (default both)")
+    p.add_argument("--episodes", type=int, default=EVAL_EPISODES,
+                   help=f"held-out episodes per policy (default {EVAL_EPISODES})")
+    p.add_argument("--seed-file", help="terrain seeds to use instead (one integer a line)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="processes (default: one per core)")
+    p.add_argument("--json", nargs="?", const="-", metavar="FILE",
+                   help="write the report as JSON (to FILE, or stdout)")
+    p.add_argument("--video", metavar="OUT.mp4|OUT.gif",
+                   help="also record the first policy's first held-out episodes")
+    p.add_argument("--video-episodes", type=int, default=2)
+
+
+def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
+    from dualm.common.bundle import load_bundle
+
+    if args.episodes < 1 or args.workers < 1:
+        raise ValueError("--episodes and --workers must be at least 1")
+    if args.params:
+        if args.run_dir or not args.bundle:
+            raise ValueError("--params needs --bundle and no RUN_DIR")
+        bundle = args.bundle
+        policy = load_bundle(bundle).preset.policy
+        if args.policy:
+            policy = replace(policy, kind=args.policy)
+        policies = [PolicyToScore(Path(args.params).stem, load_params(args.params))]
+    elif args.run_dir:
+        which = ("mean", "best") if args.which == "both" else (args.which,)
+        bundle, policy, policies = run_policies(Path(args.run_dir), which)
+        bundle = args.bundle or bundle
+    else:
+        raise ValueError("give a RUN_DIR, or --params FILE.npy --bundle B")
+    if not Path(bundle).is_file():
+        raise FileNotFoundError(f"bundle not found: {bundle}")
+    seeds = read_seed_file(args.seed_file) if args.seed_file else tuple(held_out_seeds(args.episodes))
+    return EvaluateConfig(bundle=bundle, policy=policy, policies=tuple(policies), seeds=seeds,
+                          workers=min(args.workers, len(seeds)))
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    report = main(cfg)
+    for name, s in report["policies"].items():
+        gen = f" (generation {s['generation']})" if s.get("generation") is not None else ""
+        print(format_report(name + gen, s), file=sys.stderr if args.json == "-" else sys.stdout)
+    if args.json:
+        text = json.dumps(report, indent=2)
+        if args.json == "-":
+            print(text)
+        else:
+            from dualm.common.atomic import write_atomic
+
+            write_atomic(args.json, (text + "\n").encode())
+    if args.video:
+        from dualm.worker.video import record
+
+        first = cfg.policies[0]
+        path = record(cfg.bundle, cfg.policy, first.params, cfg.seeds[: args.video_episodes],
+                      args.video, title=first.name)
+        print(f"video: {path}")
+    return 0
