@@ -23,6 +23,7 @@ from dualm.common.bundle import (
     load_bundle,
 )
 from dualm.common.config import load_preset
+from dualm.common.policy_inputs import MIN_STD
 
 
 def outputs(b):
@@ -188,6 +189,13 @@ def test_cli_chain_collect_train_vae_train_models_figures(tmp_path):
     for name in ("state_model", "obs_model"):
         assert {"val_loss", "baseline_val_loss", "history"} <= set(p[name])
     assert len(p["vae"]["history"]) == 1 and p["vae"]["best_epoch"] == 1
+    # The policy's input standardisation is measured on the data and travels in the bundle.
+    inputs = b.policy_inputs
+    assert inputs.measured and inputs.n_in == 14 + 16 + 28 + 32
+    assert inputs.shift.tolist() == pytest.approx(p["policy_inputs"]["mean"])
+    assert inputs.scale.tolist() == pytest.approx(p["policy_inputs"]["std"])
+    assert float(inputs.scale.min()) >= MIN_STD
+    assert load_bundle(run / "bundle.pt").policy_inputs.shift.equal(inputs.shift)
     assert sorted(f.name for f in (run / "fig").iterdir()) == [
         "fig3_convergence.png", "fig4_preprocessing.png", "fig5_observation_model.png",
         "fig6_random_latents.png",
@@ -227,3 +235,33 @@ def test_cli_bad_inputs_are_one_line_errors(tmp_path):
         r = dualm(*args)
         assert r.returncode == 2, r.stderr
         assert fragment in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr
+
+
+def test_policy_inputs_round_trip_and_change_the_hash(tiny_bundle_path, tmp_path):
+    from dualm.common.policy_inputs import CLIP
+
+    b = load_bundle(tiny_bundle_path)
+    assert not b.policy_inputs.measured  # an untrained bundle feeds the policy raw inputs
+    x = torch.randn(200, b.policy_inputs.n_in) * 3 + 1
+    b.policy_inputs.fit(x)
+    b.save(tmp_path / "std.pt")
+    back = load_bundle(tmp_path / "std.pt")
+    assert back.sha256 != b.sha256  # the standardisation is part of the content hash
+    assert back.policy_inputs.shift.equal(b.policy_inputs.shift)
+    assert back.policy_inputs.scale.equal(b.policy_inputs.scale)
+    y = back.policy_inputs(x)
+    assert y.abs().max() <= CLIP and abs(float(y.mean())) < 0.1
+    assert back.policy_inputs(x[:, :30]).shape == (200, 30)  # the S-and-O policy's prefix
+
+
+def test_version_1_bundles_still_load_with_raw_inputs(tiny_bundle_path, tmp_path):
+    import io
+
+    payload = torch.load(io.BytesIO(tiny_bundle_path.read_bytes()), weights_only=True)
+    del payload["weights"]["policy_inputs"]
+    payload["format_version"] = 1
+    payload["sha256"] = bundle_module.content_sha256(payload["preset"], payload["provenance"],
+                                                     payload["weights"], version=1)
+    torch.save(payload, tmp_path / "v1.pt")
+    old = load_bundle(tmp_path / "v1.pt")
+    assert not old.policy_inputs.measured and old.sha256 == payload["sha256"]

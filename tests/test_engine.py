@@ -151,3 +151,35 @@ def test_cancel_frees_the_slot_and_drops_the_episode(bundle):
     while engine.live:
         results += engine.step()
     assert [r.task_id for r in results] == ["keep"]
+
+
+def test_full_tasks_ignore_the_training_cap_and_early_stop(bundle):
+    zero = np.zeros(candidates(bundle, 1).shape[1], np.float32)  # folds up and falls at ~118 steps
+    engine = RolloutEngine(bundle, slots=2, early_stop_steps=10, max_episode_steps=30)
+    capped, full = engine.run([EpisodeTask("t", zero, 3), EpisodeTask("f", zero, 3, full=True)])
+    assert capped.steps <= 30 and not capped.fell
+    assert full.steps > 30 and full.fell
+    assert full.max_x >= full.start_x and capped.max_x >= capped.start_x
+
+
+def test_obstacle_start_is_deterministic_and_starts_further_along(bundle):
+    params = candidates(bundle, 1, seed=4)[0]
+    engine = RolloutEngine(bundle, slots=2, max_episode_steps=STEPS)
+    a, b = engine.run([EpisodeTask("a", params, 21, "obstacle"), EpisodeTask("b", params, 21, "obstacle")])
+    pad = engine.run([EpisodeTask("p", params, 21)])[0]
+    assert a.episode_return == b.episode_return and a.start_x == b.start_x
+    assert a.start_x > pad.start_x
+
+
+def test_standardised_inputs_change_actions_but_not_determinism(bundle, tiny_bundle_path):
+    import dataclasses
+
+    b = load_bundle(tiny_bundle_path)
+    b.policy_inputs.fit(torch.randn(500, b.policy_inputs.n_in) * 0.3 + 0.2)
+    on = dataclasses.replace(b.preset.policy, standardise_inputs=True)
+    params = candidates(b, 3, seed=6)
+    raw = evaluate(b, params, [5], slots=3, max_episode_steps=STEPS)
+    std = evaluate(b, params, [5], slots=3, policy=on, max_episode_steps=STEPS)
+    again = evaluate(b, params[::-1], [5], slots=8, policy=on, max_episode_steps=STEPS)
+    assert not np.array_equal(raw.returns, std.returns)
+    assert np.array_equal(std.returns, again.returns[::-1])

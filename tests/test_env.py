@@ -9,6 +9,7 @@ from gymnasium.envs.box2d import bipedal_walker as bw
 from gymnasium.utils.env_checker import check_env
 
 import dualm.common  # noqa: F401  (registers DualMWalker-v0)
+from dualm.common import env as env_module
 from dualm.common.env import FALL_PENALTY, DualMWalker
 
 FAST = (64, 160)
@@ -212,3 +213,34 @@ def test_bad_arguments_raise_clear_value_errors(kwargs, match):
 def test_passes_gymnasium_env_checker():
     check_env(DualMWalker(image_shape=FAST), skip_render_check=True)
     check_env(DualMWalker(image_shape=FAST, render_mode="rgb_array").unwrapped)
+
+
+def test_obstacles_know_where_they_start_and_end():
+    env = DualMWalker(image_shape=(64, 160))
+    step = env_module.bw.TERRAIN_STEP
+    for seed in range(6):
+        env.reset(seed=seed)
+        obstacles = env.obstacles
+        assert [(o.kind, o.start) for o in obstacles] == env.course
+        for o, nxt in zip(obstacles, obstacles[1:]):
+            assert o.start < o.end < nxt.start  # grass between obstacles
+        for o in obstacles[:-1]:
+            width = round((o.end - o.start) / step)
+            # gymnasium's sizes: stairs of 3-4 steps x 4 terrain steps; pits of 3-4 plus 2 walls
+            assert width in ({12, 16} if o.kind.startswith("stairs") else {5, 6}), (o, width)
+
+
+def test_obstacle_start_lands_on_the_grass_before_an_obstacle():
+    env = DualMWalker(image_shape=(64, 160))
+    for seed in range(8):
+        obs, _ = env.reset(seed=seed, options={"start": "obstacle"})
+        x = env.hull_x
+        ahead = [o for o in env.obstacles if o.start > x]
+        lo, hi = env_module.START_BEFORE
+        assert ahead and lo - 0.3 <= ahead[0].start - x <= hi + 0.3, seed
+        again, _ = env.reset(seed=seed, options={"start": "obstacle"})
+        assert np.array_equal(obs["image"], again["image"])  # the seed picks the start
+        env.reset(seed=seed)
+        assert env.hull_x < x  # the pad start is before every obstacle start
+    with pytest.raises(ValueError, match="'pad' or 'obstacle'"):
+        env.reset(seed=0, options={"start": "middle"})

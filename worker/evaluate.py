@@ -67,6 +67,9 @@ class EvaluateConfig:
     """Processes the episodes are spread over."""
     slots: int = 16
     """Episodes in lockstep per process."""
+    baselines: bool = False
+    """Also score the random policy (uniform actions) and the zero policy (CMA-ES's x0, which
+    applies no torque: the walker folds up and falls). Standing still would score exactly 0."""
 
 
 # ------------------------------------------------------------------------------------ episodes
@@ -98,6 +101,27 @@ def run_episodes(bundle: str, policy: PolicyConfig, params: np.ndarray, seeds: S
     for w, part in enumerate(parts):
         for j, row in enumerate(part):
             out[w + j * len(jobs) if len(jobs) > 1 else j] = row
+    return out
+
+
+def random_action_episodes(env_cfg, seeds: Sequence[int]) -> list[dict]:
+    """The random-policy baseline: uniform actions in [-1, 1], seeded by the episode seed."""
+    from dualm.common.env import make_env
+
+    env = make_env(env_cfg)
+    out = []
+    for seed in seeds:
+        rng = np.random.default_rng(int(seed))
+        env.reset(seed=int(seed))
+        x0 = max_x = env.hull_x
+        total, steps, done, info = 0.0, 0, False, {"fell": False}
+        while not done:
+            _, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+            total, steps, max_x = total + reward, steps + 1, max(max_x, env.hull_x)
+            done = terminated or truncated
+        out.append({"return": total, "steps": steps, "fell": bool(info["fell"]), "start_x": x0,
+                    "max_x": max_x})
+    env.close()
     return out
 
 
@@ -172,12 +196,21 @@ def main(cfg: EvaluateConfig) -> dict[str, Any]:
         "seed_stream": "held-out" if cfg.seeds == tuple(held_out_seeds(len(cfg.seeds))) else "file",
         "policies": {},
     }
-    for p in cfg.policies:
+    scored = list(cfg.policies)
+    if cfg.baselines and scored:
+        scored.append(PolicyToScore("zero policy", np.zeros_like(scored[0].params)))
+    for p in scored:
         episodes = run_episodes(cfg.bundle, cfg.policy, p.params, cfg.seeds, cfg.workers, cfg.slots)
-        summary = summarise(episodes, courses, END_X)
-        report["policies"][p.name] = {"generation": p.generation, **summary,
-                                      "returns": [e["return"] for e in episodes]}
+        report["policies"][p.name] = _entry(p.generation, episodes, courses, END_X)
+    if cfg.baselines:
+        episodes = random_action_episodes(preset.env, cfg.seeds)
+        report["policies"]["random actions"] = _entry(None, episodes, courses, END_X)
     return report
+
+
+def _entry(generation, episodes, courses, end_x) -> dict:
+    return {"generation": generation, **summarise(episodes, courses, end_x),
+            "returns": [e["return"] for e in episodes]}
 
 
 # ------------------------------------------------------------------------------------- inputs
@@ -265,6 +298,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--video", metavar="OUT.mp4|OUT.gif",
                    help="also record the first policy's first held-out episodes")
     p.add_argument("--video-episodes", type=int, default=2)
+    p.add_argument("--baselines", action="store_true",
+                   help="also score the random policy and the zero policy (x0) on the same seeds")
 
 
 def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
@@ -290,7 +325,7 @@ def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
         raise FileNotFoundError(f"bundle not found: {bundle}")
     seeds = read_seed_file(args.seed_file) if args.seed_file else tuple(held_out_seeds(args.episodes))
     return EvaluateConfig(bundle=bundle, policy=policy, policies=tuple(policies), seeds=seeds,
-                          workers=min(args.workers, len(seeds)))
+                          workers=min(args.workers, len(seeds)), baselines=args.baselines)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -42,6 +42,8 @@ class PipelineJob:
     """Wall-clock budget of the evolution stage (0 skips it)."""
     evolve_workers: int = 2
     """Worker processes of the evolution stage (one per core)."""
+    held_out_episodes: int = 64
+    """Held-out episodes the final CMA mean is scored on after the evolution stage."""
 
     @property
     def vae_path(self) -> Path:
@@ -120,8 +122,29 @@ def _evolve(job: PipelineJob, provenance_sha: str) -> dict:
     plot = plot_main(PlotConfig(str(runs_dir / run)))
     best = max((row.get("best_so_far", row.get("best", float("-inf"))) for row in history),
                default=None)
+    held_out = _held_out(job, runs_dir / run)
     return {"run_dir": str(runs_dir / run), "generations": len(history), "best_return": best,
-            "plot": str(plot)}
+            "episodes": history[-1].get("total_episodes"), "plot": str(plot), "held_out": held_out}
+
+
+def _held_out(job: PipelineJob, run_dir: Path) -> dict:
+    """The walker as `dualm evaluate` sees it: the final CMA mean on held-out terrains, next to
+    the random and zero policies on the same terrains; written to ``RUN_DIR/evaluate.json``."""
+    from dualm.common.seeds import held_out_seeds
+    from dualm.worker import evaluate
+
+    bundle, policy, policies = evaluate.run_policies(run_dir, ("mean",))
+    cfg = evaluate.EvaluateConfig(bundle=bundle, policy=policy, policies=tuple(policies),
+                                  seeds=tuple(held_out_seeds(job.held_out_episodes)),
+                                  workers=job.evolve_workers, baselines=True)
+    print(f"[pipeline] scoring the CMA mean on {job.held_out_episodes} held-out terrains "
+          "(full episodes)")
+    report = evaluate.main(cfg)
+    write_json(run_dir / "evaluate.json", report)
+    for name, entry in report["policies"].items():
+        print(evaluate.format_report(name, entry))
+    return {name: {k: e[k] for k in ("mean", "ci95", "fell", "mean_distance")}
+            for name, e in report["policies"].items()}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -165,8 +188,14 @@ def run(args: argparse.Namespace) -> int:
     if s["evolution"]:
         e = s["evolution"]
         best = "none yet" if e["best_return"] is None else f"{e['best_return']:.2f}"
-        print(f"evolution: {e['generations']} generations, best mean return {best}; "
+        print(f"evolution: {e['generations']} generations, {e['episodes']} training episodes, "
+              f"best training return {best} (selection-biased: judge by held-out); "
               f"run {e['run_dir']} (continue: dualm up --bundle {s['bundle']} --runs-dir "
               f"{Path(e['run_dir']).parent} --run {Path(e['run_dir']).name} --resume); "
               f"plot: {e['plot']}")
+        h = e["held_out"]
+        print("held-out return (full episodes, terrains evolution never saw): CMA mean "
+              f"{h['mean']['mean']:.2f} ± {h['mean']['ci95']:.2f}; random actions "
+              f"{h['random actions']['mean']:.2f}; zero policy {h['zero policy']['mean']:.2f}; "
+              f"standing still would score 0 (details: {e['run_dir']}/evaluate.json)")
     return 0

@@ -1,0 +1,117 @@
+"""`dualm evaluate` on a tiny run made here: report fields, sane statistics, per-obstacle counts
+consistent with the courses, the seed-file path, worker-count independence; the held-out curve
+that a run records while it evolves."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dualm.common.config import load_preset
+from dualm.common.env import END_X
+from dualm.common.seeds import held_out_seeds
+from dualm.worker import evaluate
+
+CLI = [sys.executable, "-m", "dualm.common.cli"]
+
+
+def cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tiny_bundle_path, tmp_path_factory):
+    """Three generations of 4 candidates x 1 episode, the CMA mean scored on 2 held-out terrains
+    every generation."""
+    runs = tmp_path_factory.mktemp("runs")
+    out = cli("up", "--workers", "1", "--no-monitor", "--bundle", str(tiny_bundle_path),
+              "--runs-dir", str(runs), "--run", "ev", "--popsize", "4", "--episodes", "1",
+              "--generations", "3", "--max-episode-steps", "40", "--held-out-every", "1",
+              "--held-out-episodes", "2", "--sigma0", "0.5")
+    assert out.returncode == 0, out.stderr
+    return runs / "ev"
+
+
+def test_run_records_a_held_out_curve(tiny_run):
+    rows = [json.loads(line) for line in (tiny_run / "generations.jsonl").read_text().splitlines()]
+    assert [r["generation"] for r in rows] == [0, 1, 2]
+    assert all(r["held_out_episodes"] == 2 for r in rows)
+    assert all(np.isfinite(r["held_out_mean"]) and 0 <= r["held_out_fell"] <= 1 for r in rows)
+    assert [r["total_episodes"] for r in rows] == [4, 8, 12]  # held-out episodes are not training
+    assert json.loads((tiny_run / "mean_params.json").read_text())["generation"] == 3
+    from dualm.coordinator.plot import held_out_curve
+
+    episodes, wall, mean, _ = held_out_curve(rows)
+    assert episodes == [0.0, 4.0, 8.0] and mean == [r["held_out_mean"] for r in rows]
+    assert wall == sorted(wall)
+
+
+def test_evaluate_report_is_complete_and_consistent(tiny_run, tmp_path):
+    out = cli("evaluate", str(tiny_run), "--episodes", "6", "--workers", "2", "--json",
+              str(tmp_path / "e.json"))
+    assert out.returncode == 0, out.stderr
+    report = json.loads((tmp_path / "e.json").read_text())
+    assert report["seeds"] == held_out_seeds(6) and report["seed_stream"] == "held-out"
+    assert set(report["policies"]) == {"mean", "best"}
+    assert report["policies"]["mean"]["generation"] == 3
+    courses = [evaluate.course_of(load_preset("fast").env, s) for s in report["seeds"]]
+    for entry in report["policies"].values():
+        r = np.array(entry["returns"])
+        assert entry["episodes"] == len(r) == 6
+        assert entry["min"] <= entry["q25"] <= entry["median"] <= entry["q75"] <= entry["max"]
+        assert entry["mean"] == pytest.approx(r.mean()) and entry["ci95"] >= 0
+        assert entry["ci95"] == pytest.approx(1.96 * r.std(ddof=1) / np.sqrt(6))
+        assert 0 <= entry["fell"] <= 1 and 0 <= entry["reached_end"] <= 1
+        assert entry["mean_distance"] >= 0
+        for kind, c in entry["obstacles"].items():
+            on_course = sum(o.kind == kind and o.start < END_X for course in courses for o in course)
+            assert 0 <= c["passed"] <= c["reached"] <= on_course, kind
+    assert "held-out return" in out.stdout and "obstacles passed/reached" in out.stdout
+
+
+def test_evaluate_seed_file_and_worker_count_do_not_change_returns(tiny_run, tmp_path):
+    seeds = tmp_path / "seeds.txt"
+    seeds.write_text("# three terrains\n11\n\n12  # the second\n13\n")
+    runs = [cli("evaluate", str(tiny_run), "--which", "mean", "--seed-file", str(seeds),
+                "--workers", w, "--json") for w in ("1", "3")]
+    reports = [json.loads(r.stdout) for r in runs]
+    assert reports[0]["seeds"] == [11, 12, 13] and reports[0]["seed_stream"] == "file"
+    assert reports[0]["policies"]["mean"]["returns"] == reports[1]["policies"]["mean"]["returns"]
+
+
+def test_bare_params_baselines_and_bad_input(tiny_bundle_path, tmp_path):
+    params = tmp_path / "zero.npy"
+    np.save(params, np.zeros(3044, np.float32))
+    out = cli("evaluate", "--params", str(params), "--bundle", str(tiny_bundle_path),
+              "--episodes", "3", "--workers", "1", "--baselines", "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert set(report["policies"]) == {"zero", "zero policy", "random actions"}
+    assert report["policies"]["zero"]["returns"] == report["policies"]["zero policy"]["returns"]
+    for bad, message in (
+        (["--params", str(params)], "--params needs --bundle"),
+        (["--params", str(tmp_path / "missing.npy"), "--bundle", str(tiny_bundle_path)], "not found"),
+        ([str(tmp_path)], "not a run directory"),
+        (["--params", str(params), "--bundle", str(tiny_bundle_path), "--seed-file",
+          str(tmp_path / "none.txt")], "seed file not found"),
+    ):
+        out = cli("evaluate", *bad)
+        assert out.returncode == 2 and message in out.stderr, (bad, out.stderr)
+        assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_video_of_a_held_out_episode(tiny_bundle_path, tmp_path):
+    from dualm.common.bundle import load_bundle
+    from dualm.worker.video import record
+
+    bundle = load_bundle(tiny_bundle_path)
+    path = record(str(tiny_bundle_path), bundle.preset.policy, np.zeros(3044, np.float32),
+                  held_out_seeds(1), tmp_path / "walk.gif")
+    from PIL import Image
+
+    with Image.open(path) as im:
+        assert im.n_frames > 10 and im.size == (300, 200)

@@ -1,0 +1,81 @@
+"""One generation as data: hand-out order, task fields, fall-penalty swap, checkpoint partials,
+and the held-out score that never enters CMA-ES."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dualm.common.config import EvolutionConfig
+from dualm.common.policy import PolicyShape, fan_in_scales
+from dualm.common.seeds import held_out_seeds, is_held_out
+from dualm.common.wire import Result
+from dualm.coordinator.evolution import Evolution
+from dualm.coordinator.generation import Generation
+
+CFG = EvolutionConfig(popsize=4, episodes=2, held_out_every=3, held_out_episodes=3,
+                      obstacle_starts=0.5, train_fall_penalty=-2.0)
+
+
+def generation(index: int, cfg: EvolutionConfig = CFG) -> Generation:
+    pop = np.arange(cfg.popsize * 5, dtype=np.float32).reshape(cfg.popsize, 5)
+    return Generation(index, cfg, pop, np.full(5, 0.5))
+
+
+def test_held_out_tasks_come_first_every_k_generations():
+    g0, g1 = generation(0), generation(1)
+    assert g0.keys()[:3] == [(0, 4, 0), (0, 4, 1), (0, 4, 2)]
+    assert len(g0.keys()) == 4 * 2 + 3 and len(g1.keys()) == 4 * 2
+    held = g0.task((0, 4, 1))
+    assert held.full and held.start == "pad" and held.seed == held_out_seeds(3)[1]
+    assert np.array_equal(held.params, np.full(5, 0.5, np.float32))  # the CMA mean
+    train = [g0.task(k) for k in g0.keys()[3:]]
+    assert not any(t.full or is_held_out(t.seed) for t in train)
+    assert {t.start for t in train} == {"pad", "obstacle"}
+    assert g0.is_task((0, 4, 2)) and not g0.is_task((0, 4, 3)) and not g1.is_task((1, 4, 0))
+    assert not g0.is_task((1, 0, 0)) and not g0.is_task((0, 0, 2))
+
+
+def test_training_returns_swap_the_fall_penalty_and_ignore_held_out():
+    g = generation(0)
+    for c in range(4):
+        for e in range(2):
+            fell = c == 1 and e == 0
+            g.accept(Result(0, c, e, (-10.0 + 2.0) if fell else float(c), 50, fell, 2.0))
+    for e in range(3):
+        g.accept(Result(0, 4, e, 100.0 * (e + 1), 2000, e == 2, 30.0))
+    r = g.training_returns()
+    assert r.shape == (4, 2)
+    assert r[1, 0] == pytest.approx(2.0 - 2.0)  # progress 2, then the training penalty -2
+    assert r[2, 1] == 2.0 and g.training_steps() == 8 * 50
+    held = g.held_out_score()
+    assert held.episodes == 3 and held.mean == pytest.approx(200.0)
+    assert held.fell == pytest.approx(1 / 3) and held.distance == 30.0
+    assert held.ci95 == pytest.approx(1.96 * 100.0 / math.sqrt(3))
+    assert generation(1).held_out_score() is None
+
+
+def test_partial_results_survive_a_checkpoint_round_trip():
+    g = generation(3)
+    g.accept(Result(3, 2, 1, 1.25, 40, True, 0.5))
+    g.accept(Result(3, 4, 0, 7.0, 2000, False, 9.0))
+    partial = g.partial()
+    assert partial == {(3, 2, 1): (1.25, 40, True, 0.5), (3, 4, 0): (7.0, 2000, False, 9.0)}
+    again = generation(3)
+    assert sorted(again.restore({**partial, (2, 0, 0): (0.0, 1, False, 0.0)})) == sorted(partial)
+    assert again.partial() == partial
+
+
+def test_fan_in_scales_give_every_layer_unit_scale():
+    shape = PolicyShape("dualm", n_in=90, hidden=32)
+    s = fan_in_scales(shape)
+    assert s.shape == (shape.n_params,)
+    assert np.allclose(s[: 90 * 32 + 32], 1 / math.sqrt(90)) and np.allclose(s[-(4 * 32 + 4):], 1 / math.sqrt(32))
+    evo = Evolution(shape.n_params, EvolutionConfig(popsize=8, sigma0=1.0), stds=s)
+    pop = evo.ask()
+    assert pop[:, :2912].std() == pytest.approx(1 / math.sqrt(90), rel=0.05)
+    assert pop[:, 2912:].std() == pytest.approx(1 / math.sqrt(32), rel=0.1)
+    with pytest.raises(ValueError, match="stds must have"):
+        Evolution(shape.n_params, EvolutionConfig(popsize=8), stds=s[:-1])

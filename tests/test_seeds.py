@@ -1,0 +1,39 @@
+"""The training and held-out seed streams: disjoint by construction, deterministic, and the even
+spread of obstacle starts."""
+
+from __future__ import annotations
+
+from dualm.common.seeds import (
+    HELD_OUT_BIT,
+    episode_seeds,
+    episode_starts,
+    held_out_seeds,
+    is_held_out,
+)
+
+
+def test_held_out_seeds_never_overlap_the_training_stream():
+    held = set(held_out_seeds(1024))
+    assert len(held) == 1024 and all(is_held_out(s) for s in held)
+    for run_seed in (0, 1, 7, 12345):
+        for g in range(500):
+            seeds = episode_seeds(run_seed, g, 8)
+            assert not held.intersection(seeds), (run_seed, g)
+            assert not any(is_held_out(s) for s in seeds)
+            assert all(0 <= s < HELD_OUT_BIT for s in seeds)
+
+
+def test_streams_are_deterministic_and_prefix_stable():
+    assert held_out_seeds(64) == held_out_seeds(64)
+    assert held_out_seeds(64)[:16] == held_out_seeds(16)
+    assert episode_seeds(3, 9, 4)[:2] == episode_seeds(3, 9, 2)
+    assert all(0 <= s < 2**31 for s in held_out_seeds(64))
+
+
+def test_obstacle_starts_hit_the_share_evenly():
+    for frac, episodes in ((0.0, 2), (0.25, 1), (0.5, 2), (0.3, 4), (1.0, 3)):
+        starts = [k for g in range(100) for k in episode_starts(g, episodes, frac)]
+        n = starts.count("obstacle")
+        assert abs(n - frac * len(starts)) <= 1, (frac, episodes, n)
+        assert set(starts) <= {"pad", "obstacle"}
+    assert episode_starts(4, 2, 0.5) == episode_starts(4, 2, 0.5)
