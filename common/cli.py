@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-vae": ("dualm.coordinator.pretrain.train_vae", "train the VAE on the collected frames (Alg. 1 step 2)"),
     "train-models": ("dualm.coordinator.pretrain.train_models", "train the state and observation LSTMs (Alg. 1 step 3)"),
     "figures": ("dualm.coordinator.pretrain.figures", "draw the paper's Figs. 3-6 from a model bundle"),
+    "probe": ("dualm.coordinator.pretrain.probe", "linear probes: can z and h_om see the obstacle ahead?"),
     "pipeline": ("dualm.coordinator.pretrain.pipeline", "collect, train-vae, train-models, figures in one go"),
     "coordinator": ("dualm.coordinator.service", "run CMA-ES over Zenoh: hand out episodes, collect returns (Alg. 1 step 4)"),
     "worker": ("dualm.worker.service", "evaluate episodes for whatever run a coordinator offers"),

@@ -215,6 +215,8 @@ class EpisodeDataset:
     """int64 [E]: T_e."""
     episode_ids: np.ndarray
     """int64 [E]."""
+    episode_seeds: np.ndarray
+    """int64 [E]: the env reset seed of each episode (its course)."""
     episode_policies: np.ndarray
     """str [E]."""
     manifest: dict
@@ -318,6 +320,7 @@ def _load_cache(root: Path) -> EpisodeDataset:
         rewards=arrays["rewards"],
         episode_lengths=arrays["episode_lengths"],
         episode_ids=arrays["episode_ids"],
+        episode_seeds=arrays["episode_seeds"],
         episode_policies=arrays["episode_policies"],
         manifest=json.loads(manifest.read_text()) if manifest.is_file() else {},
     )
