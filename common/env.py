@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import Box2D
@@ -137,6 +138,50 @@ def _no_ray_cast(*_args) -> None:
     return None
 
 
+@dataclass(frozen=True)
+class _Course:
+    """Everything gymnasium's course generator made for one seed, to rebuild it without rerunning
+    it: the terrain profile, the static bodies' shapes in creation order, and the walker's RNG
+    state after the course and the clouds (so the initial push that follows is the same draw)."""
+
+    terrain_x: list
+    terrain_y: list
+    terrain_poly: list
+    bodies: list
+    """(kind, vertices, color1, color2) per static body, in gymnasium's creation order."""
+    course: list
+    course_ends: list
+    rng_state: dict
+
+
+class _CourseCache:
+    """Generated courses by (obstacle set, walker seed), shared by the envs of a process (LRU).
+
+    All candidates of a generation run the same episode seeds, and gymnasium's generator is pure
+    Python over 200 terrain steps (half of a reset): each course is generated once per process
+    and rebuilt from its geometry afterwards. The rebuilt world is created with the same calls in
+    the same order as gymnasium's, so the physics is bit-identical to a generated one.
+    """
+
+    def __init__(self, max_courses: int = 256):
+        self.max_courses = max_courses
+        self._courses: OrderedDict[Any, _Course] = OrderedDict()
+
+    def get(self, key) -> _Course | None:
+        course = self._courses.get(key)
+        if course is not None:
+            self._courses.move_to_end(key)
+        return course
+
+    def put(self, key, course: _Course) -> None:
+        self._courses[key] = course
+        while len(self._courses) > self.max_courses:
+            self._courses.popitem(last=False)
+
+
+_COURSES = _CourseCache()
+
+
 class _CourseWalker(bw.BipedalWalker):
     """gymnasium's walker whose hardcore course draws obstacles only from ``obstacles``."""
 
@@ -145,6 +190,8 @@ class _CourseWalker(bw.BipedalWalker):
         self.obstacles = obstacles
         self.course: list[tuple[str, float]] = []
         self.course_ends: list[float] = []
+        self._key: tuple | None = None
+        self._cached: _Course | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         # A fresh Box2D world per episode: a reused world keeps broad-phase state from the bodies
@@ -154,9 +201,14 @@ class _CourseWalker(bw.BipedalWalker):
         # The paper replaces the lidar with the camera image, so gymnasium's ten lidar ray casts
         # per step are skipped (a quarter of its step time); those values are not observed.
         self.world.RayCast = _no_ray_cast
+        self._key = None if seed is None else (self.obstacles, self.hardcore, int(seed))
+        self._cached = _COURSES.get(self._key) if self._key is not None else None
         return super().reset(seed=seed, options=options)
 
     def _generate_terrain(self, hardcore: bool) -> None:
+        if self._cached is not None:
+            self._rebuild(self._cached)
+            return
         real = self.np_random
         steer = _CourseRandom(real, self.obstacles, self)
         self._np_random = steer
@@ -167,6 +219,43 @@ class _CourseWalker(bw.BipedalWalker):
         self.course = steer.course
         # An obstacle still running at the end of the terrain ends with it.
         self.course_ends = steer.ends + [COURSE_LENGTH] * (len(steer.course) - len(steer.ends))
+
+    def _generate_clouds(self) -> None:
+        # Clouds are not drawn (they sit above the paper's crop); their draws still happen on a
+        # generated course, and a rebuilt one jumps the RNG to where they left it.
+        if self._cached is not None:
+            self.cloud_poly = []
+            self.np_random.bit_generator.state = self._cached.rng_state
+            return
+        super()._generate_clouds()
+        if self._key is not None:
+            _COURSES.put(self._key, self._snapshot())
+
+    def _snapshot(self) -> _Course:
+        bodies = []
+        for body in reversed(self.terrain):  # gymnasium reversed its list after creating it
+            shape = body.fixtures[0].shape
+            kind = "polygon" if len(shape.vertices) > 2 else "edge"
+            bodies.append((kind, [tuple(v) for v in shape.vertices], body.color1, body.color2))
+        return _Course(list(self.terrain_x), list(self.terrain_y), list(self.terrain_poly), bodies,
+                       list(self.course), list(self.course_ends),
+                       self.np_random.bit_generator.state)
+
+    def _rebuild(self, c: _Course) -> None:
+        """gymnasium's static bodies from the cached geometry, created in its order."""
+        self.terrain = []
+        static = Box2D.b2BodyDef(type=Box2D.b2_staticBody)  # CreateStaticBody's def, made once
+        for kind, vertices, color1, color2 in c.bodies:
+            fd = self.fd_polygon if kind == "polygon" else self.fd_edge
+            fd.shape.vertices = vertices
+            t = self.world.CreateBody(static)
+            t.CreateFixture(fd)
+            t.color1, t.color2 = color1, color2
+            self.terrain.append(t)
+        self.terrain.reverse()
+        self.terrain_x, self.terrain_y = list(c.terrain_x), list(c.terrain_y)
+        self.terrain_poly = list(c.terrain_poly)
+        self.course, self.course_ends = list(c.course), list(c.course_ends)
 
 
 class _Camera:
