@@ -205,6 +205,42 @@ class _CourseWalker(bw.BipedalWalker):
         self._cached = _COURSES.get(self._key) if self._key is not None else None
         return super().reset(seed=seed, options=options)
 
+    def step(self, action: np.ndarray):
+        """gymnasium's step reduced to what this env observes: the same motor commands (element
+        for element the same float32 arithmetic), the same ``world.Step``, and the 14 state
+        values in its order and formulas -- bit-identical to them (``tests/test_env.py``). Left
+        out: the lidar (replaced by the camera), gymnasium's shaping reward (this env has its
+        own) and its per-joint scalar ``np.clip`` calls (a sixth of the step's time)."""
+        a = np.asarray(action)
+        if a.dtype.kind != "f":  # gymnasium's reset steps with an int array of zeros
+            a = a.astype(np.float32)
+        speed = np.sign(a)
+        torque = (bw.MOTORS_TORQUE * np.clip(np.abs(a), 0, 1)).tolist()
+        j = self.joints
+        j[0].motorSpeed, j[0].maxMotorTorque = float(bw.SPEED_HIP * speed[0]), torque[0]
+        j[1].motorSpeed, j[1].maxMotorTorque = float(bw.SPEED_KNEE * speed[1]), torque[1]
+        j[2].motorSpeed, j[2].maxMotorTorque = float(bw.SPEED_HIP * speed[2]), torque[2]
+        j[3].motorSpeed, j[3].maxMotorTorque = float(bw.SPEED_KNEE * speed[3]), torque[3]
+        self.world.Step(1.0 / bw.FPS, 6 * 30, 2 * 30)
+        hull = self.hull
+        pos, vel = hull.position, hull.linearVelocity
+        state = np.array([
+            hull.angle,
+            2.0 * hull.angularVelocity / bw.FPS,
+            0.3 * vel.x * (bw.VIEWPORT_W / bw.SCALE) / bw.FPS,
+            0.3 * vel.y * (bw.VIEWPORT_H / bw.SCALE) / bw.FPS,
+            j[0].angle, j[0].speed / bw.SPEED_HIP,
+            j[1].angle + 1.0, j[1].speed / bw.SPEED_KNEE,
+            1.0 if self.legs[1].ground_contact else 0.0,
+            j[2].angle, j[2].speed / bw.SPEED_HIP,
+            j[3].angle + 1.0, j[3].speed / bw.SPEED_KNEE,
+            1.0 if self.legs[3].ground_contact else 0.0,
+        ], dtype=np.float32)
+        self.scroll = pos.x - bw.VIEWPORT_W / bw.SCALE / 5
+        x = pos[0]
+        terminated = bool(self.game_over or x < 0 or x > END_X)
+        return state, 0.0, terminated, False, {}
+
     def _generate_terrain(self, hardcore: bool) -> None:
         if self._cached is not None:
             self._rebuild(self._cached)

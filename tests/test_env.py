@@ -41,16 +41,31 @@ def test_spaces_and_dtypes():
     assert fast.reset(seed=0)[0]["image"].shape == FAST
 
 
-def test_state_is_gymnasiums_first_14_values():
-    ours = DualMWalker(image_shape=FAST, terrain=("grass",))
-    ref = bw.BipedalWalker(hardcore=False)
-    obs, _ = ours.reset(seed=3)
-    # Same physics body: stepping our walker's own gymnasium object gives the same first 14 values.
-    full, *_ = ours.walker.step(np.zeros(4, np.float32))
-    assert ref.observation_space.shape == (24,)
-    nxt, *_ = ours.step(np.zeros(4, np.float32))
-    assert nxt["state"].shape == (14,) and np.isfinite(nxt["state"]).all()
-    assert len(full) == 24
+class _GymnasiumStep(env_module._CourseWalker):
+    """Our course walker stepped by gymnasium's own ``BipedalWalker.step`` (lidar skipped)."""
+
+    step = bw.BipedalWalker.step
+
+
+@pytest.mark.parametrize("terrain", [("grass",), ("grass", "stairs_up", "stairs_down", "pit")])
+def test_state_is_gymnasiums_first_14_values_step_by_step(terrain):
+    obstacles = tuple(k for k in terrain if k != "grass")
+    for seed in range(3):
+        ours, ref = env_module._CourseWalker(obstacles), _GymnasiumStep(obstacles)
+        s, _ = ours.reset(seed=seed)
+        r, _ = ref.reset(seed=seed)
+        assert len(r) == 24 and np.array_equal(s, r[:14])
+        rng = np.random.default_rng(seed)
+        for t in range(300):
+            action = rng.uniform(-1, 1, 4).astype(np.float32)
+            s, _, s_done, _, _ = ours.step(action)
+            r, _, r_done, _, _ = ref.step(action)
+            assert np.array_equal(s, r[:14]) and s_done == r_done, (seed, t)
+            if s_done:
+                break
+    env = DualMWalker(image_shape=FAST, terrain=terrain)
+    obs, _ = env.reset(seed=3)
+    assert obs["state"].shape == (14,) and obs["state"].dtype == np.float32
 
 
 def test_reset_and_step_are_deterministic_for_a_seed():
