@@ -25,6 +25,7 @@ from gymnasium.envs.box2d import bipedal_walker as bw
 
 from dualm.common import ENV_ID  # noqa: F401  (registered on package import)
 from dualm.common.config import EnvConfig
+from dualm.common.seeds import HELD_OUT_BIT
 from dualm.common.spaces import FALL_PENALTY, N_ACTION, N_STATE
 
 VIEW_H, VIEW_W = bw.VIEWPORT_H, bw.VIEWPORT_W  # gymnasium's 400x600 third-person view
@@ -386,9 +387,9 @@ class DualMWalker(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        # The walker draws its course and initial push from its own generator, seeded from ours,
-        # so the same seed gives the same course and the same first image.
-        walker_seed = int(self.np_random.integers(2**31))
+        # The walker draws its course and initial push from its own generator, seeded with the
+        # episode seed, so the same seed gives the same course and the same first image.
+        walker_seed = self._walker_seed(seed)
         full, _ = self.walker.reset(seed=walker_seed)
         start_x = self._start_x(options or {})
         if start_x is not None:
@@ -447,6 +448,18 @@ class DualMWalker(gym.Env):
         image = self._frame(self._grey_cam, self._grey_strip, grey=True)
         return {"state": np.asarray(full[:N_STATE], dtype=np.float32), "image": image}
 
+    def _walker_seed(self, seed: int | None) -> int:
+        """The seed of gymnasium's walker, which draws the course and the initial push.
+
+        A given episode seed is used as it is, so the course is a one-to-one function of it and
+        the held-out seed stream's terrains are never a training stream's (``common/seeds.py``).
+        Without one (a vectorised env's auto-reset), a fresh seed is drawn from the training
+        half of the seed space, for the same reason.
+        """
+        if seed is not None:
+            return int(seed)
+        return int(self.np_random.integers(HELD_OUT_BIT))
+
     def _start_x(self, options: dict) -> float | None:
         """World x of a start away from the pad, or None (the pad)."""
         if "start_x" in options:
@@ -459,10 +472,11 @@ class DualMWalker(gym.Env):
         # Drawn from the env's own seeded generator after the walker's seed: the course is the
         # same as the pad start's, and the same seed always picks the same obstacle and gap.
         index, before = self.np_random.random(), self.np_random.uniform(*START_BEFORE)
-        course = self.walker.course
-        if not course:
+        # Obstacles the walker can start before and still run into before the finish line.
+        starts = [x for _, x in self.walker.course if x - before > START_X and x < END_X]
+        if not starts:
             return None
-        return course[int(index * len(course))][1] - before
+        return starts[int(index * len(starts))] - before
 
     def _move_to(self, x: float) -> np.ndarray:
         """Shift the freshly reset walker to world x, standing on the highest ground nearby."""

@@ -1,0 +1,214 @@
+"""The PPO and TD3 baselines of Table I, from stable-baselines3 (the optional ``baselines`` extra).
+
+Section IV.A: "image first passes through layers of convolution networks, structure of this part
+are the same as encoder in VAE. And then we concatenate output of CNNs with state and input them
+into two layer of fully connected network which are identical with our policy network." So:
+
+* :class:`EncoderAndState` -- a ``BaseFeaturesExtractor``: the VAE encoder's conv stages (same
+  channels, kernels, strides and padding as ``common/vae.py``, ReLU after each) and its linear
+  head to N_z features, trained from scratch, concatenated with the 14 state values;
+* the actor is then ``net_arch`` ``pi=[hidden]`` with tanh: the same two fully connected layers
+  (N_s + N_z -> 32 -> 4) as the "Control with S and O" policy. The value function (PPO) and the
+  critics (TD3) keep stable-baselines3's default widths: the paper fixes only the policy.
+
+Training runs on the gymnasium env directly (``DualMWalker``, vectorised across the cores), with
+the same terrain distribution as evolution; budgets are counted in finished episodes
+(:class:`EpisodeBudget`). A trained model is scored by ``dualm evaluate --sb3 MODEL.zip``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from torch import nn
+
+from dualm.common.config import Preset
+from dualm.common.vae import _padding, stage_sizes
+
+METHODS = ("ppo", "td3")
+
+
+def _require_sb3():
+    try:
+        import stable_baselines3
+    except ImportError:  # the optional extra
+        raise ValueError("the PPO/TD3 baselines need stable-baselines3: "
+                         "pip install 'dualm-control[baselines]'") from None
+    return stable_baselines3
+
+
+def features_extractor_class():
+    """:class:`EncoderAndState`, defined on first use so that importing this module does not
+    need stable-baselines3."""
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+    class EncoderAndState(BaseFeaturesExtractor):
+        """{"state": [B, 14], "image": [B, H, W] uint8} -> [B, 14 + N_z]: the VAE encoder's layers
+        (from scratch) on the image, concatenated with the state."""
+
+        def __init__(self, observation_space: spaces.Dict, encoder: tuple, n_z: int):
+            h, w = observation_space["image"].shape
+            n_state = observation_space["state"].shape[0]
+            super().__init__(observation_space, features_dim=n_state + n_z)
+            channels = [1, *(c for c, _, _ in encoder)]
+            layers: list[nn.Module] = []
+            for i, (c, k, s) in enumerate(encoder):
+                layers += [nn.Conv2d(channels[i], c, k, s, _padding(k, s)), nn.ReLU()]
+            bottom = stage_sizes((h, w), encoder)[-1]
+            layers += [nn.Flatten(), nn.Linear(channels[-1] * bottom[0] * bottom[1], n_z)]
+            self.cnn = nn.Sequential(*layers)
+
+        def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+            image = obs["image"].float().unsqueeze(1) * (1.0 / 255.0)
+            return torch.cat([obs["state"].float(), self.cnn(image)], dim=1)
+
+    return EncoderAndState
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    """One SB3 training run."""
+
+    method: str
+    """``ppo`` or ``td3``."""
+    preset: Preset
+    """Env (image size, terrain), encoder layers and the policy width come from here."""
+    seed: int = 0
+    n_envs: int = 2
+    """Vectorised envs (one process each)."""
+    device: str = "auto"
+    """``auto`` (CUDA when present), ``cpu`` or ``cuda``."""
+    buffer_size: int = 100_000
+    """TD3 replay buffer (transitions of two 64x160 images each: ~2 GB at this size)."""
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"baseline method must be one of {METHODS}, got {self.method!r}")
+
+
+def resolve_device(device: str) -> str:
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"--device must be auto, cpu or cuda, got {device!r}")
+    return device
+
+
+def make_vec_env(cfg: BaselineConfig):
+    from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    from dualm.common.env import DualMWalker
+
+    env_cfg = cfg.preset.env
+    kwargs = {"image_shape": env_cfg.image_shape, "terrain": env_cfg.terrain,
+              "stumps": env_cfg.stumps, "max_episode_steps": env_cfg.max_episode_steps}
+    vec_cls = SubprocVecEnv if cfg.n_envs > 1 else DummyVecEnv
+    # make_vec_env seeds env i with seed + i (a training-half seed); its auto-resets then draw
+    # fresh terrains from the training half of the seed space (DualMWalker._walker_seed), so
+    # the baselines never train on a held-out terrain either.
+    return sb3_make_vec_env(DualMWalker, n_envs=cfg.n_envs, seed=cfg.seed, env_kwargs=kwargs,
+                            vec_env_cls=vec_cls)
+
+
+def build_model(cfg: BaselineConfig, env) -> Any:
+    sb3 = _require_sb3()
+    p = cfg.preset
+    policy_kwargs: dict[str, Any] = {
+        "features_extractor_class": features_extractor_class(),
+        "features_extractor_kwargs": {"encoder": p.vae.encoder, "n_z": p.vae.n_z},
+        "activation_fn": nn.Tanh,
+    }
+    device = resolve_device(cfg.device)
+    if cfg.method == "ppo":
+        # rl-baselines3-zoo's BipedalWalkerHardcore-v3 PPO settings, at this machine's env count.
+        policy_kwargs["net_arch"] = {"pi": [p.policy.hidden], "vf": [64, 64]}
+        return sb3.PPO("MultiInputPolicy", env, n_steps=2048, batch_size=64, n_epochs=10,
+                       gamma=0.99, gae_lambda=0.95, ent_coef=0.001, learning_rate=2.5e-4,
+                       clip_range=0.2, policy_kwargs=policy_kwargs, seed=cfg.seed,
+                       device=device, verbose=0)
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    policy_kwargs["net_arch"] = {"pi": [p.policy.hidden], "qf": [400, 300]}
+    noise = NormalActionNoise(np.zeros(4), 0.1 * np.ones(4))
+    return sb3.TD3("MultiInputPolicy", env, buffer_size=cfg.buffer_size, learning_starts=10_000,
+                   batch_size=256, gamma=0.99, learning_rate=1e-3, action_noise=noise,
+                   train_freq=1, gradient_steps=1, policy_kwargs=policy_kwargs,
+                   seed=cfg.seed, device=device, verbose=0)
+
+
+def episode_budget_callback(budget: int, on_episode=None):
+    """An SB3 callback that stops training after ``budget`` finished episodes (over all envs);
+    ``on_episode(episodes, env_steps)`` is called after each one."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class EpisodeBudget(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.episodes = 0
+
+        def _on_step(self) -> bool:
+            for done in self.locals["dones"]:
+                if done:
+                    self.episodes += 1
+                    if on_episode is not None:
+                        on_episode(self.episodes, self.num_timesteps)
+                    if self.episodes >= budget:
+                        return False
+            return True
+
+    return EpisodeBudget()
+
+
+def train(cfg: BaselineConfig, budget_episodes: int, model=None, on_episode=None):
+    """Train (or continue ``model``) until ``budget_episodes`` more episodes have finished."""
+    env = make_vec_env(cfg)
+    try:
+        if model is None:
+            model = build_model(cfg, env)
+        else:
+            model.set_env(env)
+        callback = episode_budget_callback(budget_episodes, on_episode)
+        model.learn(total_timesteps=10**9, callback=callback, reset_num_timesteps=False)
+        return model, callback.episodes
+    finally:
+        env.close()
+
+
+def load(path: str | Path, method: str, device: str = "cpu"):
+    sb3 = _require_sb3()
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"SB3 model not found: {path}")
+    cls = {"ppo": sb3.PPO, "td3": sb3.TD3}[method]
+    try:
+        return cls.load(path, device=resolve_device(device))
+    except (ValueError, KeyError, RuntimeError, OSError) as exc:
+        raise ValueError(f"{path} is not a stable-baselines3 {method.upper()} model ({exc})") from None
+
+
+def held_out_episodes(model, env_cfg, seeds) -> list[dict]:
+    """Full episodes of the deterministic SB3 policy on ``seeds``, in the shape of
+    ``worker.evaluate``'s episode records."""
+    from dualm.common.env import make_env
+
+    env = make_env(env_cfg)
+    out = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=int(seed))
+        x0 = max_x = env.hull_x
+        total, steps, done, info = 0.0, 0, False, {"fell": False}
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, info = env.step(action)
+            total, steps, max_x = total + reward, steps + 1, max(max_x, env.hull_x)
+            done = terminated or truncated
+        out.append({"return": total, "steps": steps, "fell": bool(info["fell"]), "start_x": x0,
+                    "max_x": max_x})
+    env.close()
+    return out
