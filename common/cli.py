@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "monitor": ("dualm.coordinator.monitor", "live terminal view of a run's generation stream"),
     "plot": ("dualm.coordinator.plot", "draw a run's evolution curves to a PNG"),
     "up": ("dualm.coordinator.up", "coordinator + N workers + monitor on this machine, over loopback"),
+    "experiment": ("dualm.experiments.table1", "rerun the paper's Table I: DualM-Control, S and O, PPO, TD3"),
     "router": ("dualm.coordinator.router", "a Zenoh router for multi-host runs"),
 }
 

@@ -223,6 +223,9 @@ class EvolutionConfig:
     obstacle_starts: float = 0.0
     """Share of training episodes that start on the grass just before an obstacle instead of on
     the start pad (a deviation from the paper: more obstacle encounters per episode)."""
+    flat_starts: float = 0.0
+    """Share of training episodes on the same seed's obstacle-free course (grass only): a
+    curriculum that lets the gait improve where obstacles do not stop it (a deviation)."""
     train_fall_penalty: float = -10.0
     """The fall reward CMA-ES ranks with; evaluation always uses the paper's -10."""
     held_out_every: int = 0
@@ -235,8 +238,10 @@ class EvolutionConfig:
             raise ConfigError(f"evolution.cma must be 'full' or 'sep', got {self.cma!r}")
         if self.init_scale not in ("uniform", "fan_in"):
             raise ConfigError(f"evolution.init_scale must be 'uniform' or 'fan_in', got {self.init_scale!r}")
-        if not 0.0 <= self.obstacle_starts <= 1.0:
-            raise ConfigError(f"evolution.obstacle_starts must be in [0, 1], got {self.obstacle_starts}")
+        if not (self.obstacle_starts >= 0.0 and self.flat_starts >= 0.0
+                and self.obstacle_starts + self.flat_starts <= 1.0):
+            raise ConfigError("evolution.obstacle_starts and flat_starts must be >= 0 and sum to "
+                              f"at most 1, got {self.obstacle_starts} and {self.flat_starts}")
         if self.held_out_every < 0 or self.held_out_episodes < 1:
             raise ConfigError("evolution: held_out_every >= 0 and held_out_episodes >= 1 are required")
         if self.popsize < 2 or self.episodes < 1 or self.sigma0 <= 0:

@@ -25,7 +25,7 @@ from gymnasium.envs.box2d import bipedal_walker as bw
 
 from dualm.common import ENV_ID  # noqa: F401  (registered on package import)
 from dualm.common.config import EnvConfig
-from dualm.common.seeds import HELD_OUT_BIT
+from dualm.common.seeds import HELD_OUT_BIT, START_KINDS
 from dualm.common.spaces import FALL_PENALTY, N_ACTION, N_STATE
 
 VIEW_H, VIEW_W = bw.VIEWPORT_H, bw.VIEWPORT_W  # gymnasium's 400x600 third-person view
@@ -189,12 +189,15 @@ class _CourseWalker(bw.BipedalWalker):
     def __init__(self, obstacles: tuple[str, ...]):
         super().__init__(render_mode=None, hardcore=bool(obstacles))
         self.obstacles = obstacles
+        self.with_obstacles = bool(obstacles)
         self.course: list[tuple[str, float]] = []
         self.course_ends: list[float] = []
         self._key: tuple | None = None
         self._cached: _Course | None = None
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None, flat: bool = False):
+        """``flat``: this course has no obstacles (grass only), whatever ``obstacles`` says."""
+        self.hardcore = self.with_obstacles and not flat
         # A fresh Box2D world per episode: a reused world keeps broad-phase state from the bodies
         # of earlier episodes, so the same seed would not replay bit for bit on a reused env.
         self._destroy()
@@ -339,7 +342,9 @@ class DualMWalker(gym.Env):
 
     ``reset(options={"start_x": x})`` starts the walker at world x instead of the start pad
     (used for data collection coverage); ``reset(options={"start": "obstacle"})`` starts it on
-    the grass just before an obstacle of the course, both drawn from the episode seed.
+    the grass just before an obstacle of the course, both drawn from the episode seed;
+    ``reset(options={"start": "flat"})`` starts it on the pad of an obstacle-free (grass only)
+    course.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": bw.FPS}
@@ -390,17 +395,20 @@ class DualMWalker(gym.Env):
         # The walker draws its course and initial push from its own generator, seeded with the
         # episode seed, so the same seed gives the same course and the same first image.
         walker_seed = self._walker_seed(seed)
-        full, _ = self.walker.reset(seed=walker_seed)
-        start_x = self._start_x(options or {})
+        options = options or {}
+        flat = options.get("start") == "flat"
+        full, _ = self.walker.reset(seed=walker_seed, flat=flat)
+        start_x = self._start_x(options)
         if start_x is not None:
             full = self._move_to(start_x)
         self._x = float(self.walker.hull.position.x)
         self._steps = 0
         self._sprite = _WalkerSprite(self.walker)
-        self._grey_strip = _STRIPS.get((self.config, walker_seed))
+        key = (self.config, walker_seed, flat)
+        self._grey_strip = _STRIPS.get(key)
         if self._grey_strip is None:
             self._grey_strip = self._draw_terrain(self._grey_cam, grey=True)
-            _STRIPS.put((self.config, walker_seed), self._grey_strip)
+            _STRIPS.put(key, self._grey_strip)
         self._colour_strip = None
         return self._observation(full), self._info(fell=False)
 
@@ -465,10 +473,10 @@ class DualMWalker(gym.Env):
         if "start_x" in options:
             return float(options["start_x"])
         start = options.get("start", "pad")
-        if start == "pad":
+        if start in ("pad", "flat"):
             return None
         if start != "obstacle":
-            raise ValueError(f"reset option 'start' must be 'pad' or 'obstacle', got {start!r}")
+            raise ValueError(f"reset option 'start' must be one of {START_KINDS}, got {start!r}")
         # Drawn from the env's own seeded generator after the walker's seed: the course is the
         # same as the pad start's, and the same seed always picks the same obstacle and gap.
         index, before = self.np_random.random(), self.np_random.uniform(*START_BEFORE)

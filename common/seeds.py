@@ -19,7 +19,9 @@ import numpy as np
 HELD_OUT_BIT = 1 << 30
 _LOW_BITS = HELD_OUT_BIT - 1
 HELD_OUT_ENTROPY = 0x4845_4C44  # "HELD": the held-out stream's root
-START_KINDS = ("pad", "obstacle")
+START_KINDS = ("pad", "obstacle", "flat")
+"""Where a training episode starts: the course's start pad, the grass just before one of its
+obstacles, or the pad of the same seed's obstacle-free course (``DualMWalker.reset``)."""
 
 
 def _draw(entropy: int, key: tuple[int, ...]) -> int:
@@ -40,10 +42,23 @@ def is_held_out(seed: int) -> bool:
     return bool(int(seed) & HELD_OUT_BIT)
 
 
-def episode_starts(generation: int, episodes: int, obstacle_fraction: float) -> list[str]:
-    """Start kind of each training episode of ``generation``: ``obstacle`` for a share
-    ``obstacle_fraction`` of all episodes of the run, spread evenly (episode k of the run starts
-    before an obstacle when floor(f * (k + 1)) > floor(f * k)), else ``pad``."""
-    f = float(obstacle_fraction)
-    ks = range(generation * episodes, (generation + 1) * episodes)
-    return ["obstacle" if int(f * (k + 1)) > int(f * k) else "pad" for k in ks]
+def episode_starts(generation: int, episodes: int, obstacle_fraction: float,
+                   flat_fraction: float = 0.0) -> list[str]:
+    """Start kind of each training episode of ``generation`` (see ``START_KINDS``).
+
+    Episode k of the run (k = generation * episodes + i) gets u_k = frac(k / golden ratio), a
+    low-discrepancy sequence: ``obstacle`` when u_k < obstacle_fraction, ``flat`` when it is
+    below obstacle_fraction + flat_fraction, else ``pad``. Any stretch of the run hits the
+    shares within a few episodes, and the choice depends only on (generation, i).
+    """
+    if obstacle_fraction < 0 or flat_fraction < 0 or obstacle_fraction + flat_fraction > 1:
+        raise ValueError("start fractions must be >= 0 and sum to at most 1")
+    kinds = []
+    for k in range(generation * episodes, (generation + 1) * episodes):
+        u = (k * _INV_GOLDEN) % 1.0
+        kinds.append("obstacle" if u < obstacle_fraction
+                     else "flat" if u < obstacle_fraction + flat_fraction else "pad")
+    return kinds
+
+
+_INV_GOLDEN = (5**0.5 - 1) / 2

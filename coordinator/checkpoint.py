@@ -55,6 +55,7 @@ class RunIdentity:
     policy_standardise: bool = False
     init_scale: str = "uniform"
     obstacle_starts: float = 0.0
+    flat_starts: float = 0.0
     train_fall_penalty: float = -10.0
     held_out_every: int = 0
     held_out_episodes: int = 16

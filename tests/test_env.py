@@ -257,5 +257,18 @@ def test_obstacle_start_lands_on_the_grass_before_an_obstacle():
         assert np.array_equal(obs["image"], again["image"])  # the seed picks the start
         env.reset(seed=seed)
         assert env.hull_x < x  # the pad start is before every obstacle start
-    with pytest.raises(ValueError, match="'pad' or 'obstacle'"):
+    with pytest.raises(ValueError, match="must be one of"):
         env.reset(seed=0, options={"start": "middle"})
+
+
+def test_flat_start_is_the_same_seed_without_obstacles():
+    env = DualMWalker(image_shape=(64, 160))
+    env.reset(seed=9)
+    assert env.obstacles
+    obs, _ = env.reset(seed=9, options={"start": "flat"})
+    assert env.obstacles == []
+    assert all(len(b.fixtures[0].shape.vertices) == 2 for b in env.walker.terrain)  # edges only
+    again, _ = env.reset(seed=9, options={"start": "flat"})
+    assert np.array_equal(obs["image"], again["image"])
+    env.reset(seed=9)
+    assert env.obstacles  # the next ordinary reset has its obstacles back

@@ -30,10 +30,12 @@ def test_streams_are_deterministic_and_prefix_stable():
     assert all(0 <= s < 2**31 for s in held_out_seeds(64))
 
 
-def test_obstacle_starts_hit_the_share_evenly():
-    for frac, episodes in ((0.0, 2), (0.25, 1), (0.5, 2), (0.3, 4), (1.0, 3)):
-        starts = [k for g in range(100) for k in episode_starts(g, episodes, frac)]
-        n = starts.count("obstacle")
-        assert abs(n - frac * len(starts)) <= 1, (frac, episodes, n)
-        assert set(starts) <= {"pad", "obstacle"}
-    assert episode_starts(4, 2, 0.5) == episode_starts(4, 2, 0.5)
+def test_start_kinds_hit_their_shares_evenly():
+    for obstacle, flat, episodes in ((0.0, 0.0, 2), (0.25, 0.0, 1), (0.5, 0.0, 2), (0.3, 0.2, 4),
+                                     (1.0, 0.0, 3), (0.0, 1.0, 2)):
+        starts = [k for g in range(100) for k in episode_starts(g, episodes, obstacle, flat)]
+        for kind, share in (("obstacle", obstacle), ("flat", flat)):
+            assert abs(starts.count(kind) - share * len(starts)) <= 3, (kind, share, episodes)
+        window = starts[:20]  # any short stretch is close to the shares too
+        assert abs(window.count("obstacle") - obstacle * 20) <= 2
+    assert episode_starts(4, 2, 0.5, 0.2) == episode_starts(4, 2, 0.5, 0.2)

@@ -127,7 +127,7 @@ def test_bad_task_batches_are_rejected():
     assert _reason(msgpack.packb(orphan), "task_batch") == "malformed"
     bad_seed = dict(good, tasks=[[4, 0, 0, -1, 0, False]])
     assert _reason(msgpack.packb(bad_seed), "task_batch") == "range"
-    bad_start = dict(good, tasks=[[4, 0, 0, 11, 2, False]])
+    bad_start = dict(good, tasks=[[4, 0, 0, 11, len(wire.START_CODES), False]])
     assert _reason(msgpack.packb(bad_start), "task_batch") == "range"
     old_shape = dict(good, tasks=[[4, 0, 0, 11]])
     assert _reason(msgpack.packb(old_shape), "task_batch") == "malformed"

@@ -1,0 +1,283 @@
+"""`dualm experiment table1`: the paper's Table I, rerun -- four methods, the same budgets.
+
+Every method trains on the same preset, model bundle and terrain distribution, for the same
+number of environment episodes, and every final policy is scored the same way: `dualm evaluate`'s
+full episodes on held-out terrains (``common/seeds.py``), never training returns.
+
+* ``dualm``: DualM-Control -- CMA-ES through the service (`dualm up`: coordinator + workers), the
+  policy on (s, z, h_sm, h_om);
+* ``so``: "Control with S and O" -- the same, the policy on (s, z);
+* ``ppo`` / ``td3``: stable-baselines3 with the paper's architecture (``sb3_baselines.py``).
+
+A run is (method, seed). It trains in legs up to each budget of ``--budget-episodes`` (the paper's
+1,500, and a "converged" one), is scored at the end of each leg, and writes
+``OUT/runs/<method>-seed<k>.json`` when done -- a finished run is never redone, an unfinished
+one continues from its last leg (CMA-ES runs from their exact checkpoints). Then ``OUT`` gets
+``table1.json`` (every run and evaluation), ``table1.md`` (ours beside the paper's numbers) and
+``table1.png`` (held-out return against training episodes, mean and band over seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dualm.common.seeds import held_out_seeds
+
+METHODS = ("dualm", "so", "ppo", "td3")
+PAPER = {"ppo": (-4, -3), "td3": (-3, -3), "so": (35, 39), "dualm": (25, 48)}
+"""Table I of the paper: average episode return after 1,500 episodes and after convergence."""
+NAMES = {"ppo": "Proximal Policy Optimization (PPO)", "td3": "Twin Delayed DDPG (TD3)",
+         "so": "Control with S and O", "dualm": "DualM-Control"}
+
+
+@dataclass(frozen=True)
+class Table1Config:
+    """What one `dualm experiment table1` run does."""
+
+    bundle: str
+    """The model bundle every method uses (its preset sets the env and the networks)."""
+    out: Path = Path("results/table1")
+    """Where the small results go (JSON, markdown, PNG)."""
+    work: Path = Path("runs/table1")
+    """Where the heavy artefacts go (evolution run directories, SB3 models)."""
+    budgets: tuple[int, ...] = (1500, 6000)
+    """Training episodes at which each run is scored; the last is its length ("converged")."""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    methods: tuple[str, ...] = METHODS
+    workers: int = 2
+    """Evolution workers / SB3 vectorised envs / evaluation processes."""
+    eval_episodes: int = 64
+    """Held-out episodes per score."""
+    curve_episodes: int = 16
+    """Held-out episodes per point of the learning curve."""
+    curve_every: int = 500
+    """Training episodes between learning-curve points (SB3 legs; CMA-ES: the nearest generation)."""
+    device: str = "auto"
+    """Torch device of the SB3 baselines."""
+    evolution_args: tuple[str, ...] = field(default_factory=tuple)
+    """Extra `dualm coordinator` flags for the two CMA-ES methods."""
+
+    def __post_init__(self) -> None:
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad:
+            raise ValueError(f"unknown method {bad[0]!r}; known: {', '.join(METHODS)}")
+        if not self.budgets or list(self.budgets) != sorted(set(self.budgets)) or self.budgets[0] < 1:
+            raise ValueError("--budget-episodes must be increasing positive episode counts, e.g. 1500,6000")
+        if not self.seeds:
+            raise ValueError("--seeds must name at least one seed")
+
+
+# ------------------------------------------------------------------------------ one evaluation
+def score(episodes: list[dict], env_cfg) -> dict:
+    from dualm.common.env import END_X
+    from dualm.worker.evaluate import course_of, summarise
+
+    seeds = held_out_seeds(len(episodes))
+    courses = [course_of(env_cfg, s) for s in seeds]
+    return {**summarise(episodes, courses, END_X), "returns": [e["return"] for e in episodes]}
+
+
+# ----------------------------------------------------------------------------- CMA-ES methods
+def _evolution_run(cfg: Table1Config, method: str, seed: int) -> dict:
+    """DualM-Control or S-and-O through `dualm up`, one leg per budget, scored after each."""
+    from dualm.common.bundle import load_bundle
+    from dualm.coordinator import up
+    from dualm.coordinator.plot import held_out_curve, read_history
+    from dualm.worker import evaluate
+
+    preset = load_bundle(cfg.bundle).preset
+    ev = preset.evolution
+    per_generation = ev.popsize * ev.episodes
+    run = f"{method}-seed{seed}"
+    runs_dir = cfg.work / "evolution"
+    every = max(1, round(cfg.curve_every / per_generation))
+    record: dict[str, Any] = {"method": method, "seed": seed, "budgets": {}, "wall_s": 0.0}
+    for budget in cfg.budgets:
+        generations = math.ceil(budget / per_generation)
+        resume = (runs_dir / run / "checkpoints").is_dir()
+        args = ["--policy", method, "--seed", str(seed), "--generations", str(generations),
+                "--held-out-every", str(every), "--held-out-episodes", str(cfg.curve_episodes),
+                *cfg.evolution_args, *(["--resume"] if resume else [])]
+        t0 = time.monotonic()
+        rc = up.main(up.UpConfig(workers=cfg.workers, bundle=cfg.bundle, run=run,
+                                 runs_dir=str(runs_dir), coordinator_args=tuple(args),
+                                 monitor=False))
+        record["wall_s"] += time.monotonic() - t0
+        if rc != 0:
+            raise RuntimeError(f"{run}: the evolution stopped with exit code {rc}")
+        bundle, policy, policies = evaluate.run_policies(runs_dir / run, ("mean",))
+        episodes = evaluate.run_episodes(bundle, policy, policies[0].params,
+                                         held_out_seeds(cfg.eval_episodes), cfg.workers)
+        rows = read_history(runs_dir / run)
+        record["budgets"][str(budget)] = {
+            "episodes": rows[-1]["total_episodes"], "generations": len(rows),
+            "env_steps": int(sum(r["env_steps"] for r in rows)),
+            "held_out": score(episodes, preset.env)}
+    rows = read_history(runs_dir / run)
+    eps, wall, mean, _ = held_out_curve(rows)
+    record["curve"] = {"episodes": eps, "wall_s": wall, "held_out_mean": mean}
+    return record
+
+
+# -------------------------------------------------------------------------------- SB3 methods
+def _sb3_run(cfg: Table1Config, method: str, seed: int) -> dict:
+    """PPO or TD3 in legs of ``curve_every`` episodes: a curve point after each, a full score at
+    each budget; the model is saved after every leg."""
+    from dualm.common.bundle import load_bundle
+    from dualm.experiments import sb3_baselines as sb
+
+    preset = load_bundle(cfg.bundle).preset
+    base = sb.BaselineConfig(method, preset, seed=seed, n_envs=cfg.workers, device=cfg.device)
+    work = cfg.work / "sb3" / f"{method}-seed{seed}"
+    work.mkdir(parents=True, exist_ok=True)
+    state_path = work / "state.json"
+    state = json.loads(state_path.read_text()) if state_path.is_file() else {
+        "episodes": 0, "env_steps": 0, "wall_s": 0.0, "curve": [], "budgets": {}}
+    model = sb.load(work / "model.zip", method, cfg.device) if state["episodes"] else None
+    marks = sorted({*range(cfg.curve_every, cfg.budgets[-1] + 1, cfg.curve_every), *cfg.budgets})
+    for mark in (m for m in marks if m > state["episodes"]):
+        t0 = time.monotonic()
+        model, done = sb.train(base, mark - state["episodes"], model)
+        state["wall_s"] += time.monotonic() - t0
+        state["episodes"] += done
+        state["env_steps"] = int(model.num_timesteps)
+        model.save(work / "model.zip")
+        n = cfg.eval_episodes if mark in cfg.budgets else cfg.curve_episodes
+        held = score(sb.held_out_episodes(model, preset.env, held_out_seeds(n)), preset.env)
+        state["curve"].append({"episodes": state["episodes"], "wall_s": state["wall_s"],
+                               "held_out_mean": held["mean"]})
+        if mark in cfg.budgets:
+            state["budgets"][str(mark)] = {"episodes": state["episodes"],
+                                           "env_steps": state["env_steps"], "held_out": held}
+            model.save(work / f"model-{mark}.zip")
+        state_path.write_text(json.dumps(state))
+    curve = state["curve"]
+    return {"method": method, "seed": seed, "budgets": state["budgets"], "wall_s": state["wall_s"],
+            "curve": {"episodes": [c["episodes"] for c in curve],
+                      "wall_s": [c["wall_s"] for c in curve],
+                      "held_out_mean": [c["held_out_mean"] for c in curve]}}
+
+
+# ------------------------------------------------------------------------------------- output
+def table_markdown(runs: list[dict], budgets: tuple[int, ...]) -> str:
+    """Mean ± std over seeds of the held-out return at the first and the last budget."""
+    first, last = str(budgets[0]), str(budgets[-1])
+    lines = [f"| Algorithm | paper: 1500 episodes | paper: after convergence | ours: {first} episodes "
+             f"| ours: {last} episodes | seeds | falls at {last} |",
+             "|---|---|---|---|---|---|---|"]
+    for method in METHODS:
+        mine = [r for r in runs if r["method"] == method]
+        if not mine:
+            continue
+        cells = []
+        for b in (first, last):
+            vals = [r["budgets"][b]["held_out"]["mean"] for r in mine if b in r["budgets"]]
+            cells.append(f"{np.mean(vals):.1f} ± {np.std(vals):.1f}" if vals else "-")
+        falls = [r["budgets"][last]["held_out"]["fell"] for r in mine if last in r["budgets"]]
+        fall = f"{100 * np.mean(falls):.0f}%" if falls else "-"
+        p1, p2 = PAPER[method]
+        lines.append(f"| {NAMES[method]} | {p1} | {p2} | {cells[0]} | {cells[1]} | {len(mine)} | {fall} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(runs: list[dict], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for method in METHODS:
+        curves = [r["curve"] for r in runs if r["method"] == method and r["curve"]["episodes"]]
+        if not curves:
+            continue
+        grid = np.unique(np.concatenate([c["episodes"] for c in curves]))
+        ys = np.array([np.interp(grid, c["episodes"], c["held_out_mean"]) for c in curves])
+        line, = ax.plot(grid, ys.mean(0), label=f"{NAMES[method]} ({len(curves)} seeds)")
+        ax.fill_between(grid, ys.min(0), ys.max(0), alpha=0.15, color=line.get_color())
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("held-out return (mean over seeds; band: min-max)")
+    ax.set_title("Table I rerun: held-out return against training episodes")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main(cfg: Table1Config) -> list[dict]:
+    from dualm.common.atomic import write_atomic
+
+    (cfg.out / "runs").mkdir(parents=True, exist_ok=True)
+    runs = []
+    for method in cfg.methods:
+        for seed in cfg.seeds:
+            path = cfg.out / "runs" / f"{method}-seed{seed}.json"
+            if path.is_file():
+                done = json.loads(path.read_text())
+                if all(str(b) in done["budgets"] for b in cfg.budgets):
+                    print(f"[table1] {method} seed {seed}: done already ({path})")
+                    runs.append(done)
+                    continue
+            print(f"[table1] {method} seed {seed}: training to {cfg.budgets[-1]} episodes")
+            record = (_evolution_run if method in ("dualm", "so") else _sb3_run)(cfg, method, seed)
+            write_atomic(path, json.dumps(record, indent=1).encode())
+            last = record["budgets"][str(cfg.budgets[-1])]["held_out"]
+            print(f"[table1] {method} seed {seed}: held-out {last['mean']:.2f} ± {last['ci95']:.2f} "
+                  f"after {cfg.budgets[-1]} episodes ({record['wall_s']:.0f} s)")
+            runs.append(record)
+    summary = {"bundle": cfg.bundle, "budgets": list(cfg.budgets), "seeds": list(cfg.seeds),
+               "eval_episodes": cfg.eval_episodes, "paper": PAPER, "runs": runs}
+    write_atomic(cfg.out / "table1.json", json.dumps(summary, indent=1).encode())
+    table = table_markdown(runs, cfg.budgets)
+    write_atomic(cfg.out / "table1.md", table.encode())
+    plot(runs, cfg.out / "table1.png")
+    print(table)
+    return runs
+
+
+def _ints(text: str, name: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ValueError(f"{name} must be comma-separated integers, got {text!r}") from None
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("name", choices=("table1",), help="which experiment of the paper")
+    p.add_argument("--bundle", default="runs/pretrain-fast/bundle.pt", help="model bundle")
+    p.add_argument("--out", type=Path, default=Path("results/table1"))
+    p.add_argument("--work", type=Path, default=Path("runs/table1"))
+    p.add_argument("--budget-episodes", default="1500,6000",
+                   help="training episodes at which runs are scored, the last being their length")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--eval-episodes", type=int, default=64)
+    p.add_argument("--curve-episodes", type=int, default=16)
+    p.add_argument("--curve-every", type=int, default=500)
+    p.add_argument("--device", default="auto", help="SB3 device: auto (CUDA when present), cpu, cuda")
+
+
+def run(args: argparse.Namespace) -> int:
+    if not Path(args.bundle).is_file():
+        raise FileNotFoundError(f"bundle not found: {args.bundle} (run `dualm pipeline` first)")
+    cfg = Table1Config(bundle=args.bundle, out=args.out, work=args.work,
+                       budgets=_ints(args.budget_episodes, "--budget-episodes"),
+                       seeds=_ints(args.seeds, "--seeds"),
+                       methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),
+                       workers=args.workers, eval_episodes=args.eval_episodes,
+                       curve_episodes=args.curve_episodes, curve_every=args.curve_every,
+                       device=args.device)
+    main(cfg)
+    return 0
