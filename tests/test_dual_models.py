@@ -108,7 +108,8 @@ def fake_dataset(lengths: list[int]) -> EpisodeDataset:
         hull_x=np.zeros(n_obs, np.float32),
         actions=np.repeat(np.arange(n_act, dtype=np.float32)[:, None], 4, 1),
         rewards=np.zeros(n_act, np.float32), episode_lengths=np.array(lengths, np.int64),
-        episode_ids=np.arange(len(lengths)), episode_policies=np.array(["ou"] * len(lengths)),
+        episode_ids=np.arange(len(lengths)), episode_seeds=np.arange(len(lengths)),
+        episode_policies=np.array(["ou"] * len(lengths)),
         manifest={},
     )
 
