@@ -85,6 +85,8 @@ class BaselineConfig:
     """``auto`` (CUDA when present), ``cpu`` or ``cuda``."""
     buffer_size: int = 100_000
     """TD3 replay buffer (transitions of two 64x160 images each: ~2 GB at this size)."""
+    max_episode_steps: int | None = None
+    """Training episode cap (None: the env's limit); evaluation always runs full episodes."""
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -107,7 +109,8 @@ def make_vec_env(cfg: BaselineConfig):
 
     env_cfg = cfg.preset.env
     kwargs = {"image_shape": env_cfg.image_shape, "terrain": env_cfg.terrain,
-              "stumps": env_cfg.stumps, "max_episode_steps": env_cfg.max_episode_steps}
+              "stumps": env_cfg.stumps,
+              "max_episode_steps": cfg.max_episode_steps or env_cfg.max_episode_steps}
     vec_cls = SubprocVecEnv if cfg.n_envs > 1 else DummyVecEnv
     # make_vec_env seeds env i with seed + i (a training-half seed); its auto-resets then draw
     # fresh terrains from the training half of the seed space (DualMWalker._walker_seed), so

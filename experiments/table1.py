@@ -65,6 +65,8 @@ class Table1Config:
     """Torch device of the SB3 baselines."""
     evolution_args: tuple[str, ...] = field(default_factory=tuple)
     """Extra `dualm coordinator` flags for the two CMA-ES methods."""
+    max_episode_steps: int | None = None
+    """Training episode cap for every method (None: the env's 2,000 steps)."""
 
     def __post_init__(self) -> None:
         bad = [m for m in self.methods if m not in METHODS]
@@ -104,7 +106,8 @@ def _evolution_run(cfg: Table1Config, method: str, seed: int) -> dict:
     for budget in cfg.budgets:
         generations = math.ceil(budget / per_generation)
         resume = (runs_dir / run / "checkpoints").is_dir()
-        args = ["--policy", method, "--seed", str(seed), "--generations", str(generations),
+        cap = ["--max-episode-steps", str(cfg.max_episode_steps)] if cfg.max_episode_steps else []
+        args = ["--policy", method, "--seed", str(seed), "--generations", str(generations), *cap,
                 "--held-out-every", str(every), "--held-out-episodes", str(cfg.curve_episodes),
                 *cfg.evolution_args, *(["--resume"] if resume else [])]
         t0 = time.monotonic()
@@ -136,7 +139,8 @@ def _sb3_run(cfg: Table1Config, method: str, seed: int) -> dict:
     from dualm.experiments import sb3_baselines as sb
 
     preset = load_bundle(cfg.bundle).preset
-    base = sb.BaselineConfig(method, preset, seed=seed, n_envs=cfg.workers, device=cfg.device)
+    base = sb.BaselineConfig(method, preset, seed=seed, n_envs=cfg.workers, device=cfg.device,
+                             max_episode_steps=cfg.max_episode_steps)
     work = cfg.work / "sb3" / f"{method}-seed{seed}"
     work.mkdir(parents=True, exist_ok=True)
     state_path = work / "state.json"

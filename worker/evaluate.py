@@ -70,6 +70,8 @@ class EvaluateConfig:
     baselines: bool = False
     """Also score the random policy (uniform actions) and the zero policy (CMA-ES's x0, which
     applies no torque: the walker folds up and falls). Standing still would score exactly 0."""
+    sb3: tuple[tuple[str, str], ...] = ()
+    """stable-baselines3 models to score too: (algorithm ``ppo``/``td3``, path to the .zip)."""
 
 
 # ------------------------------------------------------------------------------------ episodes
@@ -202,6 +204,12 @@ def main(cfg: EvaluateConfig) -> dict[str, Any]:
     for p in scored:
         episodes = run_episodes(cfg.bundle, cfg.policy, p.params, cfg.seeds, cfg.workers, cfg.slots)
         report["policies"][p.name] = _entry(p.generation, episodes, courses, END_X)
+    for algo, path in cfg.sb3:
+        from dualm.experiments import sb3_baselines
+
+        model = sb3_baselines.load(path, algo)
+        episodes = sb3_baselines.held_out_episodes(model, preset.env, cfg.seeds)
+        report["policies"][f"{algo}:{Path(path).stem}"] = _entry(None, episodes, courses, END_X)
     if cfg.baselines:
         episodes = random_action_episodes(preset.env, cfg.seeds)
         report["policies"]["random actions"] = _entry(None, episodes, courses, END_X)
@@ -283,6 +291,9 @@ def _generation_of(run_dir: Path, name: str) -> int | None:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", nargs="?", help="run directory (scores its CMA mean and best)")
     p.add_argument("--params", help="a bare policy parameter vector (.npy) instead of a run")
+    p.add_argument("--sb3", metavar="ALGO:MODEL.zip", action="append", default=[],
+                   help="a stable-baselines3 baseline to score, e.g. ppo:runs/table1/ppo.zip "
+                   "(repeatable; needs --bundle for the env)")
     p.add_argument("--bundle", help="model bundle (required with --params; overrides the run's)")
     p.add_argument("--policy", choices=("dualm", "so"), help="policy kind of --params "
                    "(default: the bundle preset's)")
@@ -307,7 +318,12 @@ def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
 
     if args.episodes < 1 or args.workers < 1:
         raise ValueError("--episodes and --workers must be at least 1")
-    if args.params:
+    sb3 = tuple(_sb3_spec(spec) for spec in args.sb3)
+    if sb3 and not (args.params or args.run_dir):
+        if not args.bundle:
+            raise ValueError("--sb3 needs --bundle (the env and the terrains come from it)")
+        bundle, policy, policies = args.bundle, load_bundle(args.bundle).preset.policy, []
+    elif args.params:
         if args.run_dir or not args.bundle:
             raise ValueError("--params needs --bundle and no RUN_DIR")
         bundle = args.bundle
@@ -325,7 +341,14 @@ def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
         raise FileNotFoundError(f"bundle not found: {bundle}")
     seeds = read_seed_file(args.seed_file) if args.seed_file else tuple(held_out_seeds(args.episodes))
     return EvaluateConfig(bundle=bundle, policy=policy, policies=tuple(policies), seeds=seeds,
-                          workers=min(args.workers, len(seeds)), baselines=args.baselines)
+                          workers=min(args.workers, len(seeds)), baselines=args.baselines, sb3=sb3)
+
+
+def _sb3_spec(spec: str) -> tuple[str, str]:
+    algo, sep, path = spec.partition(":")
+    if not sep or algo not in ("ppo", "td3"):
+        raise ValueError(f"--sb3 takes ALGO:MODEL.zip with ALGO ppo or td3, got {spec!r}")
+    return algo, path
 
 
 def run(args: argparse.Namespace) -> int:
@@ -342,7 +365,7 @@ def run(args: argparse.Namespace) -> int:
             from dualm.common.atomic import write_atomic
 
             write_atomic(args.json, (text + "\n").encode())
-    if args.video:
+    if args.video and cfg.policies:
         from dualm.worker.video import record
 
         first = cfg.policies[0]

@@ -1,0 +1,61 @@
+"""The Table I harness: one tiny iteration of each of the four methods, resumability, an SB3
+policy scored by `dualm evaluate`, and the table writer on fixed JSON."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from dualm.experiments import table1
+
+pytest.importorskip("stable_baselines3")
+
+
+def test_four_methods_tiny_budget_then_resume_and_evaluate_sb3(tiny_bundle_path, tmp_path):
+    cfg = table1.Table1Config(
+        bundle=str(tiny_bundle_path), out=tmp_path / "out", work=tmp_path / "work",
+        budgets=(4, 8), seeds=(0,), workers=1, eval_episodes=2, curve_episodes=1, curve_every=4,
+        max_episode_steps=30, evolution_args=("--popsize", "4", "--episodes", "1"))
+    runs = table1.main(cfg)
+    assert [r["method"] for r in runs] == ["dualm", "so", "ppo", "td3"]
+    for r in runs:
+        assert set(r["budgets"]) == {"4", "8"}, r["method"]
+        for b in r["budgets"].values():
+            assert b["episodes"] >= 4 and b["held_out"]["episodes"] == 2
+            assert b["env_steps"] > 0
+        assert r["curve"]["episodes"] == sorted(r["curve"]["episodes"])
+    out = cfg.out
+    assert {p.name for p in (out / "runs").iterdir()} == {
+        "dualm-seed0.json", "so-seed0.json", "ppo-seed0.json", "td3-seed0.json"}
+    assert (out / "table1.png").stat().st_size > 0
+    md = (out / "table1.md").read_text()
+    assert "| DualM-Control | 25 | 48 |" in md and "TD3" in md
+    # A second call finds every run finished and redoes none.
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir()}
+    table1.main(cfg)
+    assert before == {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir()}
+    # The PPO model of the last budget scores through `dualm evaluate --sb3`.
+    model = cfg.work / "sb3" / "ppo-seed0" / "model-8.zip"
+    res = subprocess.run([sys.executable, "-m", "dualm.common.cli", "evaluate", "--sb3",
+                          f"ppo:{model}", "--bundle", str(tiny_bundle_path), "--episodes", "2",
+                          "--json"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    report = json.loads(res.stdout)
+    scored = report["policies"]["ppo:model-8"]
+    assert scored["returns"] == runs[2]["budgets"]["8"]["held_out"]["returns"]
+
+
+def test_table_writer_on_fixed_json():
+    def run(method, seed, first, last, fell):
+        held = lambda m: {"mean": m, "fell": fell}  # noqa: E731
+        return {"method": method, "seed": seed,
+                "budgets": {"1500": {"held_out": held(first)}, "6000": {"held_out": held(last)}}}
+
+    runs = [run("dualm", 0, 2.0, 6.0, 0.5), run("dualm", 1, 4.0, 8.0, 0.25), run("ppo", 0, -5.0, -4.0, 1.0)]
+    md = table1.table_markdown(runs, (1500, 6000))
+    assert "| DualM-Control | 25 | 48 | 3.0 ± 1.0 | 7.0 ± 1.0 | 2 | 38% |" in md
+    assert "| Proximal Policy Optimization (PPO) | -4 | -3 | -5.0 ± 0.0 | -4.0 ± 0.0 | 1 | 100% |" in md
+    assert "S and O" not in md  # methods without runs are left out
