@@ -28,6 +28,7 @@ from gymnasium import spaces
 from torch import nn
 
 from dualm.common.config import Preset
+from dualm.common.device import resolve_device
 from dualm.common.vae import _padding, stage_sizes
 
 METHODS = ("ppo", "td3")
@@ -91,14 +92,6 @@ class BaselineConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"baseline method must be one of {METHODS}, got {self.method!r}")
-
-
-def resolve_device(device: str) -> str:
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device not in ("cpu", "cuda"):
-        raise ValueError(f"--device must be auto, cpu or cuda, got {device!r}")
-    return device
 
 
 def make_vec_env(cfg: BaselineConfig):

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from dualm.common.cli import add_config_arguments
 from dualm.common.config import Preset, resolve
+from dualm.common.device import add_device_argument, resolve_device
 from dualm.coordinator.pretrain import collect, figures, override, train_models, train_vae
 from dualm.coordinator.pretrain.shards import write_json
 
@@ -44,6 +45,8 @@ class PipelineJob:
     """Worker processes of the evolution stage (one per core)."""
     held_out_episodes: int = 64
     """Held-out episodes the final CMA mean is scored on after the evolution stage."""
+    device: str = "cpu"
+    """Torch device of the VAE and LSTM training (rollouts always run on the CPU)."""
 
     @property
     def vae_path(self) -> Path:
@@ -69,10 +72,12 @@ def main(job: PipelineJob) -> dict:
     coverage = collect.main(collect.CollectJob(job.preset, job.data, job.workers, job.progress))
     print(f"[pipeline] data: {collect.format_coverage(coverage)}")
     lap("collect")
-    vae = train_vae.main(train_vae.TrainVAEJob(job.preset, job.data, job.vae_path, job.progress))
+    vae = train_vae.main(train_vae.TrainVAEJob(job.preset, job.data, job.vae_path, job.progress,
+                                               job.device))
     lap("train-vae")
     provenance = train_models.main(
-        train_models.TrainModelsJob(job.preset, job.data, job.vae_path, job.bundle_path, job.progress)
+        train_models.TrainModelsJob(job.preset, job.data, job.vae_path, job.bundle_path, job.progress,
+                                    job.device)
     )
     lap("train-models")
     paths = figures.main(figures.FiguresJob(job.bundle_path, job.run_dir / "figures"))
@@ -164,6 +169,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="then evolve the policy for this many seconds (0: pretraining only)")
     p.add_argument("--evolve-workers", type=int, default=os.cpu_count() or 1,
                    help="worker processes of the evolution stage (default: one per core)")
+    add_device_argument(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -176,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--evolve-seconds must be >= 0 and --evolve-workers >= 1")
     job = PipelineJob(preset, args.data or data, args.out or run_dir, args.workers,
                       progress=not args.no_progress, evolve_seconds=args.evolve_seconds,
-                      evolve_workers=args.evolve_workers)
+                      evolve_workers=args.evolve_workers, device=resolve_device(args.device))
     s = main(job)
     print(f"[pipeline] {s['seconds']['total']:.0f} s in all; validation losses: "
           f"state model {s['state_model_val_loss']:.4f} (next = current "

@@ -26,6 +26,7 @@ from tqdm import tqdm
 from dualm.common.bundle import ModelBundle, build_networks, load_bundle, now_utc, save_bundle
 from dualm.common.cli import add_config_arguments
 from dualm.common.config import Preset, TrainConfig, resolve
+from dualm.common.device import add_device_argument, resolve_device
 from dualm.common.dual_models import DualModel, squared_error
 from dualm.common.policy_inputs import PolicyInputs
 from dualm.common.vae import VAE
@@ -48,6 +49,8 @@ class TrainModelsJob:
     """The complete model bundle to write."""
     progress: bool = True
     """Show tqdm progress bars on stderr."""
+    device: str = "cpu"
+    """Torch device to train the LSTMs on (``cpu`` or ``cuda``; the CLI's ``auto`` picks)."""
 
 
 class Windows(NamedTuple):
@@ -104,14 +107,21 @@ def evaluate(model: DualModel, w: Windows) -> float:
 
 
 def fit(model: DualModel, name: str, values: np.ndarray, ds: EpisodeDataset, train_eps, val_eps,
-        cfg: TrainConfig, progress: bool, stream: int) -> dict:
+        cfg: TrainConfig, progress: bool, stream: int, device: str = "cpu") -> dict:
     """Train one dual model (eq. (2) or (3)); keeps the best weights by validation loss.
 
-    ``stream`` gives each model its own seeded minibatch order.
+    ``stream`` gives each model its own seeded minibatch order. Trains on ``device`` and leaves
+    the model on the CPU.
     """
     rng = np.random.default_rng([cfg.seed, stream])
-    val = make_windows(values, ds, val_eps, cfg.model_window, cfg.model_window)
-    full = make_windows(values, ds, train_eps, cfg.model_window, cfg.model_window)
+    model.to(device)
+
+    def windows(phase: int, episodes) -> Windows:
+        w = make_windows(values, ds, episodes, cfg.model_window, phase)
+        return Windows(*(t.to(device) for t in w))
+
+    val = windows(cfg.model_window, val_eps)
+    full = windows(cfg.model_window, train_eps)
     m = full.mask
     model.set_normalisation(full.x[m], full.target[m])
     baseline_val = float(squared_error(val.x, val.target, val.mask))  # "next = current"
@@ -123,21 +133,21 @@ def fit(model: DualModel, name: str, values: np.ndarray, ds: EpisodeDataset, tra
     best, best_loss = copy.deepcopy(model.state_dict()), record["initial_val_loss"]
     record["best_epoch"] = 0
     for epoch in tqdm(range(1, cfg.model_epochs + 1), desc=name, disable=not progress, leave=False):
-        train = make_windows(values, ds, train_eps, cfg.model_window,
-                             int(rng.integers(1, cfg.model_window + 1)))
+        train = windows(int(rng.integers(1, cfg.model_window + 1)), train_eps)
         train_loss = train_epoch(model, opt, train, cfg.model_batch_size, rng)
         val_loss = evaluate(model, val)
         record["history"].append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss})
         if val_loss < best_loss:
             best, best_loss, record["best_epoch"] = copy.deepcopy(model.state_dict()), val_loss, epoch
     model.load_state_dict(best)
+    model.to("cpu")
     record["val_loss"] = best_loss
     return record
 
 
 def train_epoch(model: DualModel, opt, w: Windows, batch_size: int, rng) -> float:
     model.train()
-    order = torch.from_numpy(rng.permutation(len(w.x)))
+    order = torch.from_numpy(rng.permutation(len(w.x))).to(w.x.device)
     total = 0.0
     for i in range(0, len(order), batch_size):
         idx = order[i : i + batch_size]
@@ -202,7 +212,8 @@ def main(job: TrainModelsJob) -> dict:
     records = {}
     jobs = (("state_model", state_model, ds.states), ("obs_model", obs_model, z))
     for stream, (name, model, values) in enumerate(jobs):
-        records[name] = fit(model, name, values, ds, train_eps, val_eps, cfg, job.progress, stream)
+        records[name] = fit(model, name, values, ds, train_eps, val_eps, cfg, job.progress, stream,
+                            job.device)
         r = records[name]
         r["beats_baseline"] = r["val_loss"] < r["baseline_val_loss"]
         print(f"{name}: validation loss {r['val_loss']:.5f} vs 'next = current' "
@@ -229,6 +240,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, default=None, help="override train.model_epochs")
     p.add_argument("--seed", type=int, default=None, help="override train.seed")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_device_argument(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -237,6 +249,6 @@ def run(args: argparse.Namespace) -> int:
     data, run_dir = default_paths(preset)
     out = args.out or run_dir / "bundle.pt"
     main(TrainModelsJob(preset, args.data or data, args.vae or run_dir / "vae.pt", out,
-                        progress=not args.no_progress))
+                        progress=not args.no_progress, device=resolve_device(args.device)))
     print(f"model bundle: {out}")
     return 0

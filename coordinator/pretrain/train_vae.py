@@ -25,6 +25,7 @@ from tqdm import tqdm
 from dualm.common.bundle import build_networks, now_utc, save_bundle
 from dualm.common.cli import add_config_arguments
 from dualm.common.config import Preset, resolve
+from dualm.common.device import add_device_argument, resolve_device
 from dualm.common.vae import VAE
 from dualm.coordinator.pretrain import override
 from dualm.coordinator.pretrain.shards import EpisodeDataset, open_dataset, split_episodes
@@ -42,6 +43,8 @@ class TrainVAEJob:
     """Bundle file to write (VAE trained, dual models untrained)."""
     progress: bool = True
     """Show tqdm progress bars on stderr."""
+    device: str = "cpu"
+    """Torch device to train on (``cpu`` or ``cuda``; the CLI's ``auto`` picks)."""
 
 
 def check_dataset(ds: EpisodeDataset, preset: Preset) -> None:
@@ -57,13 +60,17 @@ def batches(rows: np.ndarray, size: int):
         yield np.sort(rows[i : i + size])
 
 
+def _images(ds: EpisodeDataset, idx: np.ndarray, vae: VAE) -> torch.Tensor:
+    return torch.from_numpy(ds.images[idx]).to(vae.enc_head.weight.device)
+
+
 def evaluate(vae: VAE, ds: EpisodeDataset, rows: np.ndarray, batch_size: int) -> dict[str, float]:
     """Mean eq. (1) terms per image over ``rows``, decoding mu (no sampling noise)."""
     totals = np.zeros(3)
     vae.eval()
     with torch.inference_mode():
         for idx in batches(rows, batch_size):
-            terms = vae.loss(torch.from_numpy(ds.images[idx]), sample=False)
+            terms = vae.loss(_images(ds, idx, vae), sample=False)
             totals += np.array([t.item() for t in terms]) * len(idx)
     loss, rec, kl = totals / len(rows)
     pixels = ds.image_shape[0] * ds.image_shape[1]
@@ -75,7 +82,7 @@ def train_epoch(vae, opt, ds, rows, batch_size: int, bar) -> dict[str, float]:
     vae.train()
     totals, start = np.zeros(3), time.perf_counter()
     for idx in batches(rows, batch_size):
-        loss, rec, kl = vae.loss(torch.from_numpy(ds.images[idx]))
+        loss, rec, kl = vae.loss(_images(ds, idx, vae))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -101,7 +108,7 @@ def main(job: TrainVAEJob) -> dict:
     per_epoch = min(cfg.vae_frames_per_epoch or len(train_rows), len(train_rows))
     torch.manual_seed(cfg.seed)
     nets = build_networks(job.preset)
-    vae = nets[0]
+    vae = nets[0].to(job.device)
     opt = torch.optim.Adam(vae.parameters(), lr=cfg.vae_lr)
     record = {
         "seed": cfg.seed, "started": now_utc(), "epochs": cfg.vae_epochs, "frames_per_epoch": per_epoch,
@@ -156,6 +163,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="override train.vae_frames_per_epoch (0: all)")
     p.add_argument("--seed", type=int, default=None, help="override train.seed")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_device_argument(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -163,7 +171,8 @@ def run(args: argparse.Namespace) -> int:
                       vae_frames_per_epoch=args.frames_per_epoch, seed=args.seed)
     data, run_dir = default_paths(preset)
     out = args.out or run_dir / "vae.pt"
-    record = main(TrainVAEJob(preset, args.data or data, out, progress=not args.no_progress))
+    record = main(TrainVAEJob(preset, args.data or data, out, progress=not args.no_progress,
+                              device=resolve_device(args.device)))
     best = record["best_val"]
     print(f"VAE: best validation loss {best['loss']:.2f} at epoch {record['best_epoch']} "
           f"(per-pixel MSE {best['mse_per_pixel']:.5f}); bundle (stage vae): {out}")
