@@ -112,6 +112,7 @@ class RolloutEngine:
         if early_stop_steps is not None and early_stop_steps < 1:
             raise ValueError(f"early_stop_steps must be positive or None, got {early_stop_steps}")
         torch.set_num_threads(1)
+        bundle.vae.channels_last()  # the encoder runs every step: its fastest CPU layout
         preset = bundle.preset
         self.bundle = bundle
         policy = policy or preset.policy
