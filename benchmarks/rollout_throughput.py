@@ -1,13 +1,14 @@
 """Env-steps/s of the full DualM closed loop against the physics-only ceiling, in one run.
 
-    python benchmarks/rollout_throughput.py [--bundle FILE] [--steps N] [--profile]
+    python benchmarks/rollout_throughput.py [--bundle FILE] [--steps N] [--presets fast paper]
 
 Prints env-steps/s of gymnasium's BipedalWalkerHardcore-v3 without rendering (random actions:
 the ceiling), and of the rollout engine (render -> VAE encoder -> both LSTMs -> policy -> physics)
 at `fast` (64x160) and `paper` (250x600) for B = 1, 8, 32 slots, each with its ratio to the
 ceiling; "random" candidates (short episodes) and "long" ones (near a standing policy). Episodes restart as they end (continuous batching), so resets are part of the figure,
 as they are in evolution. Without --bundle, freshly initialised networks of each preset are
-used (the same cost as trained ones). --profile adds where the time goes per step at B = 32.
+used (the same cost as trained ones). After each preset: where the time goes per step at B = 32
+(physics / course build / terrain strip / render / encoder / LSTMs / policy / overhead).
 """
 
 from __future__ import annotations
@@ -66,45 +67,50 @@ def closed_loop(bundle, slots: int, steps: int, long: bool = False) -> tuple[flo
 STAND = np.array([3.0, 0.0, -3.0, 0.0], np.float32)
 """Output bias of a policy that holds the walker up (actions near [1, 0, -1, 0])."""
 
-# Non-nested functions whose cumulative time is one component of the closed loop.
-GROUPS = {
-    "physics (gymnasium walker step)": ("bipedal_walker.py", "step"),
-    "course generation (gymnasium, per reset)": ("bipedal_walker.py", "_generate_terrain"),
-    "terrain strip drawing (per new course)": ("env.py", "_draw_terrain"),
-    "render (slice strip + draw walker)": ("env.py", "_frame"),
-    "VAE encoder": ("vae.py", "encode_mean"),
-    "LSTM steps (both models)": ("dual_models.py", "advance"),
-    "policy (batched matmul)": ("policy.py", "forward"),
-}
+def _groups() -> dict[str, tuple[str, int | None, str]]:
+    """Label -> (file, first line or None, function): non-nested functions whose cumulative time
+    is one component of the closed loop. The walker's own step (physics) and the env's step share
+    a name, so the physics one is told apart by its code's first line."""
+    from dualm.common import env as env_module
+
+    physics = env_module._CourseWalker.step.__code__
+    return {
+        "physics (Box2D world step + motor/state code)": ("env.py", physics.co_firstlineno, "step"),
+        "course build (per reset)": ("env.py", None, "_generate_terrain"),
+        "terrain strip drawing (per new course)": ("env.py", None, "_draw_terrain"),
+        "render (slice strip + draw walker)": ("env.py", None, "_frame"),
+        "VAE encoder": ("vae.py", None, "encode_mean"),
+        "LSTM steps (both models)": ("dual_models.py", None, "advance"),
+        "policy (batched matmul)": ("policy.py", None, "forward"),
+    }
 
 
-def profile(bundle, steps: int) -> None:
+def time_split(bundle, slots: int, steps: int) -> dict[str, float]:
+    """Share of the closed loop's time per component (cProfile), summing to 1."""
     prof = cProfile.Profile()
     prof.enable()
-    closed_loop(bundle, 32, steps)
+    closed_loop(bundle, slots, steps)
     prof.disable()
     stats = pstats.Stats(prof).stats
     total = sum(v[2] for v in stats.values())  # every function's own time: the whole run
 
-    def cumtime(file: str, name: str) -> float:
-        return sum(v[3] for (path, _, fn), v in stats.items() if path.endswith(file) and fn == name)
+    def cumtime(file: str, line: int | None, name: str) -> float:
+        return sum(v[3] for (path, ln, fn), v in stats.items()
+                   if path.endswith(file) and fn == name and line in (None, ln))
 
-    shares = {label: cumtime(*where) for label, where in GROUPS.items()}
-    shares["other (engine, env wrapper, resets, copies)"] = total - sum(shares.values())
-    print("\nwhere the time goes at fast, B=32 (cProfile, share of the run):")
-    for label, t in shares.items():
-        print(f"  {label:44s} {100 * t / total:5.1f}%")
+    shares = {label: cumtime(*where) / total for label, where in _groups().items()}
+    shares["overhead (engine, env wrapper, copies)"] = 1.0 - sum(shares.values())
+    return shares
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--bundle", default=None, help="a trained bundle (default: untrained nets)")
     parser.add_argument("--steps", type=int, default=3000, help="env steps per measurement")
-    parser.add_argument("--profile", action="store_true")
     parser.add_argument("--presets", nargs="+", default=["fast", "paper"])
     args = parser.parse_args()
     # This machine is shared and noisy: each measurement is bracketed by two ceiling runs and
-    # reported as a ratio to their mean.
+    # reported as a ratio to their mean; the spread of the two is printed beside it.
     for name in args.presets:
         preset = load_preset(name)
         bundle = load_bundle(args.bundle) if args.bundle else None
@@ -113,12 +119,17 @@ def main() -> None:
         for long, slots in ((False, 1), (False, 8), (False, 32), (True, 8), (True, 32)):
             before = ceiling(args.steps)
             rate, length = closed_loop(bundle, slots, args.steps, long)
-            top = (before + ceiling(args.steps)) / 2
+            after = ceiling(args.steps)
+            top = (before + after) / 2
             kind = "long" if long else "random"
             print(f"DualM closed loop {name:5s} B={slots:<3d} {kind:6s} {rate:7.0f} steps/s   ceiling "
-                  f"{top:6.0f} steps/s   ratio {rate / top:4.2f}x   (mean episode {length:.0f} steps)")
-        if args.profile and name == "fast":
-            profile(bundle, args.steps)
+                  f"{top:6.0f} steps/s (runs {min(before, after):.0f}-{max(before, after):.0f})   "
+                  f"ratio {rate / top:4.2f}x   (mean episode {length:.0f} steps)", flush=True)
+        shares = time_split(bundle, 32, args.steps)
+        print(f"\nwhere the time goes at {name}, B=32, random candidates (cProfile, share of the run):")
+        for label, share in shares.items():
+            print(f"  {label:48s} {100 * share:5.1f}%")
+        print(flush=True)
 
 
 if __name__ == "__main__":

@@ -311,12 +311,15 @@ class _Camera:
         strip_world = COURSE_LENGTH + 2 * VIEW_W / bw.SCALE - self.x0
         self.strip_width = int(math.ceil(strip_world * bw.SCALE * self.sx))
         self.fine = self.sx >= 0.5  # outlines only where they are more than a pixel wide
+        # to_px's constants, computed once (in the same order of operations as per call).
+        self._scale16 = np.array([bw.SCALE * self.sx, -bw.SCALE * self.sy]) * 16
+        self._x_offset = -self.x0 * bw.SCALE * self.sx
+        self._y_offset16 = self.top_px * self.sy * 16
 
     def to_px(self, xy: np.ndarray, x_origin_px: float = 0.0) -> np.ndarray:
         """(N, 2) world points -> (N, 2) int32 pixels in 1/16 pixel fixed point (shift 4)."""
-        scale = np.array([bw.SCALE * self.sx, -bw.SCALE * self.sy]) * 16
-        offset = np.array([-self.x0 * bw.SCALE * self.sx - x_origin_px, self.top_px * self.sy]) * 16
-        return np.rint(xy * scale + offset).astype(np.int32)
+        offset = np.array([(self._x_offset - x_origin_px) * 16, self._y_offset16])
+        return np.rint(xy * self._scale16 + offset).astype(np.int32)
 
     def scroll_px(self, hull_x: float) -> int:
         """Strip column at the view's left edge; gymnasium keeps the hull at 1/5 of the width."""
@@ -569,7 +572,7 @@ class _WalkerSprite:
 
     def world_points(self) -> np.ndarray:
         """(N, 2) world coordinates of every vertex, rotated and translated by its body's pose."""
-        pose = np.array([(b.position[0], b.position[1], b.angle) for b in self.bodies])[self.owner]
+        pose = np.array([(p.x, p.y, b.angle) for b in self.bodies for p in (b.position,)])[self.owner]
         cos, sin = np.cos(pose[:, 2]), np.sin(pose[:, 2])
         lx, ly = self.local[:, 0], self.local[:, 1]
         return np.stack([pose[:, 0] + cos * lx - sin * ly, pose[:, 1] + sin * lx + cos * ly], 1)

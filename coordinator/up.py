@@ -39,8 +39,8 @@ class UpConfig:
     """Directory of run directories (checkpoints, generations.jsonl)."""
     preset: str | None = None
     """Preset for the untrained bundle and the evolution defaults (default ``fast``)."""
-    slots: int = 8
-    """Slots per worker."""
+    slots: int | None = None
+    """Slots per worker (None: the count that measured fastest here, ``worker/calibrate.py``)."""
     coordinator_args: tuple[str, ...] = ()
     """Further ``dualm coordinator`` arguments (popsize, generations, --resume, ...)."""
     port: int | None = None
@@ -79,6 +79,7 @@ def _bundle_path(cfg: UpConfig) -> str:
 def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
     """Start everything, stream the monitor, shut down cleanly; the coordinator's exit code."""
     bundle = _bundle_path(cfg)
+    slots = cfg.slots or _measured_slots(bundle) if cfg.workers else 1
     endpoint = loopback_endpoint(cfg.port or free_port())
     cli = [sys.executable, "-m", "dualm.common.cli"]
     env = {**os.environ, **cfg.extra_env}
@@ -89,7 +90,7 @@ def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
     if cfg.preset:
         coord_cmd += ["--preset", cfg.preset]
     worker_cmd = [*cli, "worker", "--connect", endpoint, "--run", cfg.run, "--once",
-                  "--slots", str(cfg.slots), *quiet]
+                  "--slots", str(slots), *quiet]
     if cfg.cache_dir:
         worker_cmd += ["--cache-dir", cfg.cache_dir]
     started: list[subprocess.Popen] = []
@@ -141,6 +142,16 @@ def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
     return 0 if reason and rc in (0, None) else int(rc or 0)
 
 
+def _measured_slots(bundle: str) -> int:
+    from dualm.worker.calibrate import fastest_slots
+
+    best, rates = fastest_slots(bundle)
+    shown = ", ".join(f"{s}: {r:.0f}" for s, r in rates.items())
+    print(f"dualm up: {best} slots per worker (env-steps/s measured here by slot count: {shown})",
+          file=sys.stderr, flush=True)
+    return best
+
+
 def _shutdown(procs: list[subprocess.Popen], grace_s: float) -> None:
     """SIGTERM the coordinator first (final checkpoint), then the workers; SIGKILL stragglers."""
     if not procs:
@@ -164,7 +175,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", default="local")
     parser.add_argument("--runs-dir", default="runs")
     parser.add_argument("--preset", default=None)
-    parser.add_argument("--slots", type=int, default=8)
+    parser.add_argument("--slots", type=int, default=None,
+                        help="slots per worker (default: the count that measures fastest here)")
     parser.add_argument("--port", type=int, default=None, help="loopback port (default: free)")
     parser.add_argument("--no-monitor", action="store_true")
     parser.add_argument("--cache-dir", default=None)

@@ -63,6 +63,8 @@ class Table1Config:
     """Training episodes between learning-curve points (SB3 legs; CMA-ES: the nearest generation)."""
     device: str = "auto"
     """Torch device of the SB3 baselines."""
+    slots: int | None = None
+    """Slots per evolution worker (None: measured, as `dualm up` does)."""
     evolution_args: tuple[str, ...] = field(default_factory=tuple)
     """Extra `dualm coordinator` flags for the two CMA-ES methods."""
     max_episode_steps: int | None = None
@@ -111,7 +113,7 @@ def _evolution_run(cfg: Table1Config, method: str, seed: int) -> dict:
                 "--held-out-every", str(every), "--held-out-episodes", str(cfg.curve_episodes),
                 *cfg.evolution_args, *(["--resume"] if resume else [])]
         t0 = time.monotonic()
-        rc = up.main(up.UpConfig(workers=cfg.workers, bundle=cfg.bundle, run=run,
+        rc = up.main(up.UpConfig(workers=cfg.workers, bundle=cfg.bundle, run=run, slots=cfg.slots,
                                  runs_dir=str(runs_dir), coordinator_args=tuple(args),
                                  monitor=False))
         record["wall_s"] += time.monotonic() - t0

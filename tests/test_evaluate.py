@@ -33,6 +33,7 @@ def tiny_run(tiny_bundle_path, tmp_path_factory):
               "--generations", "3", "--max-episode-steps", "40", "--held-out-every", "1",
               "--held-out-episodes", "2", "--sigma0", "0.5")
     assert out.returncode == 0, out.stderr
+    assert "slots per worker (env-steps/s measured here by slot count" in out.stderr  # calibrated
     return runs / "ev"
 
 

@@ -18,7 +18,7 @@ def test_four_methods_tiny_budget_then_resume_and_evaluate_sb3(tiny_bundle_path,
     cfg = table1.Table1Config(
         bundle=str(tiny_bundle_path), out=tmp_path / "out", work=tmp_path / "work",
         budgets=(4, 8), seeds=(0,), workers=1, eval_episodes=2, curve_episodes=1, curve_every=4,
-        max_episode_steps=30, evolution_args=("--popsize", "4", "--episodes", "1"))
+        max_episode_steps=30, evolution_args=("--popsize", "4", "--episodes", "1"), slots=4)
     runs = table1.main(cfg)
     assert [r["method"] for r in runs] == ["dualm", "so", "ppo", "td3"]
     for r in runs:

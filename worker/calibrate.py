@@ -1,0 +1,54 @@
+"""How many slots a worker should run: measured on this machine, for this bundle.
+
+More slots amortise the per-call cost of the networks over more episodes, but every slot adds an
+env and memory, and a generation's tail waits on fewer, longer batches. Where the optimum lies
+depends on the CPU and the image size, so `dualm up` (and the pipeline) measure it: each
+candidate slot count runs the closed loop on a generation-like workload for a short while, and the
+one with the most env-steps/s wins. Slot counts never change returns (the kernel blocks are fixed,
+``worker/engine.py``), so the choice is free to differ between machines.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+CANDIDATES = (8, 16, 32)
+SECONDS = 1.5
+"""Wall seconds each candidate runs (after one warm-up step per slot)."""
+
+
+def steps_per_second(bundle, slots: int, seconds: float = SECONDS, seed: int = 0) -> float:
+    """Env-steps/s of the engine with ``slots`` slots on random candidates sharing 2 seeds."""
+    from dualm.worker.engine import EpisodeTask, RolloutEngine
+
+    engine = RolloutEngine(bundle, slots=slots)
+    rng = np.random.default_rng(seed)
+    n, next_id, steps = engine.n_params, 0, 0
+
+    def refill() -> None:
+        nonlocal next_id
+        while engine.free_slots:
+            params = (rng.normal(size=n) * 0.3).astype(np.float32)
+            engine.submit(EpisodeTask(next_id, params, seed=next_id % 2))
+            next_id += 1
+
+    refill()
+    engine.step()
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        refill()
+        live = engine.live
+        engine.step()
+        steps += live
+    return steps / (time.perf_counter() - start)
+
+
+def fastest_slots(bundle_path: str, candidates=CANDIDATES, seconds: float = SECONDS) -> tuple[int, dict]:
+    """(slot count with the most env-steps/s, {slots: steps/s}) for this bundle on this CPU."""
+    from dualm.common.bundle import load_bundle
+
+    bundle = load_bundle(bundle_path)
+    rates = {s: steps_per_second(bundle, s, seconds) for s in candidates}
+    return max(rates, key=rates.get), rates
