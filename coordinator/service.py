@@ -171,6 +171,8 @@ class Coordinator:
         self._evaluations = resumed.evaluations if resumed else 0
         self._partial = dict(resumed.partial) if resumed else {}
         self._boundary_state = evolution.state_bytes()
+        self._boundary_rng = np.random.get_state()
+        self._writer = _Writer()
         self._gen_seconds: list[float] = []
         self._busy = 0.0
         self._gen: Generation | None = None
@@ -255,9 +257,14 @@ class Coordinator:
             while self._stop_reason is None:
                 self._step()
             if self.dispatcher.generation == self.evo.generation and not self.dispatcher.done:
-                self._write_checkpoint(partial=True)  # keep what this generation already has
+                # keep what this generation already has
+                self._writer.submit(save_checkpoint, self.cfg.run_dir, self._checkpoint(partial=True),
+                                    self.cfg.keep_checkpoints)
         finally:
-            self._shutdown()
+            try:
+                self._writer.close()  # every line, checkpoint and summary out before we leave
+            finally:
+                self._shutdown()
         return RunOutcome(
             run_dir=self.cfg.run_dir, generation=self.evo.generation,
             stop_reason=self._stop_reason or "stopped", best_return=self.evo.best_return,
@@ -401,8 +408,8 @@ class Coordinator:
         """tell; snapshot the state; ask and hand out the next generation; then write.
 
         The workers' idle time at a boundary is tell + pickling the state + ask: the summary
-        line, the checkpoint file (with their fsyncs) and the publish happen while the next
-        generation runs. The line is appended before the checkpoint, so a kill -9 in between
+        line, the checkpoint file (with their fsyncs) and the publish happen on the writer thread
+        while the next generation runs. The line is appended before the checkpoint, so a kill -9 in between
         leaves a line that the resume (from the older checkpoint) drops and rewrites -- never a
         gap; a kill -9 before the checkpoint only costs the generation just finished.
         Overhead accounting: a generation's ``overhead_s`` is its dispatch work plus its tell
@@ -437,18 +444,13 @@ class Coordinator:
         )
         t1 = time.perf_counter()
         self.summaries.append(summary)
-        self._boundary_state = self.evo.state_bytes()
+        self._snapshot_boundary()
+        ckpt = self._checkpoint(partial=False, generation=g + 1)
+        mean = self.evo.mean
+        best = self.evo.best_params.copy() if self.evo.best_generation == g else None
         if self._stop_reason is None:
             self._begin_generation()  # resets self._busy for the new generation
-        with open(self.cfg.run_dir / "generations.jsonl", "a") as f:
-            f.write(json.dumps(_jsonable(summary)) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        self._write_checkpoint(partial=False, generation=g + 1)
-        _save_params(self.cfg.run_dir, "mean", self.evo.mean, g + 1)
-        if self.evo.best_generation == g and self.evo.best_params is not None:
-            _save_params(self.cfg.run_dir, "best", self.evo.best_params, g)
-        self._publisher.put(encode(summary))
+        self._writer.submit(self._write_generation, summary, ckpt, mean, best)
         log.info("gen %d: best %.2f mean %.2f sigma %.4f | %.1f eval/s, %d workers%s",
                  g, stats.best, stats.mean, stats.sigma, summary.evaluations_per_s,
                  len(self.live_workers), f" | held-out {held.mean:.2f}" if held else "")
@@ -469,19 +471,40 @@ class Coordinator:
     def _elapsed(self) -> float:
         return self._elapsed_before + time.monotonic() - self._t_start
 
-    def _write_checkpoint(self, partial: bool, generation: int | None = None) -> Path:
+    def _snapshot_boundary(self) -> None:
+        """The state a checkpoint holds, taken at the boundary (after tell, before the next ask),
+        numpy's global RNG with it."""
+        self._boundary_state = self.evo.state_bytes()
+        self._boundary_rng = np.random.get_state()
+
+    def _checkpoint(self, partial: bool, generation: int | None = None) -> Checkpoint:
         """Boundary checkpoint (after tell), optionally with the current generation's results."""
         if generation is None:
             generation = self.evo.generation
         got = self._gen.partial() if partial and self._gen is not None else {}
-        ckpt = Checkpoint(
+        return Checkpoint(
             run=self.cfg.run, identity=self.identity.to_dict(), generation=generation,
-            evolution_state=self._boundary_state, numpy_rng_state=np.random.get_state(),
+            evolution_state=self._boundary_state, numpy_rng_state=self._boundary_rng,
             best_return=self.evo.best_return, best_params=self.evo.best_params,
             best_generation=self.evo.best_generation,
             elapsed_s=self._elapsed(), evaluations=self._evaluations, partial=got,
         )
-        return save_checkpoint(self.cfg.run_dir, ckpt, self.cfg.keep_checkpoints)
+
+    def _write_generation(self, summary: GenerationSummary, ckpt: Checkpoint, mean: np.ndarray,
+                          best: np.ndarray | None) -> None:
+        """The writer thread's part of a boundary, in crash-safe order: the summary line, then
+        the checkpoint, then the policies `dualm evaluate` reads; then the summary goes out on
+        the stream, so a generation that was published is on disk."""
+        run_dir = self.cfg.run_dir
+        with open(run_dir / "generations.jsonl", "a") as f:
+            f.write(json.dumps(_jsonable(summary)) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        save_checkpoint(run_dir, ckpt, self.cfg.keep_checkpoints)
+        _save_params(run_dir, "mean", mean, ckpt.generation)
+        if best is not None:
+            _save_params(run_dir, "best", best, summary.generation)
+        self._publisher.put(encode(summary))
 
     def _rejected_counts(self) -> dict[str, int]:
         counts = self.rejects.snapshot()
@@ -527,6 +550,35 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
 def _jsonable(summary: GenerationSummary) -> dict[str, Any]:
     d = asdict(summary)
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+
+
+class _Writer:
+    """One background thread for the run directory's writes, in submission order.
+
+    A boundary's writes (summary line, checkpoint, policies; several fsyncs) then overlap the
+    next generation instead of holding up the coordinator's loop. A write that failed (a full
+    disk, say) is raised at the next submission or at ``close``, never lost.
+    """
+
+    def __init__(self):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="run-writer")
+        self._pending: list = []
+
+    def submit(self, fn, *args) -> None:
+        self._raise_failed()
+        self._pending.append(self._pool.submit(fn, *args))
+
+    def _raise_failed(self) -> None:
+        done = [f for f in self._pending if f.done()]
+        self._pending = [f for f in self._pending if not f.done()]
+        for f in done:
+            f.result()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)
+        self._raise_failed()
 
 
 def _held_out_fields(held) -> dict[str, Any]:
