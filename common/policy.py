@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from dualm.common.config import PolicyConfig, Preset
-from dualm.common.env import N_ACTION, N_STATE
+from dualm.common.spaces import N_ACTION, N_STATE
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ password authentication, buffer sizes); command-line endpoints then replace the 
 
 from __future__ import annotations
 
+import argparse
 import json
 import socket
 from dataclasses import dataclass
@@ -151,3 +152,12 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 def loopback_endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT",
+                        help="zenoh endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7447")
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
+                        help="zenoh endpoint to connect to (repeatable): a router or a coordinator")
+    parser.add_argument("--zenoh-config", metavar="FILE",
+                        help="zenoh JSON5 config (deploy/*.json5); --listen/--connect override it")

@@ -142,7 +142,7 @@ def main(cfg: MonitorConfig, out: TextIO = sys.stdout, stop: threading.Event | N
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from dualm.coordinator.service import add_zenoh_arguments
+    from dualm.common.zenoh_config import add_zenoh_arguments
 
     add_zenoh_arguments(parser)
     parser.add_argument("--run", default=None, help="watch only this run")

@@ -53,7 +53,7 @@ from dualm.common.wire import (
     encode,
     worker_of_key,
 )
-from dualm.common.zenoh_config import ZenohConfig, for_endpoints, open_session
+from dualm.common.zenoh_config import ZenohConfig, add_zenoh_arguments, for_endpoints, open_session
 from dualm.coordinator.checkpoint import (
     Checkpoint,
     CheckpointError,
@@ -682,15 +682,6 @@ def main(cfg: CoordinatorConfig, session: zenoh.Session | None = None,
         if own:
             session.close()
 
-
-
-def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--listen", action="append", metavar="ENDPOINT",
-                        help="zenoh endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7447")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
-                        help="zenoh endpoint to connect to (repeatable): a router or a coordinator")
-    parser.add_argument("--zenoh-config", metavar="FILE",
-                        help="zenoh JSON5 config (deploy/*.json5); --listen/--connect override it")
 
 
 LEARNING_FLAGS = {

@@ -431,7 +431,7 @@ def main(cfg: WorkerConfig, session: zenoh.Session | None = None,
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from dualm.coordinator.service import add_zenoh_arguments
+    from dualm.common.zenoh_config import add_zenoh_arguments
 
     add_zenoh_arguments(parser)
     parser.add_argument("--slots", type=int, default=8, help="episodes run in lockstep")
