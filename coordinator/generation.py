@@ -60,7 +60,7 @@ class Generation:
         self._got = np.zeros(shape, bool)
 
     # -- tasks ------------------------------------------------------------------------------------
-    def keys(self) -> list[TaskKey]:
+    def task_keys(self) -> list[TaskKey]:
         """Every task of the generation, held-out ones first."""
         g, pop = self.index, self.cfg.popsize
         held = [(g, pop, e) for e in range(len(self.held_out))]

@@ -399,7 +399,7 @@ class Coordinator:
         self._gen = Generation(self.evo.generation, self.cfg.evolution, self.evo.ask(), mean)
         done = self._gen.restore(self._partial)
         self._partial = {}
-        self.dispatcher.start_generation(self._gen.index, self._gen.keys(), done)
+        self.dispatcher.start_generation(self._gen.index, self._gen.task_keys(), done)
         self._t_gen = time.monotonic()
         self._busy = 0.0
         self._serve_parked(self._t_gen)

@@ -26,12 +26,12 @@ def generation(index: int, cfg: EvolutionConfig = CFG) -> Generation:
 
 def test_held_out_tasks_come_first_every_k_generations():
     g0, g1 = generation(0), generation(1)
-    assert g0.keys()[:3] == [(0, 4, 0), (0, 4, 1), (0, 4, 2)]
-    assert len(g0.keys()) == 4 * 2 + 3 and len(g1.keys()) == 4 * 2
+    assert g0.task_keys()[:3] == [(0, 4, 0), (0, 4, 1), (0, 4, 2)]
+    assert len(g0.task_keys()) == 4 * 2 + 3 and len(g1.task_keys()) == 4 * 2
     held = g0.task((0, 4, 1))
     assert held.full and held.start == "pad" and held.seed == held_out_seeds(3)[1]
     assert np.array_equal(held.params, np.full(5, 0.5, np.float32))  # the CMA mean
-    train = [g0.task(k) for k in g0.keys()[3:]]
+    train = [g0.task(k) for k in g0.task_keys()[3:]]
     assert not any(t.full or is_held_out(t.seed) for t in train)
     assert {t.start for t in train} == {"pad", "obstacle"}
     assert g0.is_task((0, 4, 2)) and not g0.is_task((0, 4, 3)) and not g1.is_task((1, 4, 0))

@@ -1,0 +1,120 @@
+"""One row of the learning study: an evolution setup, in-process on one core, scored on held-out
+terrains as it learns.
+
+    python benchmarks/learning_study.py --bundle runs/pretrain-fast/bundle.pt --out A.jsonl \\
+        --sigma0 0.5 [--popsize 32 --episodes 2 --init-scale uniform --standardise-inputs off
+        --obstacle-starts 0 --flat-starts 0 --train-fall-penalty -10 --early-stop-steps 100]
+        [--budget-episodes 12000 --time-budget 2700 --eval-every 1500 --eval-episodes 32]
+
+The same computation as `dualm up` with those flags (the service's own ``Evolution``,
+``Generation`` and ``RolloutEngine``; the distributed run equals the in-process one bit for bit,
+``tests/test_service.py``), without the processes: two settings can be compared side by side on
+a 2-core machine, one per core. Every ``--eval-every`` training episodes the CMA mean is scored on
+``--eval-episodes`` full held-out episodes (`dualm evaluate`'s seeds and rules) and a line is
+appended to ``--out``; the mean is saved beside it (``<out>_mean_<episodes>.npy``). Wall-clock
+counts training only (the scoring is not part of the learning budget).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from dualm.common.bundle import load_bundle
+from dualm.common.policy import fan_in_scales, policy_shape
+from dualm.common.seeds import held_out_seeds
+from dualm.common.wire import Result
+from dualm.coordinator.evolution import Evolution
+from dualm.coordinator.generation import Generation
+from dualm.worker.engine import EpisodeTask, RolloutEngine
+
+
+def held_out(engine: RolloutEngine, mean: np.ndarray, n: int) -> dict:
+    seeds = held_out_seeds(n)
+    res = engine.run([EpisodeTask(i, mean.astype(np.float32), s, full=True)
+                      for i, s in enumerate(seeds)])
+    r = np.array([x.episode_return for x in res])
+    return {"held_mean": round(float(r.mean()), 3), "held_std": round(float(r.std()), 3),
+            "fall": float(np.mean([x.fell for x in res])),
+            "dist": round(float(np.mean([x.max_x - x.start_x for x in res])), 2)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--bundle", default="runs/pretrain-fast/bundle.pt")
+    ap.add_argument("--out", required=True, help="JSON lines written here")
+    ap.add_argument("--policy", choices=("dualm", "so"), default=None)
+    ap.add_argument("--standardise-inputs", choices=("on", "off"), default=None)
+    ap.add_argument("--sigma0", type=float)
+    ap.add_argument("--popsize", type=int)
+    ap.add_argument("--episodes", type=int)
+    ap.add_argument("--cma", choices=("sep", "full"))
+    ap.add_argument("--seed", type=int)
+    ap.add_argument("--init-scale", choices=("uniform", "fan_in"))
+    ap.add_argument("--obstacle-starts", type=float)
+    ap.add_argument("--flat-starts", type=float)
+    ap.add_argument("--train-fall-penalty", type=float)
+    ap.add_argument("--early-stop-steps", type=int)
+    ap.add_argument("--max-episode-steps", type=int)
+    ap.add_argument("--slots", type=int, default=16)
+    ap.add_argument("--budget-episodes", type=int, default=12000)
+    ap.add_argument("--time-budget", type=float, default=2700.0, help="training wall seconds")
+    ap.add_argument("--eval-every", type=int, default=1500)
+    ap.add_argument("--eval-episodes", type=int, default=32)
+    a = ap.parse_args()
+
+    bundle = load_bundle(a.bundle)
+    preset = bundle.preset
+    policy = preset.policy
+    if a.policy:
+        policy = replace(policy, kind=a.policy)
+    if a.standardise_inputs:
+        policy = replace(policy, standardise_inputs=a.standardise_inputs == "on")
+    names = ("sigma0", "popsize", "episodes", "cma", "seed", "init_scale", "obstacle_starts",
+             "flat_starts", "train_fall_penalty", "early_stop_steps", "max_episode_steps")
+    ev = replace(preset.evolution, **{k: getattr(a, k) for k in names if getattr(a, k) is not None},
+                 held_out_every=0)  # scored here instead, every --eval-every episodes
+    shape = policy_shape(policy, preset)
+    evo = Evolution(shape.n_params, ev, fan_in_scales(shape) if ev.init_scale == "fan_in" else None)
+    train = RolloutEngine(bundle, policy, slots=a.slots, early_stop_steps=ev.early_stop_steps or None,
+                          max_episode_steps=ev.max_episode_steps or None)
+    scorer = RolloutEngine(bundle, policy, slots=a.slots)
+    out = Path(a.out)
+    out.write_text(json.dumps({"type": "config", "bundle": a.bundle, "policy": policy.__dict__,
+                               "evolution": ev.__dict__}) + "\n")
+    wall = episodes = steps = 0
+    next_eval = 0
+    while True:
+        if episodes >= next_eval:
+            row = {"type": "eval", "episodes": episodes, "generation": evo.generation,
+                   "steps": steps, "wall": round(wall, 1), **held_out(scorer, evo.mean, a.eval_episodes)}
+            np.save(out.with_name(f"{out.stem}_mean_{episodes}.npy"), evo.mean)
+            with out.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            print(json.dumps(row), flush=True)
+            next_eval += a.eval_every
+        if episodes >= a.budget_episodes or wall >= a.time_budget:
+            break
+        t0 = time.perf_counter()
+        gen = Generation(evo.generation, ev, evo.ask(), evo.mean)
+        tasks = [gen.task(k) for k in gen.task_keys()]
+        results = train.run([EpisodeTask(t.key, t.params, t.seed, t.start, t.full) for t in tasks])
+        for t, r in zip(tasks, results, strict=True):
+            gen.accept(Result(*t.key, r.episode_return, r.steps, r.fell, r.max_x - r.start_x))
+        stats = evo.tell(gen.training_returns())
+        wall += time.perf_counter() - t0
+        episodes += gen.training_episodes
+        steps += gen.training_steps()
+        with out.open("a") as f:
+            f.write(json.dumps({"type": "gen", "generation": stats.generation, "episodes": episodes,
+                                "steps": steps, "wall": round(wall, 1), "mean": stats.mean,
+                                "best": stats.best, "sigma": stats.sigma}) + "\n")
+
+
+if __name__ == "__main__":
+    main()
