@@ -32,6 +32,7 @@ from torch import nn
 from dualm.common.atomic import write_atomic
 from dualm.common.config import ConfigError, Preset, preset_from_dict
 from dualm.common.dual_models import ObservationModel, StateModel
+from dualm.common.errors import InvalidInput
 from dualm.common.policy_inputs import PolicyInputs
 from dualm.common.spaces import N_ACTION, N_STATE
 from dualm.common.vae import VAE
@@ -49,7 +50,7 @@ def _networks_of(version: int) -> tuple[str, ...]:
 REQUIRED_KEYS = ("magic", "format_version", "sha256", "preset", "provenance", "weights")
 
 
-class BundleError(ValueError):
+class BundleError(InvalidInput):
     """A bundle that cannot be used; the message names the file and the problem."""
 
 

@@ -2,7 +2,8 @@
 
 Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``run(args) -> int``;
 the module is imported only when its command runs, so ``dualm --help`` stays fast.
-Errors a user can fix (bad config, missing file, corrupt bundle) end with one line, exit code 2.
+Errors a user can fix (``common/errors.UserError``: bad config, missing file, corrupt bundle) end
+with one line, exit code 2; any other exception is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import signal
 import sys
 import threading
 from collections.abc import Callable
+
+from dualm.common.errors import UserError
 
 # name -> (module, one-line help). Order is the order of Algorithm 1.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -32,10 +35,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "experiment": ("dualm.experiments.table1", "rerun the paper's Table I: DualM-Control, S and O, PPO, TD3"),
     "router": ("dualm.coordinator.router", "a Zenoh router for multi-host runs"),
 }
-
-
-class UserError(Exception):
-    """An error the user can fix; printed as one line without a traceback."""
 
 
 def _parser(selected: str | None) -> argparse.ArgumentParser:
@@ -58,8 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     module = importlib.import_module(COMMANDS[args.command][0])
     try:
         return int(module.run(args) or 0)
-    except (UserError, ValueError, FileNotFoundError) as exc:
-        # ValueError covers ConfigError and the bundle/message validation errors.
+    except UserError as exc:  # bad input (common/errors.py); anything else is a bug: traceback
         print(f"dualm {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -15,6 +15,8 @@ from typing import Any, get_args, get_origin, get_type_hints
 
 import tomllib
 
+from dualm.common.errors import InvalidInput
+
 TERRAIN_KINDS = ("grass", "stairs_up", "stairs_down", "pit", "stump")
 """Every terrain kind the course generator knows. The paper's set is all but ``stump``."""
 
@@ -24,7 +26,7 @@ COLLECT_POLICIES = ("uniform", "ou", "net")
 """The random policies data collection can mix (see CollectConfig.policies)."""
 
 
-class ConfigError(ValueError):
+class ConfigError(InvalidInput):
     """A configuration value or file is wrong; the message names the entry."""
 
 

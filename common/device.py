@@ -8,16 +8,18 @@ from __future__ import annotations
 
 import torch
 
+from dualm.common.errors import InvalidInput
+
 DEVICES = ("auto", "cpu", "cuda")
 
 
 def resolve_device(device: str) -> str:
     if device not in DEVICES:
-        raise ValueError(f"--device must be one of {', '.join(DEVICES)}, got {device!r}")
+        raise InvalidInput(f"--device must be one of {', '.join(DEVICES)}, got {device!r}")
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda: this torch build sees no CUDA device")
+        raise InvalidInput("--device cuda: this torch build sees no CUDA device")
     return device
 
 

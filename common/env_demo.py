@@ -12,6 +12,7 @@ import numpy as np
 from dualm.common.cli import add_config_arguments
 from dualm.common.config import resolve
 from dualm.common.env import make_env
+from dualm.common.errors import InvalidInput
 
 
 @dataclass(frozen=True)
@@ -36,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     preset = resolve(args.preset, args.config)
     if args.episodes <= 0:
-        raise ValueError(f"--episodes must be positive, got {args.episodes}")
+        raise InvalidInput(f"--episodes must be positive, got {args.episodes}")
     cfg = DemoConfig(episodes=args.episodes, seed=args.seed, out=args.out)
     env = make_env(preset.env)
     rng = np.random.default_rng(cfg.seed)

@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dualm.common.config import VAEConfig
+from dualm.common.errors import InvalidInput
 
 
 def _padding(kernel: int, stride: int) -> int:
@@ -32,7 +33,7 @@ def stage_sizes(image_shape: tuple[int, int], stages) -> list[tuple[int, int]]:
         p = _padding(k, s)
         h, w = (h + 2 * p - k) // s + 1, (w + 2 * p - k) // s + 1
         if min(h, w) < 1:
-            raise ValueError(
+            raise InvalidInput(
                 f"VAE encoder stages {list(stages)} shrink a {image_shape[0]}x{image_shape[1]} "
                 "image to nothing; use fewer or smaller-stride stages"
             )

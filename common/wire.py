@@ -38,6 +38,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from dualm.common.errors import InvalidInput
+
 SCHEMA_VERSION = 2
 """2: tasks carry their start and full-episode flag, results whether the walker fell and how far
 it got, the run info the input standardisation, summaries the held-out curve."""
@@ -76,7 +78,7 @@ _SHA_RE = re.compile(r"^[0-9a-f]{64}$")
 log = logging.getLogger("dualm.wire")
 
 
-class WireError(ValueError):
+class WireError(InvalidInput):
     """A message failed validation; ``reason`` is the category it is counted under."""
 
     def __init__(self, reason: str, detail: str):
@@ -89,13 +91,13 @@ class WireError(ValueError):
 def check_run_name(run: str) -> str:
     """A run name is one Zenoh key chunk: 1-64 of ``[A-Za-z0-9_.-]``."""
     if not isinstance(run, str) or not _NAME_RE.match(run):
-        raise ValueError(f"bad run name {run!r}: use 1-64 characters from A-Z a-z 0-9 _ . -")
+        raise InvalidInput(f"bad run name {run!r}: use 1-64 characters from A-Z a-z 0-9 _ . -")
     return run
 
 
 def check_worker_id(worker_id: str) -> str:
     if not isinstance(worker_id, str) or not _ID_RE.match(worker_id):
-        raise ValueError(f"bad worker id {worker_id!r}: use 1-128 characters from A-Z a-z 0-9 _ . -")
+        raise InvalidInput(f"bad worker id {worker_id!r}: use 1-128 characters from A-Z a-z 0-9 _ . -")
     return worker_id
 
 
@@ -118,7 +120,7 @@ class Keys:
 
     def bundle(self, sha256: str) -> str:
         if not _SHA_RE.match(sha256):
-            raise ValueError(f"bad bundle sha256 {sha256!r}")
+            raise InvalidInput(f"bad bundle sha256 {sha256!r}")
         return f"{self.prefix}/bundle/{sha256}"
 
     @property

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import zenoh
 
+from dualm.common.errors import InvalidInput
+
 DEFAULT_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 MODES = ("peer", "client", "router")
@@ -45,23 +47,23 @@ class ZenohConfig:
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
-            raise ValueError(f"zenoh mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+            raise InvalidInput(f"zenoh mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         for endpoint in (*self.listen, *self.connect):
             check_endpoint(endpoint)
         if self.config_file is None:  # a file may supply the endpoints instead
             if self.mode == "client" and not self.connect:
-                raise ValueError("a zenoh client needs at least one --connect endpoint")
+                raise InvalidInput("a zenoh client needs at least one --connect endpoint")
             if self.mode == "router" and not self.listen:
-                raise ValueError("a zenoh router needs at least one --listen endpoint")
+                raise InvalidInput("a zenoh router needs at least one --listen endpoint")
 
 
 def check_endpoint(endpoint: str) -> str:
     """Raise ValueError naming the endpoint unless it looks like ``proto/address[:port]``."""
     if not isinstance(endpoint, str) or "/" not in endpoint or endpoint.startswith("/"):
-        raise ValueError(f"bad zenoh endpoint {endpoint!r}; expected e.g. {DEFAULT_ENDPOINT}")
+        raise InvalidInput(f"bad zenoh endpoint {endpoint!r}; expected e.g. {DEFAULT_ENDPOINT}")
     proto = endpoint.split("/", 1)[0]
     if proto not in ("tcp", "tls", "udp", "quic", "unixsock-stream", "ws"):
-        raise ValueError(f"bad zenoh endpoint {endpoint!r}: unknown protocol {proto!r}")
+        raise InvalidInput(f"bad zenoh endpoint {endpoint!r}: unknown protocol {proto!r}")
     return endpoint
 
 
@@ -119,12 +121,12 @@ _RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor"
 def _load_file(config_file: str) -> zenoh.Config:
     path = Path(config_file)
     if not path.is_file():
-        raise ValueError(f"zenoh config file not found: {path}")
+        raise InvalidInput(f"zenoh config file not found: {path}")
     try:
         return zenoh.Config.from_file(str(path))
     except Exception as exc:  # zenoh raises ZError with the parser's message
         msg = str(exc).strip().splitlines()
-        raise ValueError(f"zenoh config file {path} is invalid: {msg[0] if msg else exc}") from None
+        raise InvalidInput(f"zenoh config file {path} is invalid: {msg[0] if msg else exc}") from None
 
 
 def _file_list(conf: zenoh.Config, key: str) -> list[str]:
@@ -140,7 +142,7 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
         return zenoh.open(build(cfg))
     except zenoh.ZError as exc:
         where = ", ".join(cfg.listen or cfg.connect)
-        raise ValueError(f"cannot open zenoh session ({cfg.mode} on {where}): {exc}") from None
+        raise InvalidInput(f"cannot open zenoh session ({cfg.mode} on {where}): {exc}") from None
 
 
 def free_port(host: str = "127.0.0.1") -> int:

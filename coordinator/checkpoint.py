@@ -27,13 +27,14 @@ from typing import Any
 import numpy as np
 
 from dualm.common.atomic import write_atomic
+from dualm.common.errors import InvalidInput
 from dualm.common.wire import TaskKey
 
 FORMAT = "dualm-checkpoint/2"
 _NAME = re.compile(r"^gen-(\d{6,})\.ckpt$")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(InvalidInput):
     """A checkpoint that cannot be used; the message says which file and why."""
 
 

@@ -26,6 +26,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from enum import Enum
 
+from dualm.common.errors import InvalidInput
 from dualm.common.wire import TaskKey
 
 
@@ -46,11 +47,11 @@ class DispatchConfig:
 
     def __post_init__(self) -> None:
         if self.lease_timeout <= 0:
-            raise ValueError(f"lease_timeout must be positive, got {self.lease_timeout}")
+            raise InvalidInput(f"lease_timeout must be positive, got {self.lease_timeout}")
         if self.max_copies < 1:
-            raise ValueError(f"max_copies must be >= 1, got {self.max_copies}")
+            raise InvalidInput(f"max_copies must be >= 1, got {self.max_copies}")
         if self.backup_after < 0:
-            raise ValueError(f"backup_after must be >= 0, got {self.backup_after}")
+            raise InvalidInput(f"backup_after must be >= 0, got {self.backup_after}")
 
 
 class Outcome(Enum):

@@ -14,6 +14,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from dualm.common.errors import InvalidInput, MissingFile
+
 
 @dataclass(frozen=True)
 class PlotConfig:
@@ -33,7 +35,7 @@ def read_history(run_dir: str | Path) -> list[dict]:
     """The run's generation summaries, in generation order (a torn last line is skipped)."""
     path = Path(run_dir) / "generations.jsonl"
     if not path.is_file():
-        raise FileNotFoundError(f"no generations.jsonl in {run_dir}")
+        raise MissingFile(f"no generations.jsonl in {run_dir}")
     rows = {}
     for line in path.read_text().splitlines():
         try:
@@ -43,7 +45,7 @@ def read_history(run_dir: str | Path) -> list[dict]:
         if isinstance(row, dict) and isinstance(row.get("generation"), int):
             rows[row["generation"]] = row
     if not rows:
-        raise ValueError(f"{path} holds no generation yet")
+        raise InvalidInput(f"{path} holds no generation yet")
     return [rows[g] for g in sorted(rows)]
 
 

@@ -38,6 +38,7 @@ import zenoh
 from dualm.common.atomic import write_atomic
 from dualm.common.cli import on_stop_signals
 from dualm.common.config import EvolutionConfig, PolicyConfig, resolve
+from dualm.common.errors import InvalidInput, MissingFile
 from dualm.common.wire import (
     GenerationSummary,
     Keys,
@@ -109,11 +110,11 @@ class CoordinatorConfig:
     def __post_init__(self) -> None:
         check_run_name(self.run)
         if self.time_budget is not None and self.time_budget <= 0:
-            raise ValueError(f"--time-budget must be positive, got {self.time_budget}")
+            raise InvalidInput(f"--time-budget must be positive, got {self.time_budget}")
         for name in ("max_episode_steps", "early_stop_steps"):
             v = getattr(self, name)
             if v is not None and v < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be positive, got {v}")
+                raise InvalidInput(f"--{name.replace('_', '-')} must be positive, got {v}")
 
     @property
     def run_dir(self) -> Path:
@@ -622,7 +623,7 @@ def load_bundle_bytes(path: str) -> tuple[bytes, str, Any]:
 
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"bundle not found: {p}")
+        raise MissingFile(f"bundle not found: {p}")
     data = p.read_bytes()
     bundle = bundle_from_bytes(data, source=str(p))
     return data, bundle.sha256, bundle
@@ -739,10 +740,10 @@ def config_from_args(args: argparse.Namespace) -> CoordinatorConfig:
     if isinstance(args.resume, str):
         rd = Path(args.resume)
         if run is not None and run != rd.name:
-            raise ValueError(f"--run {run!r} does not match --resume {args.resume}")
+            raise InvalidInput(f"--run {run!r} does not match --resume {args.resume}")
         run, runs_dir = rd.name, str(rd.parent)
     if run is None:
-        raise ValueError("--run NAME is required (or --resume RUN_DIR)")
+        raise InvalidInput("--run NAME is required (or --resume RUN_DIR)")
     check_run_name(run)
     if args.preset or args.config:
         preset = resolve(args.preset, args.config)

@@ -22,6 +22,7 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from dualm.common.errors import InvalidInput, MissingFile
 from dualm.common.zenoh_config import ZenohConfig, free_port, loopback_endpoint
 
 
@@ -56,13 +57,13 @@ class UpConfig:
 
     def __post_init__(self) -> None:
         if self.workers < 0:
-            raise ValueError(f"--workers must be >= 0, got {self.workers}")
+            raise InvalidInput(f"--workers must be >= 0, got {self.workers}")
 
 
 def _bundle_path(cfg: UpConfig) -> str:
     if cfg.bundle is not None:
         if not Path(cfg.bundle).is_file():
-            raise FileNotFoundError(f"bundle not found: {cfg.bundle}")
+            raise MissingFile(f"bundle not found: {cfg.bundle}")
         return cfg.bundle
     from dualm.common.bundle import build_untrained_bundle
     from dualm.common.config import resolve

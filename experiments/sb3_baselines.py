@@ -29,6 +29,7 @@ from torch import nn
 
 from dualm.common.config import Preset
 from dualm.common.device import resolve_device
+from dualm.common.errors import InvalidInput, MissingFile
 from dualm.common.vae import _padding, stage_sizes
 
 METHODS = ("ppo", "td3")
@@ -38,7 +39,7 @@ def _require_sb3():
     try:
         import stable_baselines3
     except ImportError:  # the optional extra
-        raise ValueError("the PPO/TD3 baselines need stable-baselines3: "
+        raise InvalidInput("the PPO/TD3 baselines need stable-baselines3: "
                          "pip install 'dualm-control[baselines]'") from None
     return stable_baselines3
 
@@ -91,7 +92,7 @@ class BaselineConfig:
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
-            raise ValueError(f"baseline method must be one of {METHODS}, got {self.method!r}")
+            raise InvalidInput(f"baseline method must be one of {METHODS}, got {self.method!r}")
 
 
 def make_vec_env(cfg: BaselineConfig):
@@ -180,12 +181,12 @@ def load(path: str | Path, method: str, device: str = "cpu"):
     sb3 = _require_sb3()
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"SB3 model not found: {path}")
+        raise MissingFile(f"SB3 model not found: {path}")
     cls = {"ppo": sb3.PPO, "td3": sb3.TD3}[method]
     try:
         return cls.load(path, device=resolve_device(device))
     except (ValueError, KeyError, RuntimeError, OSError) as exc:
-        raise ValueError(f"{path} is not a stable-baselines3 {method.upper()} model ({exc})") from None
+        raise InvalidInput(f"{path} is not a stable-baselines3 {method.upper()} model ({exc})") from None
 
 
 def held_out_episodes(model, env_cfg, seeds) -> list[dict]:

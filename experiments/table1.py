@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from dualm.common.errors import InvalidInput, MissingFile
 from dualm.common.seeds import held_out_seeds
 
 METHODS = ("dualm", "so", "ppo", "td3")
@@ -73,11 +74,11 @@ class Table1Config:
     def __post_init__(self) -> None:
         bad = [m for m in self.methods if m not in METHODS]
         if bad:
-            raise ValueError(f"unknown method {bad[0]!r}; known: {', '.join(METHODS)}")
+            raise InvalidInput(f"unknown method {bad[0]!r}; known: {', '.join(METHODS)}")
         if not self.budgets or list(self.budgets) != sorted(set(self.budgets)) or self.budgets[0] < 1:
-            raise ValueError("--budget-episodes must be increasing positive episode counts, e.g. 1500,6000")
+            raise InvalidInput("--budget-episodes must be increasing positive episode counts, e.g. 1500,6000")
         if not self.seeds:
-            raise ValueError("--seeds must name at least one seed")
+            raise InvalidInput("--seeds must name at least one seed")
 
 
 # ------------------------------------------------------------------------------ one evaluation
@@ -256,7 +257,7 @@ def _ints(text: str, name: str) -> tuple[int, ...]:
     try:
         return tuple(int(v) for v in text.split(",") if v.strip())
     except ValueError:
-        raise ValueError(f"{name} must be comma-separated integers, got {text!r}") from None
+        raise InvalidInput(f"{name} must be comma-separated integers, got {text!r}") from None
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -277,7 +278,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if not Path(args.bundle).is_file():
-        raise FileNotFoundError(f"bundle not found: {args.bundle} (run `dualm pipeline` first)")
+        raise MissingFile(f"bundle not found: {args.bundle} (run `dualm pipeline` first)")
     cfg = Table1Config(bundle=args.bundle, out=args.out, work=args.work,
                        budgets=_ints(args.budget_episodes, "--budget-episodes"),
                        seeds=_ints(args.seeds, "--seeds"),

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from dualm.common.config import PolicyConfig
+from dualm.common.errors import InvalidInput, MissingFile
 from dualm.common.seeds import held_out_seeds
 
 EVAL_EPISODES = 64
@@ -226,7 +227,7 @@ def read_seed_file(path: str | Path) -> tuple[int, ...]:
     """One integer a line (blank lines and # comments ignored)."""
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"seed file not found: {p}")
+        raise MissingFile(f"seed file not found: {p}")
     seeds = []
     for i, line in enumerate(p.read_text().splitlines(), 1):
         text = line.split("#", 1)[0].strip()
@@ -235,25 +236,25 @@ def read_seed_file(path: str | Path) -> tuple[int, ...]:
         try:
             seed = int(text)
         except ValueError:
-            raise ValueError(f"{p} line {i}: not an integer seed: {text!r}") from None
+            raise InvalidInput(f"{p} line {i}: not an integer seed: {text!r}") from None
         if not 0 <= seed < 2**31:
-            raise ValueError(f"{p} line {i}: seed {seed} is outside [0, 2^31)")
+            raise InvalidInput(f"{p} line {i}: seed {seed} is outside [0, 2^31)")
         seeds.append(seed)
     if not seeds:
-        raise ValueError(f"{p} holds no seeds")
+        raise InvalidInput(f"{p} holds no seeds")
     return tuple(seeds)
 
 
 def load_params(path: str | Path) -> np.ndarray:
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"parameter file not found: {p}")
+        raise MissingFile(f"parameter file not found: {p}")
     try:
         arr = np.load(p, allow_pickle=False)
     except (ValueError, OSError) as exc:
-        raise ValueError(f"{p} is not a .npy parameter vector ({exc})") from None
+        raise InvalidInput(f"{p} is not a .npy parameter vector ({exc})") from None
     if arr.ndim != 1 or not np.issubdtype(arr.dtype, np.floating):
-        raise ValueError(f"{p}: a policy parameter vector is a 1-D float array, got "
+        raise InvalidInput(f"{p}: a policy parameter vector is a 1-D float array, got "
                          f"{arr.dtype} of shape {arr.shape}")
     return arr
 
@@ -262,13 +263,13 @@ def run_policies(run_dir: Path, which: Sequence[str]) -> tuple[str, PolicyConfig
     """(bundle path, policy config, vectors) of a run directory: the CMA mean and the best."""
     meta_path = run_dir / "run.json"
     if not meta_path.is_file():
-        raise FileNotFoundError(f"{run_dir} is not a run directory (no run.json)")
+        raise MissingFile(f"{run_dir} is not a run directory (no run.json)")
     try:
         meta = json.loads(meta_path.read_text())
         policy = PolicyConfig(**meta["policy"])
         bundle = str(meta["bundle"])
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise ValueError(f"{meta_path} is not a readable run description ({exc})") from None
+        raise InvalidInput(f"{meta_path} is not a readable run description ({exc})") from None
     files = {"mean": "mean_params.npy", "best": "best_params.npy"}
     found = []
     for name in which:
@@ -276,7 +277,7 @@ def run_policies(run_dir: Path, which: Sequence[str]) -> tuple[str, PolicyConfig
         if path.is_file():
             found.append(PolicyToScore(name, load_params(path), _generation_of(run_dir, name)))
     if not found:
-        raise FileNotFoundError(f"{run_dir} has no {' or '.join(files[w] for w in which)} yet")
+        raise MissingFile(f"{run_dir} has no {' or '.join(files[w] for w in which)} yet")
     return bundle, policy, found
 
 
@@ -317,15 +318,15 @@ def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
     from dualm.common.bundle import load_bundle
 
     if args.episodes < 1 or args.workers < 1:
-        raise ValueError("--episodes and --workers must be at least 1")
+        raise InvalidInput("--episodes and --workers must be at least 1")
     sb3 = tuple(_sb3_spec(spec) for spec in args.sb3)
     if sb3 and not (args.params or args.run_dir):
         if not args.bundle:
-            raise ValueError("--sb3 needs --bundle (the env and the terrains come from it)")
+            raise InvalidInput("--sb3 needs --bundle (the env and the terrains come from it)")
         bundle, policy, policies = args.bundle, load_bundle(args.bundle).preset.policy, []
     elif args.params:
         if args.run_dir or not args.bundle:
-            raise ValueError("--params needs --bundle and no RUN_DIR")
+            raise InvalidInput("--params needs --bundle and no RUN_DIR")
         bundle = args.bundle
         policy = load_bundle(bundle).preset.policy
         if args.policy:
@@ -336,18 +337,30 @@ def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
         bundle, policy, policies = run_policies(Path(args.run_dir), which)
         bundle = args.bundle or bundle
     else:
-        raise ValueError("give a RUN_DIR, or --params FILE.npy --bundle B")
+        raise InvalidInput("give a RUN_DIR, or --params FILE.npy --bundle B")
     if not Path(bundle).is_file():
-        raise FileNotFoundError(f"bundle not found: {bundle}")
+        raise MissingFile(f"bundle not found: {bundle}")
+    _check_lengths(policies, policy, bundle)
     seeds = read_seed_file(args.seed_file) if args.seed_file else tuple(held_out_seeds(args.episodes))
     return EvaluateConfig(bundle=bundle, policy=policy, policies=tuple(policies), seeds=seeds,
                           workers=min(args.workers, len(seeds)), baselines=args.baselines, sb3=sb3)
 
 
+def _check_lengths(policies, policy: PolicyConfig, bundle: str) -> None:
+    from dualm.common.bundle import load_bundle
+    from dualm.common.policy import policy_shape
+
+    n = policy_shape(policy, load_bundle(bundle).preset).n_params
+    for p in policies:
+        if len(p.params) != n:
+            raise InvalidInput(f"{p.name}: {len(p.params)} parameters, but the {policy.kind} policy "
+                               f"of this bundle has {n} (another bundle or --policy?)")
+
+
 def _sb3_spec(spec: str) -> tuple[str, str]:
     algo, sep, path = spec.partition(":")
     if not sep or algo not in ("ppo", "td3"):
-        raise ValueError(f"--sb3 takes ALGO:MODEL.zip with ALGO ppo or td3, got {spec!r}")
+        raise InvalidInput(f"--sb3 takes ALGO:MODEL.zip with ALGO ppo or td3, got {spec!r}")
     return algo, path
 
 

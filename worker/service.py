@@ -37,6 +37,7 @@ import zenoh
 
 from dualm.common.atomic import write_atomic
 from dualm.common.cli import on_stop_signals
+from dualm.common.errors import InvalidInput
 from dualm.common.wire import (
     ALL_COORDINATORS,
     Keys,
@@ -89,9 +90,9 @@ class WorkerConfig:
 
     def __post_init__(self) -> None:
         if self.slots < 1:
-            raise ValueError(f"--slots must be at least 1, got {self.slots}")
+            raise InvalidInput(f"--slots must be at least 1, got {self.slots}")
         if self.prefetch is not None and self.prefetch < 0:
-            raise ValueError(f"--prefetch must be >= 0, got {self.prefetch}")
+            raise InvalidInput(f"--prefetch must be >= 0, got {self.prefetch}")
 
     @property
     def prefetch_tasks(self) -> int:
@@ -222,7 +223,7 @@ class Worker:
                 return decode(reply.ok.payload.to_bytes(), "run_info", keys.run)
             except WireError as exc:
                 self.rejects.note(exc.reason, exc.detail)
-        raise ValueError(f"no valid run info on {keys.info}")
+        raise InvalidInput(f"no valid run info on {keys.info}")
 
     def _obtain_bundle(self, keys: Keys, info: RunInfo):
         from dualm.common.bundle import BundleError, bundle_from_bytes
@@ -238,16 +239,16 @@ class Worker:
                             self.worker_id, exc)
                 path.unlink(missing_ok=True)
         if info.bundle_size > MAX_BUNDLE_BYTES:
-            raise ValueError(f"bundle of {info.bundle_size} bytes is over the {MAX_BUNDLE_BYTES} limit")
+            raise InvalidInput(f"bundle of {info.bundle_size} bytes is over the {MAX_BUNDLE_BYTES} limit")
         data = None
         for reply in self.session.get(keys.bundle(sha), timeout=self.cfg.bundle_timeout):
             if reply.ok is not None:
                 data = reply.ok.payload.to_bytes()
                 break
         if data is None:
-            raise ValueError(f"no reply on {keys.bundle(sha)}")
+            raise InvalidInput(f"no reply on {keys.bundle(sha)}")
         if len(data) != info.bundle_size:
-            raise ValueError(f"bundle is {len(data)} bytes, the run info says {info.bundle_size}")
+            raise InvalidInput(f"bundle is {len(data)} bytes, the run info says {info.bundle_size}")
         bundle = bundle_from_bytes(data, expected_sha256=sha, source=keys.bundle(sha))
         write_atomic(path, data)  # a worker killed mid-write leaves no torn bundle
         log.info("worker %s: bundle %s... fetched (%d bytes), cached at %s",
@@ -264,7 +265,7 @@ class Worker:
                                early_stop_steps=info.early_stop_steps,
                                max_episode_steps=info.max_episode_steps)
         if engine.n_params != info.n_params:
-            raise ValueError(f"the bundle's policy has {engine.n_params} parameters, the run "
+            raise InvalidInput(f"the bundle's policy has {engine.n_params} parameters, the run "
                              f"info says {info.n_params}")
         return engine
 

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from dualm.common.config import PolicyConfig
+from dualm.common.errors import InvalidInput
 
 GIF_EVERY = 3
 """A GIF keeps every third frame (about 17 frames/s), which keeps it a few MB."""
@@ -56,7 +57,7 @@ def record(bundle_path: str, policy: PolicyConfig, params: np.ndarray, seeds: Se
     out = Path(out)
     suffix = out.suffix.lower()
     if suffix not in (".mp4", ".gif"):
-        raise ValueError(f"--video must end in .mp4 or .gif, got {out.name!r}")
+        raise InvalidInput(f"--video must end in .mp4 or .gif, got {out.name!r}")
     bundle = load_bundle(bundle_path)
     frames = (f for s in seeds for f in episode_frames(bundle, policy, params, s, title))
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -75,7 +76,7 @@ def _write_mp4(frames, out: Path, fps: int) -> None:
                 h, w = f.shape[:2]
                 writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
                 if not writer.isOpened():
-                    raise ValueError(f"OpenCV cannot write {out} (no mp4v encoder); try a .gif")
+                    raise InvalidInput(f"OpenCV cannot write {out} (no mp4v encoder); try a .gif")
             writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
     finally:
         if writer is not None:
@@ -88,6 +89,6 @@ def _write_gif(frames, out: Path, fps: int) -> None:
     kept = [Image.fromarray(f).resize((300, 200)).quantize(colors=64)
             for i, f in enumerate(frames) if i % GIF_EVERY == 0]
     if not kept:
-        raise ValueError("no frames to write")
+        raise InvalidInput("no frames to write")
     kept[0].save(out, save_all=True, append_images=kept[1:], loop=0,
                  duration=int(1000 * GIF_EVERY / fps), optimize=True)

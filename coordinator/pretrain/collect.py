@@ -37,6 +37,7 @@ from tqdm import tqdm
 from dualm.common import env as env_module
 from dualm.common.cli import add_config_arguments
 from dualm.common.config import CollectConfig, Preset, resolve
+from dualm.common.errors import InvalidInput
 from dualm.coordinator.pretrain import override
 from dualm.coordinator.pretrain.shards import (
     COVERAGE,
@@ -251,15 +252,15 @@ def check_manifest(out: Path, preset: Preset) -> None:
         try:
             current = json.loads(path.read_text())
         except json.JSONDecodeError:
-            raise ValueError(f"{path} is not valid JSON; delete it or use another --out") from None
+            raise InvalidInput(f"{path} is not valid JSON; delete it or use another --out") from None
         for section in ("format", "version", "env", "collect"):
             if current.get(section) != expected[section]:
-                raise ValueError(
+                raise InvalidInput(
                     f"{out} was collected with different [{section}] settings; "
                     "use another --out or delete the folder"
                 )
     elif list_shards(out):
-        raise ValueError(f"{out} holds shards but no {MANIFEST}; use another --out")
+        raise InvalidInput(f"{out} holds shards but no {MANIFEST}; use another --out")
     else:
         write_json(path, expected)
 
@@ -299,7 +300,7 @@ def coverage_summary(tasks: list[ShardTask]) -> dict:
 def main(job: CollectJob) -> dict:
     """Collect (or finish collecting) the data set; returns and writes the coverage summary."""
     if job.workers < 1:
-        raise ValueError(f"--workers must be at least 1, got {job.workers}")
+        raise InvalidInput(f"--workers must be at least 1, got {job.workers}")
     job.out.mkdir(parents=True, exist_ok=True)
     check_manifest(job.out, job.preset)
     tasks = plan_shards(job.preset, job.out)

@@ -27,6 +27,7 @@ from matplotlib.figure import Figure
 
 from dualm.common.bundle import ModelBundle, load_bundle
 from dualm.common.env import CROP_H, make_env
+from dualm.common.errors import InvalidInput
 from dualm.coordinator.pretrain.collect import collect_episode
 
 
@@ -196,7 +197,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.frames < 1:
-        raise ValueError(f"--frames must be positive, got {args.frames}")
+        raise InvalidInput(f"--frames must be positive, got {args.frames}")
     out = args.out or args.bundle.parent / "figures"
     for path in main(FiguresJob(args.bundle, out, args.seed, args.frames)):
         print(f"figure: {path}")

@@ -21,6 +21,7 @@ from pathlib import Path
 from dualm.common.cli import add_config_arguments
 from dualm.common.config import Preset, resolve
 from dualm.common.device import add_device_argument, resolve_device
+from dualm.common.errors import InvalidInput
 from dualm.coordinator.pretrain import collect, figures, override, train_models, train_vae
 from dualm.coordinator.pretrain.shards import write_json
 
@@ -179,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
                       vae_frames_per_epoch=args.frames_per_epoch)
     data, run_dir = train_vae.default_paths(preset)
     if args.evolve_seconds < 0 or args.evolve_workers < 1:
-        raise ValueError("--evolve-seconds must be >= 0 and --evolve-workers >= 1")
+        raise InvalidInput("--evolve-seconds must be >= 0 and --evolve-workers >= 1")
     job = PipelineJob(preset, args.data or data, args.out or run_dir, args.workers,
                       progress=not args.no_progress, evolve_seconds=args.evolve_seconds,
                       evolve_workers=args.evolve_workers, device=resolve_device(args.device))

@@ -23,6 +23,7 @@ import numpy as np
 
 from dualm.common.cli import add_config_arguments
 from dualm.common.config import resolve
+from dualm.common.errors import MissingFile
 
 VIEW_AHEAD = 16.0
 """World units the camera shows ahead of the hull (4/5 of its 20-unit width)."""
@@ -155,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
     data, run_dir = default_paths(resolve(args.preset, args.config))
     bundle = args.bundle or run_dir / "bundle.pt"
     if not Path(bundle).is_file():
-        raise FileNotFoundError(f"bundle not found: {bundle}")
+        raise MissingFile(f"bundle not found: {bundle}")
     report = main(ProbeJob(Path(bundle), args.data or data, args.json))
     print(format_report(report))
     return 0

@@ -50,6 +50,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from dualm.common.atomic import write_atomic
+from dualm.common.errors import InvalidInput, MissingFile
 
 FORMAT = "dualm-shards"
 VERSION = 1
@@ -141,16 +142,16 @@ def _open(path: Path):
     try:
         return np.load(path, allow_pickle=False)
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise ValueError(f"corrupt shard {path}: {type(exc).__name__}: {exc}") from None
+        raise InvalidInput(f"corrupt shard {path}: {type(exc).__name__}: {exc}") from None
 
 
 def _get(z, path: Path, key: str) -> np.ndarray:
     try:
         return z[key]
     except KeyError:
-        raise ValueError(f"corrupt shard {path}: missing array {key!r}") from None
+        raise InvalidInput(f"corrupt shard {path}: missing array {key!r}") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise ValueError(f"corrupt shard {path}: array {key!r} unreadable ({exc})") from None
+        raise InvalidInput(f"corrupt shard {path}: array {key!r} unreadable ({exc})") from None
 
 
 def read_shard_summary(path: Path) -> dict[str, np.ndarray]:
@@ -161,9 +162,9 @@ def read_shard_summary(path: Path) -> dict[str, np.ndarray]:
     try:
         info = json.loads(str(meta))
     except json.JSONDecodeError:
-        raise ValueError(f"corrupt shard {path}: unreadable meta") from None
+        raise InvalidInput(f"corrupt shard {path}: unreadable meta") from None
     if info.get("format") != FORMAT or info.get("version") != VERSION:
-        raise ValueError(f"shard {path} has format {info.get('format')} v{info.get('version')}, "
+        raise InvalidInput(f"shard {path} has format {info.get('format')} v{info.get('version')}, "
                          f"this code reads {FORMAT} v{VERSION}")
     out["image_shape"] = np.array(info["image_shape"], np.int64)
     return out
@@ -179,12 +180,12 @@ def read_shard(path: Path) -> dict[str, np.ndarray]:
     n_act, n_obs = int(lengths.sum()), int((lengths + 1).sum())
     for key in OBS_KEYS:
         if len(arrays[key]) != n_obs:
-            raise ValueError(f"corrupt shard {path}: {key} has {len(arrays[key])} rows, expected {n_obs}")
+            raise InvalidInput(f"corrupt shard {path}: {key} has {len(arrays[key])} rows, expected {n_obs}")
     for key in ACT_KEYS:
         if len(arrays[key]) != n_act:
-            raise ValueError(f"corrupt shard {path}: {key} has {len(arrays[key])} rows, expected {n_act}")
+            raise InvalidInput(f"corrupt shard {path}: {key} has {len(arrays[key])} rows, expected {n_act}")
     if tuple(arrays["images"].shape[1:]) != tuple(arrays["image_shape"]):
-        raise ValueError(f"corrupt shard {path}: images of shape {arrays['images'].shape[1:]}")
+        raise InvalidInput(f"corrupt shard {path}: images of shape {arrays['images'].shape[1:]}")
     return arrays
 
 
@@ -260,7 +261,7 @@ def _build_cache(cache: Path, shards: list[Path]) -> None:
     summaries = [read_shard_summary(p) for p in shards]
     shapes = {tuple(s["image_shape"]) for s in summaries}
     if len(shapes) != 1:
-        raise ValueError(f"shards in {cache.parent} have different image shapes: {sorted(shapes)}")
+        raise InvalidInput(f"shards in {cache.parent} have different image shapes: {sorted(shapes)}")
     n_obs = sum(int((s["episode_lengths"] + 1).sum()) for s in summaries)
     cache.mkdir(parents=True, exist_ok=True)
     tmp = cache / f".images.{os.getpid()}.npy"
@@ -286,10 +287,10 @@ def open_dataset(root: str | Path) -> EpisodeDataset:
     """Open a data folder; (re)build its cache when the shards changed since it was written."""
     root = Path(root)
     if not root.is_dir():
-        raise FileNotFoundError(f"data folder not found: {root} (run `dualm collect` first)")
+        raise MissingFile(f"data folder not found: {root} (run `dualm collect` first)")
     shards = list_shards(root)
     if not shards:
-        raise ValueError(f"data folder {root} holds no shards ({SHARD_GLOB}); run `dualm collect`")
+        raise InvalidInput(f"data folder {root} holds no shards ({SHARD_GLOB}); run `dualm collect`")
     cache, stamp = root / "cache", root / "cache" / "cache.json"
     expected = {"format": FORMAT, "version": VERSION, "shards": _fingerprint(shards)}
     current = json.loads(stamp.read_text()) if stamp.is_file() else None
@@ -310,7 +311,7 @@ def _load_cache(root: Path) -> EpisodeDataset:
         arrays = {k: small[k] for k in ("states", "hull_x", "actions", "rewards", *EPISODE_KEYS)}
     images = np.load(cache / "images.npy", mmap_mode="r")
     if len(images) != len(arrays["states"]):
-        raise ValueError("cache images and states disagree")
+        raise InvalidInput("cache images and states disagree")
     return EpisodeDataset(
         root=root,
         images=images,
@@ -329,9 +330,9 @@ def _load_cache(root: Path) -> EpisodeDataset:
 def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Seeded split of episode indices into (train, validation); both non-empty when n >= 2."""
     if n_episodes < 2:
-        raise ValueError(f"need at least 2 episodes for a train/validation split, got {n_episodes}")
+        raise InvalidInput(f"need at least 2 episodes for a train/validation split, got {n_episodes}")
     if not 0.0 < val_fraction < 1.0:
-        raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
+        raise InvalidInput(f"val_fraction must be in (0, 1), got {val_fraction}")
     order = np.random.default_rng(seed).permutation(n_episodes)
     n_val = min(max(1, round(val_fraction * n_episodes)), n_episodes - 1)
     return np.sort(order[n_val:]), np.sort(order[:n_val])

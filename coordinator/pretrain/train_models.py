@@ -28,6 +28,7 @@ from dualm.common.cli import add_config_arguments
 from dualm.common.config import Preset, TrainConfig, resolve
 from dualm.common.device import add_device_argument, resolve_device
 from dualm.common.dual_models import DualModel, squared_error
+from dualm.common.errors import InvalidInput
 from dualm.common.policy_inputs import PolicyInputs
 from dualm.common.vae import VAE
 from dualm.coordinator.pretrain import override
@@ -83,7 +84,7 @@ def make_windows(values: np.ndarray, ds: EpisodeDataset, episodes: np.ndarray, w
             acts.append(np.pad(ds.actions[a0 + t0 : a0 + t1], ((0, pad), (0, 0))))
             masks.append(np.arange(window) < t1 - t0)
     if not xs:
-        raise ValueError(f"no transitions to train on in {ds.root} (episodes without steps)")
+        raise InvalidInput(f"no transitions to train on in {ds.root} (episodes without steps)")
     return Windows(*(torch.from_numpy(np.stack(v)) for v in (xs, acts, ys, masks)))
 
 
@@ -191,10 +192,10 @@ def load_vae_bundle(path: Path, preset: Preset) -> ModelBundle:
     vae_bundle = load_bundle(path)
     for section in ("env", "vae"):
         if getattr(vae_bundle.preset, section) != getattr(preset, section):
-            raise ValueError(f"the VAE in {path} was trained with different [{section}] settings "
+            raise InvalidInput(f"the VAE in {path} was trained with different [{section}] settings "
                              f"than preset {preset.name!r}; run train-vae with the same preset")
     if vae_bundle.provenance.get("stage") not in ("vae", "complete"):
-        raise ValueError(f"{path} holds no trained VAE (stage {vae_bundle.provenance.get('stage')!r})")
+        raise InvalidInput(f"{path} holds no trained VAE (stage {vae_bundle.provenance.get('stage')!r})")
     return vae_bundle
 
 

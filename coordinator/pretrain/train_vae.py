@@ -26,6 +26,7 @@ from dualm.common.bundle import build_networks, now_utc, save_bundle
 from dualm.common.cli import add_config_arguments
 from dualm.common.config import Preset, resolve
 from dualm.common.device import add_device_argument, resolve_device
+from dualm.common.errors import InvalidInput
 from dualm.common.vae import VAE
 from dualm.coordinator.pretrain import override
 from dualm.coordinator.pretrain.shards import EpisodeDataset, open_dataset, split_episodes
@@ -50,7 +51,7 @@ class TrainVAEJob:
 def check_dataset(ds: EpisodeDataset, preset: Preset) -> None:
     """The data must have been rendered at the preset's image shape."""
     if ds.image_shape != tuple(preset.env.image_shape):
-        raise ValueError(f"data in {ds.root} has images of {ds.image_shape}, preset {preset.name!r} "
+        raise InvalidInput(f"data in {ds.root} has images of {ds.image_shape}, preset {preset.name!r} "
                          f"needs {tuple(preset.env.image_shape)}; collect with the same preset")
 
 
@@ -132,7 +133,7 @@ def main(job: TrainVAEJob) -> dict:
             best = copy.deepcopy(vae.state_dict())
             save_bundle(job.preset, nets, provenance, job.out)  # crash-safe
     if "best_epoch" not in record:
-        raise ValueError(f"VAE training diverged: validation loss {val['loss']} in every epoch")
+        raise InvalidInput(f"VAE training diverged: validation loss {val['loss']} in every epoch")
     # Written once more so the bundle holds the whole history (Fig. 3), with the best weights.
     vae.load_state_dict(best)
     record["finished"] = now_utc()
