@@ -89,6 +89,8 @@ class BaselineConfig:
     """TD3 replay buffer (transitions of two 64x160 images each: ~2 GB at this size)."""
     max_episode_steps: int | None = None
     """Training episode cap (None: the env's limit); evaluation always runs full episodes."""
+    td3_train_every: int = 4
+    """TD3: env steps per gradient step (1 is the usual ratio; a CPU-time compromise here)."""
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -133,9 +135,12 @@ def build_model(cfg: BaselineConfig, env) -> Any:
 
     policy_kwargs["net_arch"] = {"pi": [p.policy.hidden], "qf": [400, 300]}
     noise = NormalActionNoise(np.zeros(4), 0.1 * np.ones(4))
+    # The TD3 paper's batch of 100 and, for CPU time only, one gradient step per
+    # ``td3_train_every`` env steps: a step through the image CNNs of the actor, both critics
+    # and their targets costs ~0.1 s on one core (measured), 45 hours for 1,500 episodes at 1:1.
     return sb3.TD3("MultiInputPolicy", env, buffer_size=cfg.buffer_size, learning_starts=10_000,
-                   batch_size=256, gamma=0.99, learning_rate=1e-3, action_noise=noise,
-                   train_freq=1, gradient_steps=1, policy_kwargs=policy_kwargs,
+                   batch_size=100, gamma=0.99, learning_rate=1e-3, action_noise=noise,
+                   train_freq=cfg.td3_train_every, gradient_steps=1, policy_kwargs=policy_kwargs,
                    seed=cfg.seed, device=device, verbose=0)
 
 
@@ -164,6 +169,7 @@ def episode_budget_callback(budget: int, on_episode=None):
 
 def train(cfg: BaselineConfig, budget_episodes: int, model=None, on_episode=None):
     """Train (or continue ``model``) until ``budget_episodes`` more episodes have finished."""
+    torch.set_num_threads(cfg.n_envs)  # a core per env, as the evolution workers have
     env = make_vec_env(cfg)
     try:
         if model is None:

@@ -115,6 +115,7 @@ def _evolution_run(cfg: Table1Config, method: str, seed: int) -> dict:
                 *cfg.evolution_args, *(["--resume"] if resume else [])]
         t0 = time.monotonic()
         rc = up.main(up.UpConfig(workers=cfg.workers, bundle=cfg.bundle, run=run, slots=cfg.slots,
+                                 preset=preset.name,  # the current [evolution] defaults
                                  runs_dir=str(runs_dir), coordinator_args=tuple(args),
                                  monitor=False))
         record["wall_s"] += time.monotonic() - t0
