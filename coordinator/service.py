@@ -428,8 +428,7 @@ class Coordinator:
         self._evaluations += evaluations
         self._gen_seconds.append(seconds)
         self._stop_reason = self._stop_condition()
-        left = self.cfg.evolution.generations - self.evo.generation
-        eta = left * float(np.mean(self._gen_seconds[-5:])) if self._stop_reason is None else 0.0
+        eta = self._eta() if self._stop_reason is None else 0.0
         st = self.dispatcher.stats
         summary = GenerationSummary(
             run=self.cfg.run, generation=g, best=stats.best, mean=stats.mean, median=stats.median,
@@ -456,6 +455,15 @@ class Coordinator:
                  g, stats.best, stats.mean, stats.sigma, summary.evaluations_per_s,
                  len(self.live_workers), f" | held-out {held.mean:.2f}" if held else "")
         self._busy += time.perf_counter() - t1
+
+    def _eta(self) -> float:
+        """Seconds to the stop rule that comes first: the generation cap or the time budget (a
+        target return cannot be foreseen)."""
+        left = self.cfg.evolution.generations - self.evo.generation
+        eta = left * float(np.mean(self._gen_seconds[-5:]))
+        if self._deadline is not None:
+            eta = min(eta, max(0.0, self._deadline - time.monotonic()))
+        return eta
 
     def _stop_condition(self) -> str | None:
         ev = self.cfg.evolution

@@ -307,7 +307,9 @@ def main(job: CollectJob) -> dict:
     todo = [t for t in tasks if not shard_is_complete(t)]
     done = sum(len(t.episode_ids) for t in tasks) - sum(len(t.episode_ids) for t in todo)
     total = job.preset.collect.episodes
-    with tqdm(total=total, initial=done, unit="ep", desc="collect", disable=not job.progress) as bar:
+    # disable=None: tqdm draws only on a terminal, so a log file gets no carriage-return frames.
+    with tqdm(total=total, initial=done, unit="ep", desc="collect",
+              disable=None if job.progress else True) as bar:
         for result in _run_tasks(todo, job.workers):
             bar.update(result["episodes"])
     coverage = coverage_summary(tasks)

@@ -92,7 +92,7 @@ def encode_frames(vae: VAE, ds: EpisodeDataset, progress: bool, batch: int = 512
     """z_t = mu(o_t) for every frame: float32 [N_obs, N_z]."""
     out = np.empty((ds.n_frames, vae.n_z), np.float32)
     with torch.inference_mode(), tqdm(total=ds.n_frames, unit="img", desc="encode",
-                                      disable=not progress, leave=False) as bar:
+                                      disable=None if progress else True, leave=False) as bar:
         for i in range(0, ds.n_frames, batch):
             frames = torch.from_numpy(np.array(ds.images[i : i + batch]))  # copy: the map is read-only
             out[i : i + batch] = vae.encode_mean(frames).numpy()
@@ -133,7 +133,7 @@ def fit(model: DualModel, name: str, values: np.ndarray, ds: EpisodeDataset, tra
     opt = torch.optim.Adam(model.parameters(), lr=cfg.model_lr)
     best, best_loss = copy.deepcopy(model.state_dict()), record["initial_val_loss"]
     record["best_epoch"] = 0
-    for epoch in tqdm(range(1, cfg.model_epochs + 1), desc=name, disable=not progress, leave=False):
+    for epoch in tqdm(range(1, cfg.model_epochs + 1), desc=name, disable=None if progress else True, leave=False):
         train = windows(int(rng.integers(1, cfg.model_window + 1)), train_eps)
         train_loss = train_epoch(model, opt, train, cfg.model_batch_size, rng)
         val_loss = evaluate(model, val)

@@ -121,7 +121,7 @@ def main(job: TrainVAEJob) -> dict:
     for epoch in range(1, cfg.vae_epochs + 1):
         rows = rng.permutation(train_rows)[:per_epoch]
         with tqdm(total=len(rows), unit="img", desc=f"vae {epoch}/{cfg.vae_epochs}",
-                  disable=not job.progress, leave=False) as bar:
+                  disable=None if job.progress else True, leave=False) as bar:
             train = train_epoch(vae, opt, ds, rows, cfg.vae_batch_size, bar)
         val = evaluate(vae, ds, val_rows, 256)
         record["history"].append({"epoch": epoch, "train": train, "val": val})
