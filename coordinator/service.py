@@ -67,6 +67,7 @@ from dualm.coordinator.checkpoint import (
 from dualm.coordinator.dispatch import DispatchConfig, Dispatcher, Outcome
 from dualm.coordinator.evolution import Evolution
 from dualm.coordinator.generation import Generation
+from dualm.coordinator.run_lock import RunLock, refuse_if_served
 
 log = logging.getLogger("dualm.coordinator")
 
@@ -235,6 +236,7 @@ class Coordinator:
         """Declare everything, run to a stop condition, undeclare. ``on_ready(self)`` is called
         once the run is reachable (tests inject messages from there)."""
         s, k = self.session, self.keys
+        refuse_if_served(s, k.coordinator, self.cfg.run)
         self._declared = [
             s.declare_queryable(k.info, self._on_info),
             s.declare_queryable(k.bundle(self.bundle_sha256), self._on_bundle),
@@ -645,6 +647,11 @@ def main(cfg: CoordinatorConfig, session: zenoh.Session | None = None,
     ``cfg.zenoh`` and closed at the end. ``on_ready(coordinator)`` is called once the run's keys
     are declared.
     """
+    with RunLock(cfg.run_dir):
+        return _main_locked(cfg, session, on_ready)
+
+
+def _main_locked(cfg: CoordinatorConfig, session: zenoh.Session | None, on_ready: Any) -> RunOutcome:
     from dualm.common.policy import fan_in_scales, policy_param_count, policy_shape
 
     run_dir = cfg.run_dir

@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -423,3 +424,41 @@ def test_cli_up_ctrl_c_stops_everything_with_a_final_checkpoint(tiny_bundle_path
         assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text()
     ck = load_checkpoint(latest_checkpoint(tmp_path / "ctrlc"))
     assert ck.generation >= 2
+
+
+def test_a_second_coordinator_of_a_live_run_refuses_to_start(tiny_bundle_path, tmp_path, fleet):
+    ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "dup", tmp_path / "a", fleet,
+                                     generations=100000))
+    assert ct.ready.wait(60)
+    try:
+        t0 = time.monotonic()
+        r = cli("coordinator", "--bundle", str(tiny_bundle_path), "--run", "dup", "--runs-dir",
+                str(tmp_path / "b"), "--connect", fleet, "--listen", loopback_endpoint(free_port()),
+                timeout=60)
+        assert r.returncode == 2 and "already serves run 'dup'" in r.stderr, r.stderr[-2000:]
+        assert len(r.stderr.strip().splitlines()) == 1 and time.monotonic() - t0 < 30
+        assert not (tmp_path / "b" / "dup" / "checkpoints").exists()
+    finally:
+        ct.coord.stop("test over")
+        ct.result()
+
+
+def test_run_directory_lock_refuses_a_second_coordinator_and_dies_with_its_holder(
+        tiny_bundle_path, tmp_path):
+    from dualm.coordinator.run_lock import RunLock
+
+    run_dir = tmp_path / "locked"
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time; from dualm.coordinator.run_lock import RunLock\n"
+        f"lock = RunLock({str(run_dir)!r}).__enter__(); print('held', flush=True); time.sleep(120)")],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        r = cli("coordinator", "--bundle", str(tiny_bundle_path), "--run", "locked", "--runs-dir",
+                str(tmp_path), "--listen", loopback_endpoint(free_port()))
+        assert r.returncode == 2 and "in use by a live coordinator (pid" in r.stderr, r.stderr
+    finally:
+        holder.kill()  # kill -9: the kernel releases the lock with the process
+        holder.wait(10)
+    with RunLock(run_dir):  # no stale lock left behind
+        pass

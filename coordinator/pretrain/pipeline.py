@@ -110,12 +110,13 @@ def _bundle_sha(path: Path) -> str:
 def _evolve(job: PipelineJob, provenance_sha: str) -> dict:
     """Algorithm 1 step 4 on this machine: `dualm up` for ``evolve_seconds``, then the plot."""
     from dualm.coordinator import up
+    from dualm.coordinator.checkpoint import latest_checkpoint
     from dualm.coordinator.plot import PlotConfig, read_history
     from dualm.coordinator.plot import main as plot_main
 
     runs_dir = job.run_dir.parent
     run = f"evolve-{job.preset.name}-{provenance_sha[:8]}"
-    resume = (runs_dir / run).is_dir()
+    resume = latest_checkpoint(runs_dir / run) is not None
     args = ("--time-budget", str(job.evolve_seconds), *(("--resume",) if resume else ()))
     print(f"[pipeline] evolving for {job.evolve_seconds:.0f} s with {job.evolve_workers} workers "
           f"({'resuming' if resume else 'new run'} {runs_dir / run})")
