@@ -58,6 +58,7 @@ def main() -> None:
     ap.add_argument("--init-scale", choices=("uniform", "fan_in"))
     ap.add_argument("--obstacle-starts", type=float)
     ap.add_argument("--flat-starts", type=float)
+    ap.add_argument("--flat-starts-until", type=int)
     ap.add_argument("--train-fall-penalty", type=float)
     ap.add_argument("--early-stop-steps", type=int)
     ap.add_argument("--max-episode-steps", type=int)
@@ -76,7 +77,7 @@ def main() -> None:
     if a.standardise_inputs:
         policy = replace(policy, standardise_inputs=a.standardise_inputs == "on")
     names = ("sigma0", "popsize", "episodes", "cma", "seed", "init_scale", "obstacle_starts",
-             "flat_starts", "train_fall_penalty", "early_stop_steps", "max_episode_steps")
+             "flat_starts", "flat_starts_until", "train_fall_penalty", "early_stop_steps", "max_episode_steps")
     ev = replace(preset.evolution, **{k: getattr(a, k) for k in names if getattr(a, k) is not None},
                  held_out_every=0)  # scored here instead, every --eval-every episodes
     shape = policy_shape(policy, preset)

@@ -228,6 +228,9 @@ class EvolutionConfig:
     flat_starts: float = 0.0
     """Share of training episodes on the same seed's obstacle-free course (grass only): a
     curriculum that lets the gait improve where obstacles do not stop it (a deviation)."""
+    flat_starts_until: int = 0
+    """Training episodes after which flat starts stop (0: they never stop): learn a gait on
+    grass first, then the obstacles."""
     train_fall_penalty: float = -10.0
     """The fall reward CMA-ES ranks with; evaluation always uses the paper's -10."""
     held_out_every: int = 0
@@ -244,6 +247,8 @@ class EvolutionConfig:
                 and self.obstacle_starts + self.flat_starts <= 1.0):
             raise ConfigError("evolution.obstacle_starts and flat_starts must be >= 0 and sum to "
                               f"at most 1, got {self.obstacle_starts} and {self.flat_starts}")
+        if self.flat_starts_until < 0:
+            raise ConfigError(f"evolution.flat_starts_until must be >= 0, got {self.flat_starts_until}")
         if self.held_out_every < 0 or self.held_out_episodes < 1:
             raise ConfigError("evolution: held_out_every >= 0 and held_out_episodes >= 1 are required")
         if self.popsize < 2 or self.episodes < 1 or self.sigma0 <= 0:

@@ -57,6 +57,7 @@ class RunIdentity:
     init_scale: str = "uniform"
     obstacle_starts: float = 0.0
     flat_starts: float = 0.0
+    flat_starts_until: int = 0
     train_fall_penalty: float = -10.0
     held_out_every: int = 0
     held_out_episodes: int = 16

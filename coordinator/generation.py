@@ -49,7 +49,10 @@ class Generation:
         self.cma_mean = np.asarray(cma_mean, np.float32)
         """The distribution mean the candidates were drawn around (scored on held-out terrains)."""
         self.seeds = episode_seeds(cfg.seed, index, cfg.episodes)
-        self.starts = episode_starts(index, cfg.episodes, cfg.obstacle_starts, cfg.flat_starts)
+        flat = cfg.flat_starts
+        if cfg.flat_starts_until and index * cfg.episodes >= cfg.flat_starts_until:
+            flat = 0.0  # the gait curriculum is over: the course's own terrain from here on
+        self.starts = episode_starts(index, cfg.episodes, cfg.obstacle_starts, flat)
         every = cfg.held_out_every
         self.held_out = held_out_seeds(cfg.held_out_episodes) if every and index % every == 0 else []
         shape = (cfg.popsize + 1, max(cfg.episodes, len(self.held_out)))

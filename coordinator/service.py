@@ -552,7 +552,7 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         episodes=ev.episodes, cma=ev.cma, seed=ev.seed, max_episode_steps=cfg.max_episode_steps,
         early_stop_steps=cfg.early_stop_steps, policy_standardise=cfg.policy.standardise_inputs,
         init_scale=ev.init_scale, obstacle_starts=float(ev.obstacle_starts),
-        flat_starts=float(ev.flat_starts),
+        flat_starts=float(ev.flat_starts), flat_starts_until=ev.flat_starts_until,
         train_fall_penalty=float(ev.train_fall_penalty), held_out_every=ev.held_out_every,
         held_out_episodes=ev.held_out_episodes,
     )
@@ -704,6 +704,7 @@ LEARNING_FLAGS = {
     "init_scale": ("--init-scale", str, ("uniform", "fan_in")),
     "obstacle_starts": ("--obstacle-starts", float, None),
     "flat_starts": ("--flat-starts", float, None),
+    "flat_starts_until": ("--flat-starts-until", int, None),
     "train_fall_penalty": ("--train-fall-penalty", float, None),
     "held_out_every": ("--held-out-every", int, None),
     "held_out_episodes": ("--held-out-episodes", int, None),

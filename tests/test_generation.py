@@ -79,3 +79,10 @@ def test_fan_in_scales_give_every_layer_unit_scale():
     assert pop[:, 2912:].std() == pytest.approx(1 / math.sqrt(32), rel=0.1)
     with pytest.raises(ValueError, match="stds must have"):
         Evolution(shape.n_params, EvolutionConfig(popsize=8), stds=s[:-1])
+
+
+def test_flat_starts_stop_after_their_episode_budget():
+    cfg = EvolutionConfig(popsize=4, episodes=2, flat_starts=0.5, flat_starts_until=40)
+    early = [k for g in range(20) for k in generation(g, cfg).starts]
+    late = [k for g in range(20, 40) for k in generation(g, cfg).starts]
+    assert 15 <= early.count("flat") <= 25 and late.count("flat") == 0
