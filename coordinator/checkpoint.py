@@ -14,10 +14,20 @@ holds everything a resumed coordinator needs to continue as if it had never stop
 Files are written to a temp file, fsynced and renamed over the target (and the directory fsynced),
 so a ``kill -9`` at any instant leaves either the old or the new checkpoint, never half of one.
 The last ``keep`` checkpoints are kept.
+
+A file is ``MAGIC`` + the sha256 of the payload + the payload (a pickle of the fields). The
+checksum is verified before anything is unpickled: a torn or bit-flipped file is refused with one
+line, and :func:`latest_good_checkpoint` falls back to the newest older one that verifies. The
+payload is a pickle (pycma's strategy object has no other complete serialisation), so a
+checkpoint is trusted input: only load checkpoints this project wrote (``docs/ARCHITECTURE.md``).
+The pycma version that wrote it is recorded, and a resume under another version that cannot
+unpickle it is refused naming both versions.
 """
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import pickle
 import re
 from dataclasses import dataclass, field
@@ -30,7 +40,9 @@ from dualm.common.atomic import write_atomic
 from dualm.common.errors import InvalidInput
 from dualm.common.wire import TaskKey
 
-FORMAT = "dualm-checkpoint/2"
+FORMAT = "dualm-checkpoint/3"
+MAGIC = b"DUALM-CKPT\n"
+log = logging.getLogger("dualm.checkpoint")
 _NAME = re.compile(r"^gen-(\d{6,})\.ckpt$")
 
 
@@ -93,7 +105,31 @@ class Checkpoint:
     """Episodes accepted over all generations up to this checkpoint."""
     partial: dict[TaskKey, tuple[float, int, bool, float]] = field(default_factory=dict)
     """(return, steps, fell, distance) of tasks of generation ``generation`` already received."""
+    cma_version: str = field(default_factory=lambda: _cma_version())
+    """pycma version whose strategy object ``evolution_state`` pickles."""
     format: str = FORMAT
+
+
+def restore_evolution(ckpt: Checkpoint, path: Path, n_params: int, cfg):
+    """The checkpoint's CMA-ES, or a one-line refusal naming both pycma versions when the
+    strategy object pickled by another version does not load under this one."""
+    from dualm.coordinator.evolution import Evolution
+
+    try:
+        return Evolution.from_state_bytes(ckpt.evolution_state, n_params, cfg)
+    except Exception as exc:  # unpickling another version's object raises many types
+        now = _cma_version()
+        if ckpt.cma_version == now:
+            raise
+        raise CheckpointError(f"cannot resume from {path}: its CMA-ES state was written by pycma "
+                              f"{ckpt.cma_version} and does not load under pycma {now} "
+                              f"({type(exc).__name__}); resume with pycma {ckpt.cma_version}") from None
+
+
+def _cma_version() -> str:
+    import cma
+
+    return str(cma.__version__)
 
 
 def checkpoint_dir(run_dir: str | Path) -> Path:
@@ -121,7 +157,8 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
 def save_checkpoint(run_dir: str | Path, ckpt: Checkpoint, keep: int = 3) -> Path:
     """Write ``ckpt`` atomically as ``gen-<generation>.ckpt``; prune all but the last ``keep``."""
     path = checkpoint_dir(run_dir) / f"gen-{ckpt.generation:06d}.ckpt"
-    write_atomic(path, pickle.dumps(ckpt.__dict__, protocol=pickle.HIGHEST_PROTOCOL))
+    payload = pickle.dumps(ckpt.__dict__, protocol=pickle.HIGHEST_PROTOCOL)
+    write_atomic(path, MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
     for _, old in list_checkpoints(run_dir)[:-keep] if keep > 0 else []:
         old.unlink(missing_ok=True)
     return path
@@ -131,17 +168,49 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     """Read a checkpoint file (CheckpointError naming the file when it is not one)."""
     path = Path(path)
     try:
-        state = pickle.loads(path.read_bytes())
+        data = path.read_bytes()
     except FileNotFoundError:
         raise CheckpointError(f"checkpoint {path}: not found") from None
-    except Exception as exc:  # unpickling garbage raises many types
-        raise CheckpointError(f"checkpoint {path}: unreadable ({type(exc).__name__})") from None
+    payload = _verified_payload(data, path)
+    try:
+        state = pickle.loads(payload)
+    except Exception as exc:  # a verified payload that does not unpickle
+        raise CheckpointError(f"checkpoint {path}: unreadable ({type(exc).__name__}: "
+                              f"{str(exc)[:80]})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path}: not a {FORMAT} file")
     try:
         return Checkpoint(**state)
     except TypeError as exc:
         raise CheckpointError(f"checkpoint {path}: wrong fields ({exc})") from None
+
+
+def _verified_payload(data: bytes, path: Path) -> bytes:
+    """The payload after MAGIC and its sha256, checked; CheckpointError for anything else."""
+    header = len(MAGIC) + 64 + 1
+    if not data.startswith(MAGIC) or len(data) < header:
+        raise CheckpointError(f"checkpoint {path}: unreadable (not a {FORMAT} file, or torn)")
+    digest, payload = data[len(MAGIC):header - 1], data[header:]
+    if hashlib.sha256(payload).hexdigest().encode() != digest:
+        raise CheckpointError(f"checkpoint {path}: checksum mismatch (torn or damaged file)")
+    return payload
+
+
+def latest_good_checkpoint(run_dir: str | Path) -> tuple[Path, Checkpoint] | None:
+    """The newest checkpoint that verifies and loads, skipping (with a one-line warning each)
+    newer ones that are torn or damaged; None when there is no checkpoint at all. Raises the
+    newest file's error when none is usable."""
+    found = list_checkpoints(run_dir)
+    first_error: CheckpointError | None = None
+    for _, path in reversed(found):
+        try:
+            return path, load_checkpoint(path)
+        except CheckpointError as exc:
+            log.warning("%s; falling back to the previous checkpoint", exc)
+            first_error = first_error or exc
+    if first_error is not None:
+        raise first_error
+    return None
 
 
 def check_resumable(ckpt: Checkpoint, path: Path, run: str, identity: RunIdentity) -> None:

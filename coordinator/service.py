@@ -61,7 +61,8 @@ from dualm.coordinator.checkpoint import (
     RunIdentity,
     check_resumable,
     latest_checkpoint,
-    load_checkpoint,
+    latest_good_checkpoint,
+    restore_evolution,
     save_checkpoint,
 )
 from dualm.coordinator.dispatch import DispatchConfig, Dispatcher, Outcome
@@ -656,6 +657,7 @@ def _main_locked(cfg: CoordinatorConfig, session: zenoh.Session | None, on_ready
 
     run_dir = cfg.run_dir
     existing = latest_checkpoint(run_dir)
+    good = latest_good_checkpoint(run_dir) if cfg.resume and existing is not None else None
     if cfg.resume and existing is None:
         raise CheckpointError(f"--resume: no checkpoint in {run_dir / 'checkpoints'}")
     if not cfg.resume and existing is not None:
@@ -670,9 +672,9 @@ def _main_locked(cfg: CoordinatorConfig, session: zenoh.Session | None, on_ready
     identity = _identity(cfg, sha, n_params)
     resumed: Checkpoint | None = None
     if cfg.resume:
-        resumed = load_checkpoint(existing)
+        existing, resumed = good
         check_resumable(resumed, existing, cfg.run, identity)
-        evolution = Evolution.from_state_bytes(resumed.evolution_state, n_params, cfg.evolution)
+        evolution = restore_evolution(resumed, existing, n_params, cfg.evolution)
         np.random.set_state(resumed.numpy_rng_state)
         _truncate_history(run_dir / "generations.jsonl", resumed.generation)
         log.info("resuming %s at generation %d (%d results of it kept)", run_dir,

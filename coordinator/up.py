@@ -133,7 +133,9 @@ def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
         _shutdown(started, cfg.grace_s)
         monitor_stop.set()
         if monitor_thread is not None:
-            monitor_thread.join(timeout=5)
+            # Its Zenoh session must be closed before the interpreter exits (a session torn down
+            # during finalisation aborts the process): wait for it, generously on a busy machine.
+            monitor_thread.join(timeout=60)
         for s, h in old.items():
             signal.signal(s, h)
     rc = started[0].returncode if started else 1

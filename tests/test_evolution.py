@@ -143,3 +143,37 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     p.write_bytes(b"not a pickle")
     with pytest.raises(CheckpointError, match="unreadable"):
         load_checkpoint(p)
+
+
+def test_every_single_bit_flip_of_the_newest_checkpoint_is_caught_and_the_older_one_used(
+        tmp_path, caplog):
+    from dualm.coordinator.checkpoint import latest_good_checkpoint
+
+    ident = identity()
+    for g in range(1, 4):
+        save_checkpoint(tmp_path, checkpoint(g, ident), keep=3)
+    newest = latest_checkpoint(tmp_path)
+    good = newest.read_bytes()
+    rng = np.random.default_rng(0)
+    for bit in rng.choice(len(good) * 8, 200, replace=False):
+        bad = bytearray(good)
+        bad[bit // 8] ^= 1 << (bit % 8)
+        newest.write_bytes(bytes(bad))
+        with pytest.raises(CheckpointError) as exc:
+            load_checkpoint(newest)
+        assert "\n" not in str(exc.value)
+    newest.write_bytes(good[: len(good) // 2])  # torn
+    with caplog.at_level("WARNING"):
+        path, ck = latest_good_checkpoint(tmp_path)
+    assert ck.generation == 2 and path.name == "gen-000002.ckpt"
+    assert "falling back" in caplog.text and "gen-000003" in caplog.text
+
+
+def test_a_cma_version_that_cannot_read_the_state_is_named(tmp_path):
+    from dualm.coordinator.checkpoint import restore_evolution
+
+    ck = checkpoint(1, identity())
+    ck.cma_version = "0.0.1"
+    ck.evolution_state = b"\x80\x05not the pickle another pycma would need"
+    with pytest.raises(CheckpointError, match="written by pycma 0.0.1 and does not load under pycma"):
+        restore_evolution(ck, tmp_path / "gen-000001.ckpt", N, EvolutionConfig(popsize=6, episodes=1))

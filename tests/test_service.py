@@ -462,3 +462,18 @@ def test_run_directory_lock_refuses_a_second_coordinator_and_dies_with_its_holde
         holder.wait(10)
     with RunLock(run_dir):  # no stale lock left behind
         pass
+
+
+def test_a_damaged_newest_checkpoint_falls_back_and_the_resume_is_identical(
+        tiny_bundle_path, tmp_path, fleet, reference_means):
+    first = CoordinatorThread(coord_cfg(tiny_bundle_path, "fb", tmp_path, fleet))
+    assert first.result().generation == EVO.generations
+    newest = latest_checkpoint(tmp_path / "fb")
+    data = bytearray(newest.read_bytes())
+    data[len(data) // 2] ^= 0x10
+    newest.write_bytes(bytes(data))
+    again = CoordinatorThread(coord_cfg(tiny_bundle_path, "fb", tmp_path, fleet, resume=True))
+    out = again.result()
+    assert out.generation == EVO.generations
+    assert np.array_equal(out.mean, reference_means[-1])
+    assert [r["generation"] for r in history(tmp_path / "fb")] == list(range(EVO.generations))
