@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from dualm.common.bundle import load_bundle
+from dualm.common.config import load_preset
 from dualm.common.policy import fan_in_scales, policy_shape
 from dualm.common.seeds import held_out_seeds
 from dualm.common.wire import Result
@@ -78,7 +79,9 @@ def main() -> None:
         policy = replace(policy, standardise_inputs=a.standardise_inputs == "on")
     names = ("sigma0", "popsize", "episodes", "cma", "seed", "init_scale", "obstacle_starts",
              "flat_starts", "flat_starts_until", "train_fall_penalty", "early_stop_steps", "max_episode_steps")
-    ev = replace(preset.evolution, **{k: getattr(a, k) for k in names if getattr(a, k) is not None},
+    # The current defaults of the bundle's preset (the bundle embeds the ones it was built with).
+    ev = replace(load_preset(preset.name).evolution,
+                 **{k: getattr(a, k) for k in names if getattr(a, k) is not None},
                  held_out_every=0)  # scored here instead, every --eval-every episodes
     shape = policy_shape(policy, preset)
     evo = Evolution(shape.n_params, ev, fan_in_scales(shape) if ev.init_scale == "fan_in" else None)
