@@ -51,9 +51,10 @@ def _responder(endpoint: str, run: str, sessions: int, k: int, stop: mp.Event) -
                     if batch.finished:
                         stop.set()
                     if batch.tasks:
-                        results = tuple(wire.Result(*t.key, episode_return=0.0, steps=1)
-                                        for t in batch.tasks)
-                        pub.put(wire.encode(wire.ResultBatch(run, worker_id, results)))
+                        results = tuple(wire.Result(*t.key, episode_return=0.0, steps=1,
+                                                    token=t.token) for t in batch.tasks)
+                        pub.put(wire.encode(wire.ResultBatch(
+                            run, worker_id, results, coordinator_id=batch.coordinator_id)))
             token.undeclare()
 
     threads = [threading.Thread(target=loop, args=(i,), daemon=True) for i in range(sessions)]
@@ -135,13 +136,16 @@ def component_overhead(n_params: int, popsize: int, episodes: int, work: Path, r
         keys = [(g, c, e) for c in range(popsize) for e in range(episodes)]
         d.start_generation(g, keys)
         for i in range(0, len(keys), 10):  # workers ask for ~10 tasks at a time
-            got = d.request(f"w{i % 2}", 10, now=0.0)
-            batch = wire.TaskBatch("bench", g, n_params,
-                                   tuple(wire.Task(*key, 1, pop[key[1]]) for key in got))
-            wire.decode(wire.encode(batch), "task_batch", "bench")
-            res = wire.ResultBatch("bench", "w", tuple(wire.Result(*key, 1.0, 100) for key in got))
+            w = f"w{i % 2}"
+            got = d.request(w, 10, now=0.0)
+            batch = wire.TaskBatch("bench", g, n_params, tuple(
+                wire.Task(*key, 1, pop[key[1]], token=d.token_of(key, w)) for key in got),
+                coordinator_id="c1")
+            tasks = wire.decode(wire.encode(batch), "task_batch", "bench").tasks
+            res = wire.ResultBatch("bench", w, tuple(wire.Result(*t.key, 1.0, 100, token=t.token)
+                                                     for t in tasks), coordinator_id="c1")
             for r in wire.decode(wire.encode(res), "result_batch", "bench").results:
-                d.complete("w", r.key)
+                d.complete(w, r.key, r.token)
         t_disp += time.perf_counter() - t
     return t_cma / reps, t_ckpt / reps, t_disp / reps
 

@@ -40,9 +40,13 @@ import numpy as np
 
 from dualm.common.errors import InvalidInput
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """2: tasks carry their start and full-episode flag, results whether the walker fell and how far
-it got, the run info the input standardisation, summaries the held-out curve."""
+it got, the run info the input standardisation, summaries the held-out curve. 3: every task
+carries its lease token and every result echoes it; task and result batches name the
+coordinator instance."""
+MAX_TOKEN = (1 << 62) - 1
+"""Lease tokens are random integers in [1, MAX_TOKEN]; 0 is "no token"."""
 PREFIX = "dualm"
 ALL_COORDINATORS = f"{PREFIX}/*/coordinator"
 """Liveliness key expression matching every run's coordinator token (worker discovery)."""
@@ -342,6 +346,8 @@ class Task:
     """``pad`` or ``obstacle`` (``DualMWalker.reset``'s start option)."""
     full: bool = False
     """A held-out evaluation episode: no early stop, no training cap."""
+    token: int = 0
+    """The lease's unguessable token: the result must echo it to be accepted."""
 
     @property
     def key(self) -> TaskKey:
@@ -368,6 +374,8 @@ class TaskBatch:
     queued: int = 0
     """Tasks still waiting in the coordinator's queue after this reply (a worker prefetches only
     while plenty are left, so the generation's last tasks go to whichever slot frees first)."""
+    coordinator_id: str = ""
+    """The coordinator instance that answers; a worker follows only the one it joined."""
     kind: str = field(default="task_batch", init=False)
 
     def to_dict(self) -> dict[str, Any]:
@@ -383,10 +391,11 @@ class TaskBatch:
             "n_params": self.n_params,
             "params": [[g, c, b] for (g, c), b in params.items()],
             "tasks": [[t.generation, t.candidate, t.episode, t.seed, START_CODES.index(t.start),
-                       t.full] for t in self.tasks],
+                       t.full, t.token] for t in self.tasks],
             "cancel": [list(k) for k in self.cancel],
             "finished": self.finished,
             "queued": self.queued,
+            "coordinator_id": self.coordinator_id,
         }
 
     @classmethod
@@ -400,16 +409,17 @@ class TaskBatch:
             params[(g, c)] = params_from_bytes(item[2], n_params)
         tasks = []
         for item in _list(d, "tasks", MAX_TASKS_PER_MESSAGE):
-            if not isinstance(item, list) or len(item) != 6:
+            if not isinstance(item, list) or len(item) != 7:
                 raise WireError("malformed", "tasks entries must be [generation, candidate, "
-                                "episode, seed, start, full]")
+                                "episode, seed, start, full, token]")
             g, c, e = _key_tuple(item[:3], "tasks")
             seed = _as_int(item[3], "seed", 0, MAX_SEED)
             start = START_CODES[_as_int(item[4], "start", 0, len(START_CODES) - 1)]
             full = _bool({"full": item[5]}, "full")
+            token = _as_int(item[6], "token", 1, MAX_TOKEN)
             if (g, c) not in params:
                 raise WireError("malformed", f"task ({g}, {c}, {e}) has no parameter vector")
-            tasks.append(Task(g, c, e, seed, params[(g, c)], start, full))
+            tasks.append(Task(g, c, e, seed, params[(g, c)], start, full, token))
         cancel = tuple(_key_tuple(k, "cancel") for k in _list(d, "cancel", 1 << 20))
         return cls(
             run=_run(d),
@@ -419,6 +429,7 @@ class TaskBatch:
             cancel=cancel,
             finished=_bool(d, "finished"),
             queued=_int(d, "queued", 0, 1 << 40),
+            coordinator_id=_id(d, "coordinator_id"),
         )
 
 
@@ -435,6 +446,8 @@ class Result:
     fell: bool = False
     distance: float = 0.0
     """Furthest hull x reached minus the start x (world units)."""
+    token: int = 0
+    """The token of the lease the task came with (results without the right one are rejected)."""
 
     @property
     def key(self) -> TaskKey:
@@ -448,6 +461,8 @@ class ResultBatch:
     run: str
     worker_id: str
     results: tuple[Result, ...]
+    coordinator_id: str = ""
+    """The coordinator instance whose tasks these are."""
     kind: str = field(default="result_batch", init=False)
 
     def to_dict(self) -> dict[str, Any]:
@@ -456,9 +471,10 @@ class ResultBatch:
             "version": SCHEMA_VERSION,
             "run": self.run,
             "worker_id": self.worker_id,
+            "coordinator_id": self.coordinator_id,
             "results": [
                 [r.generation, r.candidate, r.episode, _ser_float(r.episode_return), r.steps,
-                 r.fell, _ser_float(r.distance)]
+                 r.fell, _ser_float(r.distance), r.token]
                 for r in self.results
             ],
         }
@@ -467,16 +483,18 @@ class ResultBatch:
     def from_dict(cls, d: dict) -> ResultBatch:
         results = []
         for item in _list(d, "results", MAX_RESULTS_PER_MESSAGE):
-            if not isinstance(item, list) or len(item) != 7:
+            if not isinstance(item, list) or len(item) != 8:
                 raise WireError("malformed", "results entries must be [generation, candidate, "
-                                "episode, return, steps, fell, distance]")
+                                "episode, return, steps, fell, distance, token]")
             g, c, e = _key_tuple(item[:3], "results")
             ret = _opt_float({"episode_return": item[3]}, "episode_return")
             steps = _as_int(item[4], "steps", 0, MAX_STEPS)
             fell = _bool({"fell": item[5]}, "fell")
             distance = _float({"distance": item[6]}, "distance")
-            results.append(Result(g, c, e, ret, steps, fell, distance))
-        return cls(run=_run(d), worker_id=_id(d, "worker_id"), results=tuple(results))
+            token = _as_int(item[7], "token", 1, MAX_TOKEN)
+            results.append(Result(g, c, e, ret, steps, fell, distance, token))
+        return cls(run=_run(d), worker_id=_id(d, "worker_id"), results=tuple(results),
+                   coordinator_id=_id(d, "coordinator_id"))
 
 
 @dataclass(frozen=True)

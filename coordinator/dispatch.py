@@ -14,6 +14,11 @@ that still has episodes running gets no backups: an extra episode in its batch w
 own tasks down (the slots share one core) for a result that is most likely not needed. When a task completes, its other holders are told
 to drop it (``take_cancellations``) on their next request.
 
+Every lease has an unguessable token (``token_of``) that the task travels with; a result counts
+only if it echoes a token issued for that task in this generation (``complete``), so a session
+that was never handed the task cannot forge its fitness. A lease that ended (timeout, lost
+worker) keeps its token valid: its late result is still a real one.
+
 Time is passed in explicitly (``now``, seconds on any monotonic clock): no clock is read here, so
 the whole state machine is driven deterministically by the tests.
 """
@@ -21,6 +26,7 @@ the whole state machine is driven deterministically by the tests.
 from __future__ import annotations
 
 import heapq
+import secrets
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -65,6 +71,8 @@ class Outcome(Enum):
     """The result belongs to another generation."""
     UNKNOWN = "unknown"
     """No such task in the current generation (bad candidate or episode index)."""
+    UNLEASED = "unleased"
+    """The result does not carry a token issued for this task: forged or misrouted."""
 
 
 @dataclass
@@ -84,14 +92,19 @@ class DispatchStats:
     duplicates: int = 0
     stale: int = 0
     unknown: int = 0
+    unleased: int = 0
     per_worker_completed: dict[str, int] = field(default_factory=dict)
 
 
 class Dispatcher:
     """The task queue and leases of the current generation."""
 
-    def __init__(self, cfg: DispatchConfig | None = None):
+    def __init__(self, cfg: DispatchConfig | None = None, new_token=None):
+        """``new_token()``: the lease token source (default: 62 random bits from ``secrets``)."""
         self.cfg = cfg or DispatchConfig()
+        self._new_token = new_token or (lambda: 1 + secrets.randbelow((1 << 62) - 1))
+        self._tokens: dict[TaskKey, dict[int, str]] = {}  # key -> {token: worker}, this generation
+        self._lease_tokens: dict[tuple[TaskKey, str], int] = {}
         self.stats = DispatchStats()
         self.generation: int | None = None
         self._tasks: set[TaskKey] = set()
@@ -118,6 +131,8 @@ class Dispatcher:
         self._pending = deque(k for k in keys if k not in self._done)
         self._queued = set(self._pending)
         self._leases.clear()
+        self._tokens.clear()
+        self._lease_tokens.clear()
         self._first_issue.clear()
         self._by_worker.clear()
         self._deadlines.clear()
@@ -176,14 +191,24 @@ class Dispatcher:
                 out.append(key)
         return out
 
-    def complete(self, worker: str, key: TaskKey) -> Outcome:
-        """Record a result for ``key`` from ``worker`` (whether or not it held a lease)."""
+    def token_of(self, key: TaskKey, worker: str) -> int:
+        """The token of ``worker``'s current lease on ``key`` (it goes out with the task)."""
+        return self._lease_tokens[(key, worker)]
+
+    def complete(self, worker: str, key: TaskKey, token: int) -> Outcome:
+        """Record a result for ``key`` carrying lease ``token``. ``worker`` is what the sender
+        calls itself; the token says who was really handed the task."""
         if key[0] != self.generation:
             self.stats.stale += 1
             return Outcome.STALE
         if key not in self._tasks:
             self.stats.unknown += 1
             return Outcome.UNKNOWN
+        holder = self._tokens.get(key, {}).get(token)
+        if holder is None:
+            self.stats.unleased += 1
+            return Outcome.UNLEASED
+        worker = holder
         if key in self._done:
             self.stats.duplicates += 1
             self._drop_lease(key, worker)
@@ -274,6 +299,9 @@ class Dispatcher:
     # -- internals -------------------------------------------------------------------------------
     def _lease(self, key: TaskKey, worker: str, now: float) -> None:
         self._leases.setdefault(key, {})[worker] = now
+        token = self._new_token()
+        self._tokens.setdefault(key, {})[token] = worker
+        self._lease_tokens[(key, worker)] = token
         self._first_issue.setdefault(key, now)
         self._by_worker.setdefault(worker, set()).add(key)
         heapq.heappush(self._deadlines, (now + self.cfg.lease_timeout, key, worker))

@@ -352,10 +352,11 @@ class Coordinator:
 
     def _reply(self, query: Any, worker: str, keys: list[TaskKey], cancel: list[TaskKey],
                finished: bool = False) -> None:
-        tasks = tuple(self._gen.task(k) for k in keys)
+        tasks = tuple(replace(self._gen.task(k), token=self.dispatcher.token_of(k, worker))
+                      for k in keys)
         batch = TaskBatch(run=self.cfg.run, generation=self.evo.generation, n_params=self.n_params,
                           tasks=tasks, cancel=tuple(cancel), finished=finished,
-                          queued=self.dispatcher.queued)
+                          queued=self.dispatcher.queued, coordinator_id=self.coordinator_id)
         try:
             query.reply(self.keys.tasks, encode(batch), express=True)
         except zenoh.ZError as exc:
@@ -382,14 +383,23 @@ class Coordinator:
             self._reply(p.query, p.worker, [], self.dispatcher.take_cancellations(p.worker))
 
     def _on_result_batch(self, batch: ResultBatch) -> None:
+        if batch.coordinator_id != self.coordinator_id:
+            # Tasks of another coordinator instance (a restarted run's predecessor, or another
+            # run of the same name): none of its leases are ours.
+            self.rejects.note("instance", f"{len(batch.results)} results for coordinator "
+                              f"{batch.coordinator_id!r} from {batch.worker_id!r}")
+            return
         gen = self._gen
         for r in batch.results:
             if gen is not None and r.generation == gen.index and not gen.is_task(r.key):
                 self.rejects.note("range", f"result for unknown task {r.key}")
                 continue
-            outcome = self.dispatcher.complete(batch.worker_id, r.key)
+            outcome = self.dispatcher.complete(batch.worker_id, r.key, r.token)
             if outcome is Outcome.ACCEPTED and gen is not None:
                 gen.accept(r)
+            elif outcome is Outcome.UNLEASED:
+                self.rejects.note("unleased", f"result for {r.key} from {batch.worker_id!r} "
+                                  "without a token issued for it")
             elif outcome is Outcome.UNKNOWN:
                 self.rejects.note("range", f"result for unknown task {r.key}")
             elif outcome is Outcome.STALE and r.generation > (self.dispatcher.generation or 0):
@@ -527,7 +537,7 @@ class Coordinator:
             with contextlib.suppress(zenoh.ZError):
                 p.query.reply(self.keys.tasks, encode(TaskBatch(
                     run=self.cfg.run, generation=self.evo.generation, n_params=self.n_params,
-                    finished=True)))
+                    finished=True, coordinator_id=self.coordinator_id)))
             p.query.drop()
         self._parked = []
         # Answer whatever still waits in the inbox so no worker hangs on an unanswered query.

@@ -11,6 +11,11 @@ def keys(g: int, n: int, episodes: int = 1):
     return [(g, c, e) for c in range(n) for e in range(episodes)]
 
 
+def finish(d: Dispatcher, worker: str, key) -> Outcome:
+    """The result of ``key`` from ``worker``, echoing the token of its lease."""
+    return d.complete(worker, key, d.token_of(key, worker))
+
+
 def make(n=6, lease=10.0, copies=2, g=0, backup_after=0.0) -> Dispatcher:
     d = Dispatcher(DispatchConfig(lease_timeout=lease, max_copies=copies,
                                   backup_after=backup_after))
@@ -22,19 +27,35 @@ def test_pull_in_order_and_first_result_wins():
     d = make(4)
     assert d.request("a", 2, now=0) == [(0, 0, 0), (0, 1, 0)]
     assert d.request("b", 2, now=0) == [(0, 2, 0), (0, 3, 0)]
-    assert d.complete("a", (0, 0, 0)) is Outcome.ACCEPTED
-    assert d.complete("b", (0, 0, 0)) is Outcome.DUPLICATE
+    assert finish(d, "a", (0, 0, 0)) is Outcome.ACCEPTED
+    assert finish(d, "a", (0, 0, 0)) is Outcome.DUPLICATE
     assert d.remaining == 3 and not d.done
-    for k in [(0, 1, 0), (0, 2, 0), (0, 3, 0)]:
-        d.complete("x", k)  # a result is accepted whoever sends it
+    for w, k in [("a", (0, 1, 0)), ("b", (0, 2, 0)), ("b", (0, 3, 0))]:
+        # the token is the proof of the lease, not the name the sender gives itself
+        assert d.complete("x", k, d.token_of(k, w)) is Outcome.ACCEPTED
     assert d.done and d.stats.completed == 4 and d.stats.duplicates == 1
+    assert d.stats.per_worker_completed == {"a": 2, "b": 2}
+
+
+def test_results_without_an_issued_token_are_rejected():
+    d = make(3)
+    d.request("a", 2, now=0)
+    token = d.token_of((0, 0, 0), "a")
+    assert d.complete("a", (0, 0, 0), token + 1) is Outcome.UNLEASED  # forged
+    assert d.complete("a", (0, 2, 0), token) is Outcome.UNLEASED  # another task's token
+    assert d.complete("intruder", (0, 2, 0), 0) is Outcome.UNLEASED  # never handed out
+    assert d.stats.unleased == 3 and d.remaining == 3
+    assert d.complete("a", (0, 0, 0), token) is Outcome.ACCEPTED
+    d.start_generation(1, keys(1, 3))
+    d.request("a", 1, now=1)
+    assert d.complete("a", (1, 0, 0), token) is Outcome.UNLEASED  # last generation's token
 
 
 def test_stale_and_unknown_results_are_counted():
     d = make(2, g=3)
-    assert d.complete("a", (2, 0, 0)) is Outcome.STALE
-    assert d.complete("a", (3, 9, 0)) is Outcome.UNKNOWN
-    assert d.complete("a", (3, 0, 5)) is Outcome.UNKNOWN
+    assert d.complete("a", (2, 0, 0), 1) is Outcome.STALE
+    assert d.complete("a", (3, 9, 0), 1) is Outcome.UNKNOWN
+    assert d.complete("a", (3, 0, 5), 1) is Outcome.UNKNOWN
     assert d.stats.stale == 1 and d.stats.unknown == 2 and d.remaining == 2
 
 
@@ -47,15 +68,15 @@ def test_lease_timeout_reissues_to_the_front():
     assert d.stats.expired == 1 and d.stats.reissued == 1
     assert d.request("b", 1, now=11) == [(0, 0, 0)]  # the re-issued task goes first
     # a's late result still counts (first result wins), b's is then a duplicate
-    assert d.complete("a", (0, 0, 0)) is Outcome.ACCEPTED
-    assert d.complete("b", (0, 0, 0)) is Outcome.DUPLICATE
+    assert finish(d, "a", (0, 0, 0)) is Outcome.ACCEPTED
+    assert finish(d, "b", (0, 0, 0)) is Outcome.DUPLICATE
 
 
 def test_lost_worker_releases_its_tasks():
     d = make(4, copies=1)
     d.request("a", 3, now=0)
     d.request("b", 1, now=0)
-    d.complete("a", (0, 0, 0))
+    finish(d, "a", (0, 0, 0))
     assert d.worker_lost("a") == 2  # (0,1,0) and (0,2,0) go back, in order
     assert d.stats.lost == 2
     assert d.request("b", 5, now=1) == [(0, 1, 0), (0, 2, 0)]
@@ -80,7 +101,7 @@ def test_completion_cancels_other_copies():
     d = make(2, copies=2)
     d.request("a", 2, now=0)
     d.request("b", 2, now=0)  # backups of both
-    assert d.complete("b", (0, 1, 0)) is Outcome.ACCEPTED
+    assert finish(d, "b", (0, 1, 0)) is Outcome.ACCEPTED
     assert d.take_cancellations("a") == [(0, 1, 0)]
     assert d.take_cancellations("a") == []
     assert d.holders((0, 1, 0)) == set()
@@ -91,13 +112,13 @@ def test_backup_copy_survives_loss_of_the_original():
     d.request("a", 1, now=0)
     d.request("b", 1, now=0)
     assert d.worker_lost("a") == 0  # b still holds a copy: nothing to re-queue
-    assert d.complete("b", (0, 0, 0)) is Outcome.ACCEPTED and d.done
+    assert finish(d, "b", (0, 0, 0)) is Outcome.ACCEPTED and d.done
 
 
 def test_expiry_ignores_ended_leases():
     d = make(2, lease=5.0, copies=1)
     d.request("a", 2, now=0)
-    d.complete("a", (0, 0, 0))
+    finish(d, "a", (0, 0, 0))
     assert d.expire(now=100) == 1
     assert d.next_deadline() is None
 
@@ -115,7 +136,7 @@ def test_new_generation_resets_and_restores_partial_results():
     d.start_generation(1, keys(1, 3), done=[(1, 1, 0)])
     assert d.remaining == 2 and d.queued == 2 and d.outstanding == 0
     assert d.request("a", 5, now=1) == [(1, 0, 0), (1, 2, 0)]
-    assert d.complete("a", (0, 2, 0)) is Outcome.STALE
+    assert d.complete("a", (0, 2, 0), 1) is Outcome.STALE
     with pytest.raises(ValueError):
         d.start_generation(2, keys(1, 2))
 

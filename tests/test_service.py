@@ -297,19 +297,28 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(
                                      park_s=0.5))
     assert ct.ready.wait(60)
     keys = wire.Keys("bad")
+    me = ct.coord.coordinator_id
 
-    def results(rows, run="bad", **over):
+    def results(rows, run="bad", coordinator=me, **over):
         return msgpack.packb({"kind": "result_batch", "version": wire.SCHEMA_VERSION, "run": run,
-                              "worker_id": "intruder", "results": rows, **over})
+                              "worker_id": "intruder", "coordinator_id": coordinator,
+                              "results": rows, **over})
+
+    def row(c, ret, g=0, token=12345):
+        return [g, c, 0, ret, 60, False, 0.0, token]
 
     junk = {
         "malformed": [b"\xc1 not msgpack", msgpack.packb([1, 2]), results([[0, 0, 0, 1.0]])],
         "oversized": [b"\x00" * (wire.SIZE_LIMITS["result_batch"] + 1)],
-        "nonfinite": [results([[0, c, 0, float("nan"), 60, False, 0.0] for c in range(6)])],
-        "run": [results([[0, 0, 0, 99.0, 60, False, 0.0]], run="other")],
-        "stale": [results([[50, 0, 0, 99.0, 60, False, 0.0]])],
-        "range": [results([[0, 99, 0, 99.0, 60, False, 0.0]])],
-        "version": [results([[0, 0, 0, 99.0, 60, False, 0.0]], version=wire.SCHEMA_VERSION + 1)],
+        "nonfinite": [results([row(c, float("nan")) for c in range(6)])],
+        "run": [results([row(0, 99.0)], run="other")],
+        "stale": [results([row(0, 99.0, g=50)])],
+        "range": [results([row(99, 99.0)])],
+        "version": [results([row(0, 99.0)], version=wire.SCHEMA_VERSION + 1)],
+        # well formed, for real tasks, but never handed to the sender: forged fitness
+        "unleased": [results([row(c, 1000.0, token=t) for c in range(EVO.popsize)
+                              for t in (1, 2**40 + c)])],
+        "instance": [results([row(0, 1000.0)], coordinator="c999-deadbeef")],
     }
     with open_session(ZenohConfig(mode="client", connect=(fleet,))) as s:
         for payloads in junk.values():
@@ -325,7 +334,35 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(
     for reason in junk:
         assert out.rejected.get(reason, 0) >= len(junk[reason]), (reason, out.rejected)
     assert out.rejected["malformed"] >= 4 and out.rejected["run"] >= 2
+    assert out.rejected["unleased"] >= 2 * EVO.popsize
+    assert out.best_return < 1000.0  # no forged return got in
     assert np.array_equal(out.mean, reference_means[2])
+
+
+def test_a_rogue_tasks_replier_is_ignored_and_changes_nothing(
+        tiny_bundle_path, tmp_path, fleet, reference_means):
+    """A second queryable on the run's tasks key answers every worker query with its own
+    parameter vectors and a "finished" flag: workers follow the instance they joined only."""
+    ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "rogue", tmp_path, fleet))
+    assert ct.ready.wait(60)
+    keys = wire.Keys("rogue")
+    n = ct.coord.n_params
+    bogus = wire.TaskBatch(run="rogue", generation=0, n_params=n, finished=True,
+                           tasks=(wire.Task(0, 0, 0, 1, np.full(n, 9.0, np.float32), token=1),),
+                           coordinator_id="c1-rogue")
+    answered = []
+
+    def reply(query):
+        query.reply(keys.tasks, wire.encode(bogus))
+        answered.append(1)
+
+    with open_session(ZenohConfig(mode="client", connect=(fleet,))) as s:
+        rogue = s.declare_queryable(keys.tasks, reply)
+        out = ct.result()
+        rogue.undeclare()
+    assert answered, "the rogue was never asked: the test did not test anything"
+    assert out.generation == EVO.generations
+    assert np.array_equal(out.mean, reference_means[-1])
 
 
 def test_multi_host_shape_router_and_clients_on_loopback(

@@ -38,9 +38,10 @@ def summary(**over) -> GenerationSummary:
 def task_batch(n: int = 5, params=None) -> TaskBatch:
     rng = np.random.default_rng(0)
     p = [rng.normal(size=n).astype(np.float32) for _ in range(2)] if params is None else params
-    tasks = (Task(4, 0, 0, 11, p[0]), Task(4, 0, 1, 12, p[0], "obstacle"),
-             Task(4, 1, 0, 11, p[1], full=True))
-    return TaskBatch(run="r1", generation=4, n_params=n, tasks=tasks, cancel=((3, 2, 1),))
+    tasks = (Task(4, 0, 0, 11, p[0], token=5), Task(4, 0, 1, 12, p[0], "obstacle", token=6),
+             Task(4, 1, 0, 11, p[1], full=True, token=wire.MAX_TOKEN))
+    return TaskBatch(run="r1", generation=4, n_params=n, tasks=tasks, cancel=((3, 2, 1),),
+                     coordinator_id="c1")
 
 
 def test_round_trips():
@@ -48,8 +49,8 @@ def test_round_trips():
     assert decode(encode(info), "run_info") == info
     req = TaskRequest("r1", "w-1", 8)
     assert decode(encode(req), "task_request", "r1") == req
-    res = ResultBatch("r1", "w-1", (Result(0, 1, 0, 3.25, 60, True, 1.5),
-                                    Result(0, 2, 1, math.nan, 7)))
+    res = ResultBatch("r1", "w-1", (Result(0, 1, 0, 3.25, 60, True, 1.5, token=9),
+                                    Result(0, 2, 1, math.nan, 7, token=3)), coordinator_id="c1")
     back = decode(encode(res), "result_batch", "r1")
     assert back.results[0] == res.results[0]
     assert math.isnan(back.results[1].episode_return)  # nil on the wire = non-finite engine return
@@ -92,7 +93,8 @@ def _reason(data, kind="result_batch", run="r1") -> str:
 
 
 def _results(rows, run="r1"):
-    return msgpack.packb({"kind": "result_batch", "version": wire.SCHEMA_VERSION, "run": run, "worker_id": "w",
+    return msgpack.packb({"kind": "result_batch", "version": wire.SCHEMA_VERSION, "run": run,
+                          "worker_id": "w", "coordinator_id": "c1",
                           "results": rows})
 
 
@@ -102,15 +104,15 @@ def _results(rows, run="r1"):
     (msgpack.packb([1, 2, 3]), "malformed"),
     (msgpack.packb({"kind": "task_request", "version": wire.SCHEMA_VERSION}), "kind"),
     (msgpack.packb({"kind": "result_batch", "version": 99}), "version"),
-    (_results([[0, 0, 0, float("nan"), 5, False, 0.0]]), "nonfinite"),
-    (_results([[0, 0, 0, float("inf"), 5, False, 0.0]]), "nonfinite"),
-    (_results([[0, 0, 0, "1.0", 5, False, 0.0]]), "malformed"),
+    (_results([[0, 0, 0, float("nan"), 5, False, 0.0, 7]]), "nonfinite"),
+    (_results([[0, 0, 0, float("inf"), 5, False, 0.0, 7]]), "nonfinite"),
+    (_results([[0, 0, 0, "1.0", 5, False, 0.0, 7]]), "malformed"),
     (_results([[0, 0, 0, 1.0, 5]]), "malformed"),
-    (_results([[0, -1, 0, 1.0, 5, False, 0.0]]), "range"),
-    (_results([[0, True, 0, 1.0, 5, False, 0.0]]), "malformed"),
-    (_results([[0, 0, 0, 1.0, 5, False, 0.0]], run="other"), "run"),
-    (_results([[0, 0, 0, 1.0, 5, False, 0.0]], run="bad/run"), "malformed"),
-    (_results([[0, 0, 0, 1.0, 5, False, 0.0]] * (wire.MAX_RESULTS_PER_MESSAGE + 1)), "oversized"),
+    (_results([[0, -1, 0, 1.0, 5, False, 0.0, 7]]), "range"),
+    (_results([[0, True, 0, 1.0, 5, False, 0.0, 7]]), "malformed"),
+    (_results([[0, 0, 0, 1.0, 5, False, 0.0, 7]], run="other"), "run"),
+    (_results([[0, 0, 0, 1.0, 5, False, 0.0, 7]], run="bad/run"), "malformed"),
+    (_results([[0, 0, 0, 1.0, 5, False, 0.0, 7]] * (wire.MAX_RESULTS_PER_MESSAGE + 1)), "oversized"),
     (b"\x00" * (wire.SIZE_LIMITS["result_batch"] + 1), "oversized"),
 ])
 def test_bad_results_are_rejected_with_reason(data, reason):
@@ -125,12 +127,14 @@ def test_bad_task_batches_are_rejected():
     assert _reason(msgpack.packb(short), "task_batch") == "length"
     orphan = dict(good, params=good["params"][:1])
     assert _reason(msgpack.packb(orphan), "task_batch") == "malformed"
-    bad_seed = dict(good, tasks=[[4, 0, 0, -1, 0, False]])
+    bad_seed = dict(good, tasks=[[4, 0, 0, -1, 0, False, 5]])
     assert _reason(msgpack.packb(bad_seed), "task_batch") == "range"
-    bad_start = dict(good, tasks=[[4, 0, 0, 11, len(wire.START_CODES), False]])
+    bad_start = dict(good, tasks=[[4, 0, 0, 11, len(wire.START_CODES), False, 5]])
     assert _reason(msgpack.packb(bad_start), "task_batch") == "range"
-    old_shape = dict(good, tasks=[[4, 0, 0, 11]])
+    old_shape = dict(good, tasks=[[4, 0, 0, 11, 0, False]])  # schema 2: no lease token
     assert _reason(msgpack.packb(old_shape), "task_batch") == "malformed"
+    no_token = dict(good, tasks=[[4, 0, 0, 11, 0, False, 0]])
+    assert _reason(msgpack.packb(no_token), "task_batch") == "range"
     too_many = dict(good, n_params=wire.MAX_PARAMS + 1)
     assert _reason(msgpack.packb(too_many), "task_batch") == "range"
 

@@ -279,6 +279,8 @@ class _RunLoop:
         self.info = info
         self.engine = engine
         self.buffer: deque[Task] = deque()
+        self.tokens: dict[tuple, int] = {}
+        """Lease token of every task in hand (buffered or running), echoed with its result."""
         self.generation = -1
         self.in_flight = False
         self.got_reply = False
@@ -294,6 +296,11 @@ class _RunLoop:
             return
         try:
             batch = decode(reply.ok.payload.to_bytes(), "task_batch", self.keys.run)
+            if batch.coordinator_id != self.info.coordinator_id:
+                # Another replier on the tasks key (a rogue, or a second run of this name):
+                # this worker follows the coordinator instance it joined, and only that one.
+                raise WireError("instance", f"tasks from {batch.coordinator_id!r}, following "
+                                f"{self.info.coordinator_id!r}")
             if batch.n_params != self.info.n_params:
                 raise WireError("length", f"n_params {batch.n_params}, the run has {self.info.n_params}")
         except WireError as exc:
@@ -364,7 +371,9 @@ class _RunLoop:
             cancel = set(batch.cancel)
             self.buffer = deque(t for t in self.buffer if t.key not in cancel)
             self.engine.cancel(cancel)
-        self.buffer.extend(t for t in batch.tasks if t.generation >= self.generation)
+        fresh = [t for t in batch.tasks if t.generation >= self.generation]
+        self.buffer.extend(fresh)
+        self.tokens.update((t.key, t.token) for t in fresh)
         self.queued = batch.queued
         if batch.finished:
             raise _Leave("run finished", finished=True)
@@ -403,13 +412,17 @@ class _RunLoop:
             return
         results = tuple(
             Result(*r.task_id, episode_return=r.episode_return, steps=r.steps, fell=r.fell,
-                   distance=r.max_x - r.start_x)
+                   distance=r.max_x - r.start_x, token=self.tokens.pop(r.task_id, 0))
             for r in finished
             if r.task_id[0] >= self.generation  # older generations are closed already
         )
         self.w.completed += len(finished)
+        if len(self.tokens) > 4 * (self.engine.live + len(self.buffer)) + 64:
+            held = set(self.engine.running) | {t.key for t in self.buffer}
+            self.tokens = {k: v for k, v in self.tokens.items() if k in held}  # cancelled tasks
         if results:
-            self.publisher.put(encode(ResultBatch(self.keys.run, self.w.worker_id, results)))
+            self.publisher.put(encode(ResultBatch(self.keys.run, self.w.worker_id, results,
+                                                  coordinator_id=self.info.coordinator_id)))
 
 
 def main(cfg: WorkerConfig, session: zenoh.Session | None = None,
