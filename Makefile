@@ -4,7 +4,7 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 # Wall-clock budget of the CMA-ES stage of `make run` (Algorithm 1 step 4).
-EVOLVE_SECONDS ?= 300
+EVOLVE_SECONDS ?= 900
 
 .PHONY: run test lint bench clean
 
