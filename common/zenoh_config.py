@@ -18,6 +18,8 @@ from __future__ import annotations
 import argparse
 import json
 import socket
+import sys
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,9 +63,14 @@ def check_endpoint(endpoint: str) -> str:
     """Raise ValueError naming the endpoint unless it looks like ``proto/address[:port]``."""
     if not isinstance(endpoint, str) or "/" not in endpoint or endpoint.startswith("/"):
         raise InvalidInput(f"bad zenoh endpoint {endpoint!r}; expected e.g. {DEFAULT_ENDPOINT}")
-    proto = endpoint.split("/", 1)[0]
+    proto, address = endpoint.split("/", 1)
     if proto not in ("tcp", "tls", "udp", "quic", "unixsock-stream", "ws"):
         raise InvalidInput(f"bad zenoh endpoint {endpoint!r}: unknown protocol {proto!r}")
+    if proto in ("tcp", "tls", "udp", "quic"):
+        host, _, port = address.split("#", 1)[0].rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise InvalidInput(f"bad zenoh endpoint {endpoint!r}: expected {proto}/HOST:PORT with "
+                               f"a port in 1-65535, e.g. {DEFAULT_ENDPOINT}")
     return endpoint
 
 
@@ -136,13 +143,37 @@ def _file_list(conf: zenoh.Config, key: str) -> list[str]:
     return list(value) if isinstance(value, list) else []
 
 
+WAIT_NOTICE_S = (2.0, 15.0)
+"""A client still connecting says so after the first delay, then every second one."""
+
+
 def open_session(cfg: ZenohConfig) -> zenoh.Session:
-    """Open a session; a failure (port taken, bad endpoint) becomes a one-line ValueError."""
+    """Open a session; a failure (port taken, bad endpoint) becomes a one-line InvalidInput.
+
+    A client waits for its endpoint (a coordinator or router not up yet is normal), but not
+    silently: while it waits it says on stderr what it waits for (a wrong port, a refused TLS
+    handshake or wrong credentials look the same from here: nothing to connect to).
+    """
+    where = ", ".join(cfg.listen or cfg.connect)
+    done = threading.Event()
+    if cfg.mode == "client":
+        threading.Thread(target=_say_while_waiting, args=(where, done), daemon=True).start()
     try:
         return zenoh.open(build(cfg))
     except zenoh.ZError as exc:
-        where = ", ".join(cfg.listen or cfg.connect)
         raise InvalidInput(f"cannot open zenoh session ({cfg.mode} on {where}): {exc}") from None
+    finally:
+        done.set()
+
+
+def _say_while_waiting(where: str, done: threading.Event) -> None:
+    first, every = WAIT_NOTICE_S
+    waited = first
+    while not done.wait(first if waited == first else every):
+        print(f"dualm: no Zenoh connection to {where} after {waited:.0f} s: waiting for it to come "
+              "up (check the endpoint, and the TLS/credential settings if any; Ctrl-C to stop)",
+              file=sys.stderr, flush=True)
+        waited += every
 
 
 def free_port(host: str = "127.0.0.1") -> int:

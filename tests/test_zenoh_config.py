@@ -71,3 +71,31 @@ def test_two_sessions_talk_over_loopback_with_the_builder():
         assert got.get(timeout=5) == "dualm/t/coordinator"
         token.undeclare()
         seen.undeclare()
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:notaport", "tcp/127.0.0.1:0",
+                                      "tcp/127.0.0.1:70000", "tcp/127.0.0.1", "tls/:7447"])
+def test_endpoints_without_a_valid_port_are_refused_at_once(endpoint):
+    from dualm.common.errors import InvalidInput
+    from dualm.common.zenoh_config import check_endpoint
+
+    with pytest.raises(InvalidInput, match="bad zenoh endpoint"):
+        check_endpoint(endpoint)
+    assert check_endpoint("tcp/[::1]:7447") == "tcp/[::1]:7447"
+
+
+def test_a_client_waiting_for_its_endpoint_says_so():
+    import subprocess
+    import sys
+
+    from dualm.common.zenoh_config import free_port
+
+    port = free_port()  # nothing listens there
+    p = subprocess.Popen([sys.executable, "-m", "dualm.common.cli", "worker", "--connect",
+                          f"tcp/127.0.0.1:{port}"], stderr=subprocess.PIPE, text=True)
+    try:
+        line = p.stderr.readline()
+        assert f"no Zenoh connection to tcp/127.0.0.1:{port} after 2 s" in line
+    finally:
+        p.kill()
+        p.wait(10)
