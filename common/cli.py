@@ -87,5 +87,23 @@ def on_stop_signals(callback: Callable[[str], None]) -> Callable[[], None]:
     return restore
 
 
+def entry() -> None:
+    """The console script: ``main``, then leave without interpreter finalisation.
+
+    Zenoh runs native threads that call back into Python; when one fires while the interpreter
+    is finalising, the process aborts ("FATAL: exception not rethrown", seen on a loaded machine
+    at the end of `dualm up`). Every file the commands write is complete (fsynced) before ``main``
+    returns, so the output streams and the logs are flushed and the process exits at once.
+    """
+    import logging
+    import os
+
+    rc = main()
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    entry()

@@ -735,7 +735,8 @@ def add_learning_arguments(parser: argparse.ArgumentParser) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from dualm.common.cli import add_config_arguments
 
-    parser.add_argument("--bundle", required=True, help="model bundle file")
+    parser.add_argument("--bundle", default=None,
+                        help="model bundle file (a --resume reads it from the run's run.json)")
     parser.add_argument("--run", default=None, help="run name (default: the --resume directory's name)")
     parser.add_argument("--runs-dir", default="runs", help="directory of run directories")
     add_config_arguments(parser)
@@ -773,6 +774,11 @@ def config_from_args(args: argparse.Namespace) -> CoordinatorConfig:
     if run is None:
         raise InvalidInput("--run NAME is required (or --resume RUN_DIR)")
     check_run_name(run)
+    recorded = _recorded_settings(Path(runs_dir) / run) if args.resume else None
+    if recorded is not None:
+        return _resumed_config(args, run, runs_dir, recorded)
+    if not args.bundle:
+        raise InvalidInput("--bundle FILE is required (a resumed run reads it from its run.json)")
     if args.preset or args.config:
         preset = resolve(args.preset, args.config)
     else:
@@ -792,6 +798,59 @@ def config_from_args(args: argparse.Namespace) -> CoordinatorConfig:
         max_episode_steps=args.max_episode_steps or evolution.max_episode_steps or None,
         early_stop_steps=args.early_stop_steps or evolution.early_stop_steps or None,
         resume=bool(args.resume),
+        zenoh=for_endpoints(args.listen, args.connect, args.zenoh_config, server=True),
+        dispatch=DispatchConfig(lease_timeout=args.lease_timeout, max_copies=args.max_copies,
+                                backup_after=args.backup_after),
+    )
+
+
+IDENTITY_FLAGS = ("popsize", "sigma0", "episodes", "seed", "cma", *LEARNING_FLAGS)
+"""Evolution settings a resume must keep (``generations`` may grow)."""
+
+
+def _recorded_settings(run_dir: Path) -> dict | None:
+    """The effective settings a run recorded in its run.json (None if it has none)."""
+    path = run_dir / "run.json"
+    if not path.is_file():
+        return None
+    try:
+        recorded = json.loads(path.read_text())
+        EvolutionConfig(**recorded["evolution"]), PolicyConfig(**recorded["policy"])
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise InvalidInput(f"{path} is not a readable run description ({exc}); resume with "
+                           "the run's flags spelled out, or start a new --run") from None
+    return recorded
+
+
+def _resumed_config(args: argparse.Namespace, run: str, runs_dir: str,
+                    recorded: dict) -> CoordinatorConfig:
+    """``--resume``: the run's own recorded settings; flags given again must agree with them
+    (every difference is named), except the stop rules, which may change."""
+    evolution = EvolutionConfig(**recorded["evolution"])
+    policy = PolicyConfig(**recorded["policy"])
+    given = {k: getattr(args, k) for k in IDENTITY_FLAGS if getattr(args, k) is not None}
+    if args.policy is not None:
+        given["policy"] = args.policy
+    if args.standardise_inputs is not None:
+        given["standardise_inputs"] = args.standardise_inputs == "on"
+    for name in ("max_episode_steps", "early_stop_steps", "bundle"):
+        if getattr(args, name):
+            given[name] = getattr(args, name)
+    saved = {**asdict(evolution), "policy": policy.kind, "standardise_inputs": policy.standardise_inputs,
+             "max_episode_steps": recorded.get("max_episode_steps"),
+             "early_stop_steps": recorded.get("early_stop_steps"), "bundle": recorded["bundle"]}
+    diffs = [f"--{k.replace('_', '-')} {v} (the run has {saved[k]})" for k, v in given.items()
+             if v != saved[k] and not (k == "bundle" and Path(v).resolve() == Path(saved[k]).resolve())]
+    if diffs:
+        raise InvalidInput(f"--resume: {'; '.join(diffs)}: drop these flags to continue the run "
+                           "as it was, or start a new --run")
+    if args.generations is not None:
+        evolution = replace(evolution, generations=args.generations)
+    return CoordinatorConfig(
+        bundle=recorded["bundle"], run=run, runs_dir=runs_dir, evolution=evolution, policy=policy,
+        target_return=args.target_return, time_budget=args.time_budget,
+        max_episode_steps=recorded.get("max_episode_steps"),
+        early_stop_steps=recorded.get("early_stop_steps"), resume=True,
         zenoh=for_endpoints(args.listen, args.connect, args.zenoh_config, server=True),
         dispatch=DispatchConfig(lease_timeout=args.lease_timeout, max_copies=args.max_copies,
                                 backup_after=args.backup_after),

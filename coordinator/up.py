@@ -79,14 +79,20 @@ def _bundle_path(cfg: UpConfig) -> str:
 
 def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
     """Start everything, stream the monitor, shut down cleanly; the coordinator's exit code."""
-    bundle = _bundle_path(cfg)
+    resume = "--resume" in cfg.coordinator_args
+    if resume and cfg.bundle is None:  # the run knows its bundle (run.json)
+        bundle = _recorded_bundle(Path(cfg.runs_dir) / cfg.run)
+        given = []
+    else:
+        bundle = _bundle_path(cfg)
+        given = ["--bundle", bundle]
     slots = cfg.slots or _measured_slots(bundle) if cfg.workers else 1
     endpoint = loopback_endpoint(cfg.port or free_port())
     cli = [sys.executable, "-m", "dualm.common.cli"]
     env = {**os.environ, **cfg.extra_env}
     # The monitor view is the terminal's display; the children only log warnings and errors.
     quiet = ["--log-level", "WARNING"] if cfg.monitor else []
-    coord_cmd = [*cli, "coordinator", "--bundle", bundle, "--run", cfg.run, "--runs-dir",
+    coord_cmd = [*cli, "coordinator", *given, "--run", cfg.run, "--runs-dir",
                  cfg.runs_dir, "--listen", endpoint, *quiet, *cfg.coordinator_args]
     if cfg.preset:
         coord_cmd += ["--preset", cfg.preset]
@@ -143,6 +149,17 @@ def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
         print(f"dualm up: stopped by {reason[0]}; final checkpoint in {cfg.runs_dir}/{cfg.run}",
               file=sys.stderr)
     return 0 if reason and rc in (0, None) else int(rc or 0)
+
+
+def _recorded_bundle(run_dir: Path) -> str:
+    from dualm.coordinator.service import _recorded_settings
+
+    recorded = _recorded_settings(run_dir)
+    if recorded is None:
+        from dualm.common.errors import MissingFile
+
+        raise MissingFile(f"--resume: {run_dir} has no run.json (nothing to resume)")
+    return recorded["bundle"]
 
 
 def _measured_slots(bundle: str) -> int:

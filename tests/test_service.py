@@ -426,6 +426,16 @@ def test_cli_up_runs_and_resume_refuses_other_settings_then_plot(tiny_bundle_pat
                 "--popsize", "5", "--resume", str(tmp_path / "upr"))
     assert other.returncode == 2 and "popsize" in other.stderr
     assert other.stderr.strip().count("\n") == 0
+    two = cli("coordinator", "--listen", loopback_endpoint(free_port()), "--popsize", "5",
+              "--sigma0", "0.3", "--resume", str(tmp_path / "upr"))
+    assert two.returncode == 2 and "--popsize 5 (the run has 4)" in two.stderr
+    assert "--sigma0 0.3" in two.stderr  # every difference is named
+    # No settings repeated: the resume reads them from the run, and only the stop rule changes.
+    more = cli("up", "--workers", "1", "--run", "upr", "--runs-dir", str(tmp_path), "--slots",
+               str(SLOTS), "--generations", "3", "--resume", "--cache-dir", str(tmp_path / "cache"),
+               timeout=90)
+    assert more.returncode == 0, more.stderr[-2000:]
+    assert [r["generation"] for r in history(tmp_path / "upr")] == [0, 1, 2]
     plot = cli("plot", str(tmp_path / "upr"))
     assert plot.returncode == 0 and (tmp_path / "upr" / "evolution.png").stat().st_size > 1000
 
