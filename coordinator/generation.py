@@ -50,7 +50,7 @@ class Generation:
         """The distribution mean the candidates were drawn around (scored on held-out terrains)."""
         self.seeds = episode_seeds(cfg.seed, index, cfg.episodes)
         flat = cfg.flat_starts
-        if cfg.flat_starts_until and index * cfg.episodes >= cfg.flat_starts_until:
+        if cfg.flat_starts_until and index * cfg.popsize * cfg.episodes >= cfg.flat_starts_until:
             flat = 0.0  # the gait curriculum is over: the course's own terrain from here on
         self.starts = episode_starts(index, cfg.episodes, cfg.obstacle_starts, flat)
         every = cfg.held_out_every

@@ -82,7 +82,8 @@ def test_fan_in_scales_give_every_layer_unit_scale():
 
 
 def test_flat_starts_stop_after_their_episode_budget():
-    cfg = EvolutionConfig(popsize=4, episodes=2, flat_starts=0.5, flat_starts_until=40)
+    cfg = EvolutionConfig(popsize=4, episodes=2, flat_starts=0.5, flat_starts_until=160)
+    # 4 x 2 = 8 training episodes per generation: the curriculum covers generations 0-19
     early = [k for g in range(20) for k in generation(g, cfg).starts]
     late = [k for g in range(20, 40) for k in generation(g, cfg).starts]
     assert 15 <= early.count("flat") <= 25 and late.count("flat") == 0
