@@ -23,6 +23,7 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/mypy common worker coordinator experiments
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)

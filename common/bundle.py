@@ -114,7 +114,7 @@ def freeze(*modules: nn.Module) -> None:
 
 
 def now_utc() -> str:
-    return dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+    return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
 
 
 def build_untrained_bundle(preset: Preset, seed: int = 0) -> ModelBundle:

@@ -8,12 +8,11 @@ values raise :class:`ConfigError` with a one-line message naming the offending e
 from __future__ import annotations
 
 import dataclasses
+import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, get_args, get_origin, get_type_hints
-
-import tomllib
 
 from dualm.common.errors import InvalidInput
 
@@ -274,6 +273,10 @@ class Preset:
         return dataclasses.asdict(self)
 
 
+_SCALARS: dict[Any, type | tuple[type, ...]] = {int: int, float: (int, float), str: str, bool: bool}
+"""The TOML value types a scalar field of each type accepts."""
+
+
 def _coerce(section: str, key: str, value: Any, hint: Any) -> Any:
     """Check a TOML value against a field's type hint; TOML arrays become tuples."""
     origin = get_origin(hint)
@@ -281,7 +284,7 @@ def _coerce(section: str, key: str, value: Any, hint: Any) -> Any:
         if not isinstance(value, list | tuple):
             raise ConfigError(f"[{section}] {key} must be a list, got {value!r}")
         return tuple(value)
-    expected = {int: int, float: (int, float), str: str, bool: bool}.get(hint)
+    expected = _SCALARS.get(hint)
     if expected is not None:
         ok = isinstance(value, expected) and not (hint is not bool and isinstance(value, bool))
         if not ok:

@@ -31,6 +31,10 @@ class DualModel(nn.Module):
     weights; at their defaults (0, 1, 1) the model is a plain LSTM.
     """
 
+    x_shift: Tensor
+    x_scale: Tensor
+    delta_scale: Tensor
+
     def __init__(self, n_x: int, n_action: int, hidden: int):
         super().__init__()
         self.n_x, self.n_action, self.hidden = n_x, n_action, hidden
@@ -79,8 +83,9 @@ class DualModel(nn.Module):
         """
         h, c = hc
         lstm = self.lstm
-        gates = F.linear(self._inputs(x, a), lstm.weight_ih_l0, lstm.bias_ih_l0)
-        gates = gates + F.linear(h, lstm.weight_hh_l0, lstm.bias_hh_l0)
+        w_ih, b_ih, w_hh, b_hh = (getattr(lstm, n) for n in ("weight_ih_l0", "bias_ih_l0",
+                                                            "weight_hh_l0", "bias_hh_l0"))
+        gates = F.linear(self._inputs(x, a), w_ih, b_ih) + F.linear(h, w_hh, b_hh)
         i, f, g, o = gates.chunk(4, dim=1)
         c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
         h = torch.sigmoid(o) * torch.tanh(c)

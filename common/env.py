@@ -209,6 +209,12 @@ class _CourseWalker(bw.BipedalWalker):
         self._cached = _COURSES.get(self._key) if self._key is not None else None
         return super().reset(seed=seed, options=options)
 
+    @property
+    def body(self) -> Box2D.b2Body:
+        """The hull (gymnasium types it optional: it exists from the first reset on)."""
+        assert self.hull is not None, "reset() first"
+        return self.hull
+
     def step(self, action: np.ndarray):
         """gymnasium's step reduced to what this env observes: the same motor commands (element
         for element the same float32 arithmetic), the same ``world.Step``, and the 14 state
@@ -226,7 +232,7 @@ class _CourseWalker(bw.BipedalWalker):
         j[2].motorSpeed, j[2].maxMotorTorque = float(bw.SPEED_HIP * speed[2]), torque[2]
         j[3].motorSpeed, j[3].maxMotorTorque = float(bw.SPEED_KNEE * speed[3]), torque[3]
         self.world.Step(1.0 / bw.FPS, 6 * 30, 2 * 30)
-        hull = self.hull
+        hull = self.body
         pos, vel = hull.position, hull.linearVelocity
         state = np.array([
             hull.angle,
@@ -251,7 +257,7 @@ class _CourseWalker(bw.BipedalWalker):
             return
         real = self.np_random
         steer = _CourseRandom(real, self.obstacles, self)
-        self._np_random = steer
+        self._np_random = steer  # type: ignore[assignment]  # duck-types the two draws it steers
         try:
             super()._generate_terrain(hardcore)
         finally:
@@ -279,7 +285,7 @@ class _CourseWalker(bw.BipedalWalker):
             bodies.append((kind, [tuple(v) for v in shape.vertices], body.color1, body.color2))
         return _Course(list(self.terrain_x), list(self.terrain_y), list(self.terrain_poly), bodies,
                        list(self.course), list(self.course_ends),
-                       self.np_random.bit_generator.state)
+                       dict(self.np_random.bit_generator.state))
 
     def _rebuild(self, c: _Course) -> None:
         """gymnasium's static bodies from the cached geometry, created in its order."""
@@ -381,7 +387,8 @@ class DualMWalker(gym.Env):
                 "image": spaces.Box(0, 255, cfg.image_shape, np.uint8),
             }
         )
-        self._grey_cam = _Camera(*cfg.image_shape, top_px=CROP_H)
+        height, width = cfg.image_shape
+        self._grey_cam = _Camera(height, width, top_px=CROP_H)
         self._colour_cam = _Camera(VIEW_H, VIEW_W, top_px=VIEW_H)
         self._grey_strip: np.ndarray | None = None
         self._colour_strip: np.ndarray | None = None
@@ -404,7 +411,7 @@ class DualMWalker(gym.Env):
         start_x = self._start_x(options)
         if start_x is not None:
             full = self._move_to(start_x)
-        self._x = float(self.walker.hull.position.x)
+        self._x = self.hull_x
         self._steps = 0
         self._sprite = _WalkerSprite(self.walker)
         key = (self.config, walker_seed, flat)
@@ -440,7 +447,7 @@ class DualMWalker(gym.Env):
     # ------------------------------------------------------------------------------------ helpers
     @property
     def hull_x(self) -> float:
-        return float(self.walker.hull.position.x)
+        return float(self.walker.body.position.x)
 
     @property
     def course(self) -> list[tuple[str, float]]:
@@ -456,6 +463,7 @@ class DualMWalker(gym.Env):
         return {"hull_x": self._x, "fell": fell, "steps": self._steps}
 
     def _observation(self, full: np.ndarray) -> dict[str, np.ndarray]:
+        assert self._grey_strip is not None  # drawn at reset
         image = self._frame(self._grey_cam, self._grey_strip, grey=True)
         return {"state": np.asarray(full[:N_STATE], dtype=np.float32), "image": image}
 
@@ -540,7 +548,7 @@ class DualMWalker(gym.Env):
         _fill(strip, cam.to_px(flag), colour(FLAG))
 
     def _frame(self, cam: _Camera, strip: np.ndarray, grey: bool) -> np.ndarray:
-        left = cam.scroll_px(self.walker.hull.position.x)
+        left = cam.scroll_px(self.walker.body.position.x)
         frame = strip[:, left : left + cam.width].copy()
         sprite = self._sprite
         pts = cam.to_px(sprite.world_points(), x_origin_px=left)

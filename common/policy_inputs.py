@@ -26,6 +26,9 @@ class PolicyInputs(nn.Module):
     The "Control with S and O" policy uses the first N_s + N_z entries (its input is a prefix).
     """
 
+    shift: Tensor
+    scale: Tensor
+
     def __init__(self, n_in: int):
         super().__init__()
         self.register_buffer("shift", torch.zeros(n_in))

@@ -73,7 +73,7 @@ class VAE(nn.Module):
         """Store the encoder's convolutions channels-last (NHWC), the layout oneDNN's CPU kernels
         run fastest on for these few-channel maps (a quarter less encoder time per rollout step).
         The values are the same; a layout change only."""
-        self.enc.to(memory_format=torch.channels_last)
+        self.enc.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # torch's stub
         self._nhwc = True
         return self
 

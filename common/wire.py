@@ -593,7 +593,7 @@ def _id(d: dict, key: str) -> str:
         raise WireError("malformed", str(exc)) from None
 
 
-MESSAGE_TYPES: dict[str, type] = {
+MESSAGE_TYPES: dict[str, Any] = {
     "run_info": RunInfo,
     "task_request": TaskRequest,
     "task_batch": TaskBatch,

@@ -53,7 +53,12 @@ class MonitorConfig:
     """Exit after this many summaries (tests, scripts)."""
 
 
-def _f(x: float, width: int, prec: int = 2) -> str:
+def _stop_after(stop: threading.Event, inbox: queue.SimpleQueue) -> None:
+    stop.wait()
+    inbox.put(("stop",))
+
+
+def _f(x: float | None, width: int, prec: int = 2) -> str:
     return f"{'-':>{width}}" if x is None or not math.isfinite(x) else f"{x:>{width}.{prec}f}"
 
 
@@ -102,7 +107,7 @@ def main(cfg: MonitorConfig, out: TextIO = sys.stdout, stop: threading.Event | N
     session = session or open_session(cfg.zenoh)
     restore = on_stop_signals(lambda _name: inbox.put(("stop",)))
     if stop is not None:
-        threading.Thread(target=lambda: (stop.wait(), inbox.put(("stop",))), daemon=True).start()
+        threading.Thread(target=_stop_after, args=(stop, inbox), daemon=True).start()
     sub = session.declare_subscriber(stream_key, on_summary)
     live = session.liveliness().declare_subscriber(coord_key, on_coordinator, history=True)
     print(f"watching {stream_key} (Ctrl-C to quit)", file=out, flush=True)

@@ -36,7 +36,7 @@ def main(cfg: RouterConfig, stop: threading.Event | None = None) -> int:
             old[s] = signal.getsignal(s)
             signal.signal(s, lambda signum, frame: done.put(signal.Signals(signum).name))
     if stop is not None:
-        threading.Thread(target=lambda: (stop.wait(), done.put("stop")), daemon=True).start()
+        threading.Thread(target=_put_after, args=(stop, done), daemon=True).start()
     session = open_session(cfg.zenoh)
     try:
         print(f"zenoh router {session.zid()} listening on {', '.join(cfg.zenoh.listen)}",
@@ -63,3 +63,8 @@ def run(args: argparse.Namespace) -> int:
         listen=tuple(args.listen or (() if args.zenoh_config else (DEFAULT_ENDPOINT,))),
         connect=tuple(args.connect or ()), config_file=args.zenoh_config))
     return main(cfg)
+
+
+def _put_after(stop: threading.Event, done) -> None:
+    stop.wait()
+    done.put("stop")

@@ -352,8 +352,8 @@ class Coordinator:
 
     def _reply(self, query: Any, worker: str, keys: list[TaskKey], cancel: list[TaskKey],
                finished: bool = False) -> None:
-        tasks = tuple(replace(self._gen.task(k), token=self.dispatcher.token_of(k, worker))
-                      for k in keys)
+        gen = self._generation()
+        tasks = tuple(replace(gen.task(k), token=self.dispatcher.token_of(k, worker)) for k in keys)
         batch = TaskBatch(run=self.cfg.run, generation=self.evo.generation, n_params=self.n_params,
                           tasks=tasks, cancel=tuple(cancel), finished=finished,
                           queued=self.dispatcher.queued, coordinator_id=self.coordinator_id)
@@ -432,7 +432,7 @@ class Coordinator:
         t0 = time.perf_counter()
         now = time.monotonic()
         seconds = now - self._t_gen
-        gen = self._gen
+        gen = self._generation()
         g = gen.index
         steps = gen.training_steps()
         evaluations = gen.training_episodes
@@ -492,6 +492,12 @@ class Coordinator:
 
     def _elapsed(self) -> float:
         return self._elapsed_before + time.monotonic() - self._t_start
+
+    def _generation(self) -> Generation:
+        """The generation in progress (there is one from the first ``_begin_generation`` on)."""
+        if self._gen is None:
+            raise RuntimeError("no generation has begun")
+        return self._gen
 
     def _snapshot_boundary(self) -> None:
         """The state a checkpoint holds, taken at the boundary (after tell, before the next ask),
@@ -682,6 +688,7 @@ def _main_locked(cfg: CoordinatorConfig, session: zenoh.Session | None, on_ready
     identity = _identity(cfg, sha, n_params)
     resumed: Checkpoint | None = None
     if cfg.resume:
+        assert good is not None  # latest_good_checkpoint raised if no checkpoint verified
         existing, resumed = good
         check_resumable(resumed, existing, cfg.run, identity)
         evolution = restore_evolution(resumed, existing, n_params, cfg.evolution)

@@ -114,7 +114,7 @@ def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
             old[s] = signal.getsignal(s)
             signal.signal(s, on_signal)
     if stop is not None:
-        threading.Thread(target=lambda: (stop.wait(), finished.set()), daemon=True).start()
+        threading.Thread(target=_set_after, args=(stop.wait, finished), daemon=True).start()
     monitor_stop = threading.Event()
     monitor_thread = None
     try:
@@ -122,7 +122,7 @@ def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
         started.append(coord)
         for _ in range(cfg.workers):
             started.append(subprocess.Popen(worker_cmd, env=env, start_new_session=True))
-        threading.Thread(target=lambda: (coord.wait(), finished.set()), daemon=True).start()
+        threading.Thread(target=_set_after, args=(coord.wait, finished), daemon=True).start()
         print(f"dualm up: run {cfg.run} on {endpoint}: coordinator pid {coord.pid}, workers "
               f"{[p.pid for p in started[1:]]}", file=sys.stderr, flush=True)
         if cfg.monitor:
@@ -149,6 +149,12 @@ def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
         print(f"dualm up: stopped by {reason[0]}; final checkpoint in {cfg.runs_dir}/{cfg.run}",
               file=sys.stderr)
     return 0 if reason and rc in (0, None) else int(rc or 0)
+
+
+def _set_after(wait, event: threading.Event) -> None:
+    """Block on ``wait()`` (a stop event, a child process), then set ``event``."""
+    wait()
+    event.set()
 
 
 def _recorded_bundle(run_dir: Path) -> str:

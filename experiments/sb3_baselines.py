@@ -54,8 +54,10 @@ def features_extractor_class():
         (from scratch) on the image, concatenated with the state."""
 
         def __init__(self, observation_space: spaces.Dict, encoder: tuple, n_z: int):
-            h, w = observation_space["image"].shape
-            n_state = observation_space["state"].shape[0]
+            image_shape, state_shape = observation_space["image"].shape, observation_space["state"].shape
+            assert image_shape is not None and state_shape is not None
+            h, w = image_shape
+            n_state = state_shape[0]
             super().__init__(observation_space, features_dim=n_state + n_z)
             channels = [1, *(c for c, _, _ in encoder)]
             layers: list[nn.Module] = []

@@ -139,6 +139,7 @@ def _evolution_run(cfg: Table1Config, method: str, seed: int) -> dict:
 def _sb3_run(cfg: Table1Config, method: str, seed: int) -> dict:
     """PPO or TD3 in legs of ``curve_every`` episodes: a curve point after each, a full score at
     each budget; the model is saved after every leg."""
+    from dualm.common.atomic import write_atomic
     from dualm.common.bundle import load_bundle
     from dualm.experiments import sb3_baselines as sb
 
@@ -148,7 +149,7 @@ def _sb3_run(cfg: Table1Config, method: str, seed: int) -> dict:
     work = cfg.work / "sb3" / f"{method}-seed{seed}"
     work.mkdir(parents=True, exist_ok=True)
     state_path = work / "state.json"
-    state = json.loads(state_path.read_text()) if state_path.is_file() else {
+    state: dict[str, Any] = json.loads(state_path.read_text()) if state_path.is_file() else {
         "episodes": 0, "env_steps": 0, "wall_s": 0.0, "curve": [], "budgets": {}}
     model = sb.load(work / "model.zip", method, cfg.device) if state["episodes"] else None
     marks = sorted({*range(cfg.curve_every, cfg.budgets[-1] + 1, cfg.curve_every), *cfg.budgets})
@@ -167,7 +168,7 @@ def _sb3_run(cfg: Table1Config, method: str, seed: int) -> dict:
             state["budgets"][str(mark)] = {"episodes": state["episodes"],
                                            "env_steps": state["env_steps"], "held_out": held}
             model.save(work / f"model-{mark}.zip")
-        state_path.write_text(json.dumps(state))
+        write_atomic(state_path, json.dumps(state).encode())  # the leg's record survives a crash
     curve = state["curve"]
     return {"method": method, "seed": seed, "budgets": state["budgets"], "wall_s": state["wall_s"],
             "curve": {"episodes": [c["episodes"] for c in curve],

@@ -51,4 +51,4 @@ def fastest_slots(bundle_path: str, candidates=CANDIDATES, seconds: float = SECO
 
     bundle = load_bundle(bundle_path)
     rates = {s: steps_per_second(bundle, s, seconds) for s in candidates}
-    return max(rates, key=rates.get), rates
+    return max(rates, key=lambda s: rates[s]), rates

@@ -234,6 +234,7 @@ class RolloutEngine:
 
     def _env_step(self, row: int, action: np.ndarray) -> EpisodeResult | None:
         slot = self._slots[row]
+        assert slot is not None  # step() only steps live slots
         env = self.envs[row]
         obs, reward, terminated, truncated, info = env.step(action)
         slot.episode_return += reward
@@ -265,14 +266,14 @@ class RolloutEngine:
         if self.live:
             raise ValueError("run() needs an idle engine")
         pending = deque(enumerate(tasks))
-        done: list[EpisodeResult | None] = [None] * len(tasks)
+        done: dict[Hashable, EpisodeResult] = {}
         while pending or self.live:
             while pending and self.free_slots:
                 i, task = pending.popleft()
                 self.submit(dataclasses.replace(task, task_id=i))
             for r in self.step():
-                done[r.task_id] = dataclasses.replace(r, task_id=tasks[r.task_id].task_id)
-        return done  # type: ignore[return-value]
+                done[r.task_id] = r
+        return [dataclasses.replace(done[i], task_id=t.task_id) for i, t in enumerate(tasks)]
 
 
 def evaluate(

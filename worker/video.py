@@ -74,7 +74,7 @@ def _write_mp4(frames, out: Path, fps: int) -> None:
         for f in frames:
             if writer is None:
                 h, w = f.shape[:2]
-                writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+                writer = cv2.VideoWriter(str(out), cv2.VideoWriter.fourcc(*"mp4v"), fps, (w, h))
                 if not writer.isOpened():
                     raise InvalidInput(f"OpenCV cannot write {out} (no mp4v encoder); try a .gif")
             writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))

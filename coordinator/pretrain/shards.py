@@ -134,7 +134,8 @@ def pack_shard(episodes: Sequence[Episode], kinds: Sequence[str], frames: Sequen
 
 def write_shard(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """Write one shard atomically: a crash leaves no file that looks complete."""
-    write_atomic(path, lambda f: np.savez_compressed(f, **arrays))
+    # numpy's stub types the arrays of **kwds as bool
+    write_atomic(path, lambda f: np.savez_compressed(f, **arrays))  # type: ignore[arg-type]
 
 
 # --------------------------------------------------------------------------------------- reading
@@ -280,7 +281,7 @@ def _build_cache(cache: Path, shards: list[Path]) -> None:
     del images
     os.replace(tmp, cache / "images.npy")
     small = {k: np.concatenate(v) for k, v in parts.items()}
-    write_atomic(cache / "arrays.npz", lambda f: np.savez(f, **small))
+    write_atomic(cache / "arrays.npz", lambda f: np.savez(f, **small))  # type: ignore[arg-type]
 
 
 def open_dataset(root: str | Path) -> EpisodeDataset:
