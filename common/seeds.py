@@ -8,8 +8,12 @@ however many generations it runs (``tests/test_seeds.py``).
 * training: seed i of generation g of a run with seed r is drawn from
   ``SeedSequence(r, spawn_key=(g, i))``; all candidates of a generation share them (common random
   numbers), and they do not depend on how many episodes are asked for;
-* held-out: seed i is drawn from ``SeedSequence(HELD_OUT_ENTROPY, spawn_key=(i,))``; the same
-  list for every run, so every policy is scored on the same terrains.
+* held-out (test): seed i is drawn from ``SeedSequence(HELD_OUT_ENTROPY, spawn_key=(i,))``;
+  the same list for every run, so every policy is scored on the same terrains (`dualm evaluate`);
+* validation: held-out too (bit 30 set), from a root of its own, and never one of the first
+  ``TEST_RESERVE`` test seeds. A run scores its CMA mean on these while it evolves (the
+  learning curve) and keeps the best-scoring mean: choosing by validation terrains does not
+  bias the test terrains' report.
 """
 
 from __future__ import annotations
@@ -19,6 +23,9 @@ import numpy as np
 HELD_OUT_BIT = 1 << 30
 _LOW_BITS = HELD_OUT_BIT - 1
 HELD_OUT_ENTROPY = 0x4845_4C44  # "HELD": the held-out stream's root
+VALIDATION_ENTROPY = 0x5641_4C49  # "VALI"
+TEST_RESERVE = 4096
+"""The first this-many held-out seeds are test seeds; validation seeds never equal one."""
 START_KINDS = ("pad", "obstacle", "flat")
 """Where a training episode starts: the course's start pad, the grass just before one of its
 obstacles, or the pad of the same seed's obstacle-free course (``DualMWalker.reset``)."""
@@ -36,6 +43,19 @@ def episode_seeds(run_seed: int, generation: int, episodes: int) -> list[int]:
 def held_out_seeds(n: int) -> list[int]:
     """The first ``n`` held-out seeds (bit 30 set): the evaluation terrains."""
     return [_draw(HELD_OUT_ENTROPY, (i,)) | HELD_OUT_BIT for i in range(n)]
+
+
+def validation_seeds(n: int) -> list[int]:
+    """The first ``n`` validation seeds (held-out half, disjoint from the test seeds)."""
+    test = set(held_out_seeds(TEST_RESERVE))
+    out: list[int] = []
+    i = 0
+    while len(out) < n:
+        seed = _draw(VALIDATION_ENTROPY, (i,)) | HELD_OUT_BIT
+        if seed not in test:
+            out.append(seed)
+        i += 1
+    return out
 
 
 def is_held_out(seed: int) -> bool:

@@ -105,6 +105,8 @@ class Checkpoint:
     """Episodes accepted over all generations up to this checkpoint."""
     partial: dict[TaskKey, tuple[float, int, bool, float]] = field(default_factory=dict)
     """(return, steps, fell, distance) of tasks of generation ``generation`` already received."""
+    best_validated: float = float("-inf")
+    """Best held-out (validation) score of a CMA mean so far (``validated_params.npy``)."""
     cma_version: str = field(default_factory=lambda: _cma_version())
     """pycma version whose strategy object ``evolution_state`` pickles."""
     format: str = FORMAT

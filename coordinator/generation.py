@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dualm.common.config import EvolutionConfig
-from dualm.common.seeds import episode_seeds, episode_starts, held_out_seeds
+from dualm.common.seeds import episode_seeds, episode_starts, validation_seeds
 from dualm.common.spaces import FALL_PENALTY
 from dualm.common.wire import Result, Task, TaskKey
 
@@ -54,7 +54,9 @@ class Generation:
             flat = 0.0  # the gait curriculum is over: the course's own terrain from here on
         self.starts = episode_starts(index, cfg.episodes, cfg.obstacle_starts, flat)
         every = cfg.held_out_every
-        self.held_out = held_out_seeds(cfg.held_out_episodes) if every and index % every == 0 else []
+        # The run's learning curve: validation terrains (held out from training and from the
+        # test terrains `dualm evaluate` reports on, common/seeds.py).
+        self.held_out = validation_seeds(cfg.held_out_episodes) if every and index % every == 0 else []
         shape = (cfg.popsize + 1, max(cfg.episodes, len(self.held_out)))
         self._returns = np.full(shape, np.nan)
         self._steps = np.zeros(shape, np.int64)

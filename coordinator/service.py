@@ -172,6 +172,7 @@ class Coordinator:
         self._deadline = self._t_start + cfg.time_budget if cfg.time_budget else None
         self._elapsed_before = resumed.elapsed_s if resumed else 0.0
         self._evaluations = resumed.evaluations if resumed else 0
+        self._best_validated = resumed.best_validated if resumed else -math.inf
         self._partial = dict(resumed.partial) if resumed else {}
         self._boundary_state = evolution.state_bytes()
         self._boundary_rng = np.random.get_state()
@@ -438,6 +439,11 @@ class Coordinator:
         evaluations = gen.training_episodes
         stats = self.evo.tell(gen.training_returns())
         held = gen.held_out_score()
+        validated = None
+        if held is not None and held.mean > self._best_validated:
+            # The best CMA mean on the validation terrains so far: the run's pick (early
+            # stopping), scored on other terrains by `dualm evaluate`.
+            self._best_validated, validated = held.mean, gen.cma_mean.copy()
         self._evaluations += evaluations
         self._gen_seconds.append(seconds)
         self._stop_reason = self._stop_condition()
@@ -463,7 +469,7 @@ class Coordinator:
         best = self.evo.best_params.copy() if self.evo.best_generation == g else None
         if self._stop_reason is None:
             self._begin_generation()  # resets self._busy for the new generation
-        self._writer.submit(self._write_generation, summary, ckpt, mean, best)
+        self._writer.submit(self._write_generation, summary, ckpt, mean, best, validated)
         log.info("gen %d: best %.2f mean %.2f sigma %.4f | %.1f eval/s, %d workers%s",
                  g, stats.best, stats.mean, stats.sigma, summary.evaluations_per_s,
                  len(self.live_workers), f" | held-out {held.mean:.2f}" if held else "")
@@ -516,10 +522,11 @@ class Coordinator:
             best_return=self.evo.best_return, best_params=self.evo.best_params,
             best_generation=self.evo.best_generation,
             elapsed_s=self._elapsed(), evaluations=self._evaluations, partial=got,
+            best_validated=self._best_validated,
         )
 
     def _write_generation(self, summary: GenerationSummary, ckpt: Checkpoint, mean: np.ndarray,
-                          best: np.ndarray | None) -> None:
+                          best: np.ndarray | None, validated: np.ndarray | None = None) -> None:
         """The writer thread's part of a boundary, in crash-safe order: the summary line, then
         the checkpoint, then the policies `dualm evaluate` reads; then the summary goes out on
         the stream, so a generation that was published is on disk."""
@@ -532,6 +539,9 @@ class Coordinator:
         _save_params(run_dir, "mean", mean, ckpt.generation)
         if best is not None:
             _save_params(run_dir, "best", best, summary.generation)
+        if validated is not None:
+            _save_params(run_dir, "validated", validated, summary.generation,
+                         validation_return=summary.held_out_mean)
         self._publisher.put(encode(summary))
 
     def _rejected_counts(self) -> dict[str, int]:
@@ -617,17 +627,20 @@ def _held_out_fields(held) -> dict[str, Any]:
             "held_out_distance": held.distance}
 
 
-def _save_params(run_dir: Path, name: str, params: np.ndarray, generation: int) -> None:
+def _save_params(run_dir: Path, name: str, params: np.ndarray, generation: int,
+                 **extra: float) -> None:
     """``<name>_params.npy`` (what `dualm evaluate` scores) and its generation beside it.
 
     ``mean`` is the CMA mean after ``generation`` generations; ``best`` the best candidate, found
-    in ``generation``."""
+    in ``generation``; ``validated`` the CMA mean (after ``generation`` generations) with the best
+    score on the validation terrains so far."""
     import io
 
     buf = io.BytesIO()
     np.save(buf, np.asarray(params))
     write_atomic(run_dir / f"{name}_params.npy", buf.getvalue())
-    write_atomic(run_dir / f"{name}_params.json", json.dumps({"generation": generation}).encode())
+    write_atomic(run_dir / f"{name}_params.json",
+                 json.dumps({"generation": generation, **extra}).encode())
 
 
 def _truncate_history(path: Path, generation: int) -> None:

@@ -57,8 +57,13 @@ def test_evaluate_report_is_complete_and_consistent(tiny_run, tmp_path):
     assert out.returncode == 0, out.stderr
     report = json.loads((tmp_path / "e.json").read_text())
     assert report["seeds"] == held_out_seeds(6) and report["seed_stream"] == "held-out"
-    assert set(report["policies"]) == {"mean", "best"}
+    assert set(report["policies"]) == {"validated", "mean", "best"}
     assert report["policies"]["mean"]["generation"] == 3
+    # the validated mean is one the run scored on validation terrains, not on these test ones
+    rows = [json.loads(line) for line in (tiny_run / "generations.jsonl").read_text().splitlines()]
+    picked = json.loads((tiny_run / "validated_params.json").read_text())
+    assert picked["validation_return"] == max(r["held_out_mean"] for r in rows)
+    assert report["policies"]["validated"]["generation"] == picked["generation"]
     courses = [evaluate.course_of(load_preset("fast").env, s) for s in report["seeds"]]
     for entry in report["policies"].values():
         r = np.array(entry["returns"])

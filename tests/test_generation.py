@@ -10,7 +10,7 @@ import pytest
 
 from dualm.common.config import EvolutionConfig
 from dualm.common.policy import PolicyShape, fan_in_scales
-from dualm.common.seeds import held_out_seeds, is_held_out
+from dualm.common.seeds import is_held_out, validation_seeds
 from dualm.common.wire import Result
 from dualm.coordinator.evolution import Evolution
 from dualm.coordinator.generation import Generation
@@ -29,7 +29,7 @@ def test_held_out_tasks_come_first_every_k_generations():
     assert g0.task_keys()[:3] == [(0, 4, 0), (0, 4, 1), (0, 4, 2)]
     assert len(g0.task_keys()) == 4 * 2 + 3 and len(g1.task_keys()) == 4 * 2
     held = g0.task((0, 4, 1))
-    assert held.full and held.start == "pad" and held.seed == held_out_seeds(3)[1]
+    assert held.full and held.start == "pad" and held.seed == validation_seeds(3)[1]
     assert np.array_equal(held.params, np.full(5, 0.5, np.float32))  # the CMA mean
     train = [g0.task(k) for k in g0.task_keys()[3:]]
     assert not any(t.full or is_held_out(t.seed) for t in train)

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 from dualm.common.seeds import (
     HELD_OUT_BIT,
+    TEST_RESERVE,
     episode_seeds,
     episode_starts,
     held_out_seeds,
     is_held_out,
+    validation_seeds,
 )
 
 
@@ -39,3 +41,10 @@ def test_start_kinds_hit_their_shares_evenly():
         window = starts[:20]  # any short stretch is close to the shares too
         assert abs(window.count("obstacle") - obstacle * 20) <= 2
     assert episode_starts(4, 2, 0.5, 0.2) == episode_starts(4, 2, 0.5, 0.2)
+
+
+def test_validation_seeds_are_held_out_but_never_test_seeds():
+    val = validation_seeds(256)
+    assert len(set(val)) == 256 and all(is_held_out(s) for s in val)
+    assert not set(val) & set(held_out_seeds(TEST_RESERVE))
+    assert validation_seeds(16) == val[:16]

@@ -270,7 +270,8 @@ def run_policies(run_dir: Path, which: Sequence[str]) -> tuple[str, PolicyConfig
         bundle = str(meta["bundle"])
     except (json.JSONDecodeError, KeyError, TypeError) as exc:
         raise InvalidInput(f"{meta_path} is not a readable run description ({exc})") from None
-    files = {"mean": "mean_params.npy", "best": "best_params.npy"}
+    files = {"validated": "validated_params.npy", "mean": "mean_params.npy",
+             "best": "best_params.npy"}
     found = []
     for name in which:
         path = run_dir / files[name]
@@ -298,8 +299,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bundle", help="model bundle (required with --params; overrides the run's)")
     p.add_argument("--policy", choices=("dualm", "so"), help="policy kind of --params "
                    "(default: the bundle preset's)")
-    p.add_argument("--which", choices=("mean", "best", "both"), default="both",
-                   help="which of the run's vectors to score (default both)")
+    p.add_argument("--which", choices=("validated", "mean", "best", "all"), default="all",
+                   help="which of the run's vectors to score: the CMA mean that scored best on the "
+                   "validation terrains, the final CMA mean, the best candidate (default: all)")
     p.add_argument("--episodes", type=int, default=EVAL_EPISODES,
                    help=f"held-out episodes per policy (default {EVAL_EPISODES})")
     p.add_argument("--seed-file", help="terrain seeds to use instead (one integer a line)")
@@ -333,7 +335,7 @@ def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
             policy = replace(policy, kind=args.policy)
         policies = [PolicyToScore(Path(args.params).stem, load_params(args.params))]
     elif args.run_dir:
-        which = ("mean", "best") if args.which == "both" else (args.which,)
+        which = ("validated", "mean", "best") if args.which == "all" else (args.which,)
         bundle, policy, policies = run_policies(Path(args.run_dir), which)
         bundle = args.bundle or bundle
     else:

@@ -140,7 +140,7 @@ def _held_out(job: PipelineJob, run_dir: Path) -> dict:
     from dualm.common.seeds import held_out_seeds
     from dualm.worker import evaluate
 
-    bundle, policy, policies = evaluate.run_policies(run_dir, ("mean",))
+    bundle, policy, policies = evaluate.run_policies(run_dir, ("validated", "mean"))
     cfg = evaluate.EvaluateConfig(bundle=bundle, policy=policy, policies=tuple(policies),
                                   seeds=tuple(held_out_seeds(job.held_out_episodes)),
                                   workers=job.evolve_workers, baselines=True)
@@ -202,8 +202,10 @@ def run(args: argparse.Namespace) -> int:
               f"{Path(e['run_dir']).parent} --run {Path(e['run_dir']).name} --resume); "
               f"plot: {e['plot']}")
         h = e["held_out"]
-        print("held-out return (full episodes, terrains evolution never saw): CMA mean "
-              f"{h['mean']['mean']:.2f} ± {h['mean']['ci95']:.2f}; random actions "
+        picked = (f"validated CMA mean {h['validated']['mean']:.2f} ± {h['validated']['ci95']:.2f}, "
+                  if "validated" in h else "")
+        print("held-out return (full episodes, terrains evolution never saw): "
+              f"{picked}final CMA mean {h['mean']['mean']:.2f} ± {h['mean']['ci95']:.2f}; random actions "
               f"{h['random actions']['mean']:.2f}; zero policy {h['zero policy']['mean']:.2f}; "
               f"standing still would score 0 (details: {e['run_dir']}/evaluate.json)")
     return 0
