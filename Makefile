@@ -23,7 +23,7 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy common worker coordinator experiments
+	$(BIN)/mypy common worker coordinator pretrain experiments
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)

@@ -20,12 +20,12 @@ from dualm.common.errors import UserError
 # name -> (module, one-line help). Order is the order of Algorithm 1.
 COMMANDS: dict[str, tuple[str, str]] = {
     "env-demo": ("dualm.common.env_demo", "run a few random episodes, print returns, save a PNG strip"),
-    "collect": ("dualm.coordinator.pretrain.collect", "collect random-policy episode shards (Alg. 1 step 1)"),
-    "train-vae": ("dualm.coordinator.pretrain.train_vae", "train the VAE on the collected frames (Alg. 1 step 2)"),
-    "train-models": ("dualm.coordinator.pretrain.train_models", "train the state and observation LSTMs (Alg. 1 step 3)"),
-    "figures": ("dualm.coordinator.pretrain.figures", "draw the paper's Figs. 3-6 from a model bundle"),
-    "probe": ("dualm.coordinator.pretrain.probe", "linear probes: can z and h_om see the obstacle ahead?"),
-    "pipeline": ("dualm.coordinator.pretrain.pipeline", "collect, train-vae, train-models, figures in one go"),
+    "collect": ("dualm.pretrain.collect", "collect random-policy episode shards (Alg. 1 step 1)"),
+    "train-vae": ("dualm.pretrain.train_vae", "train the VAE on the collected frames (Alg. 1 step 2)"),
+    "train-models": ("dualm.pretrain.train_models", "train the state and observation LSTMs (Alg. 1 step 3)"),
+    "figures": ("dualm.pretrain.figures", "draw the paper's Figs. 3-6 from a model bundle"),
+    "probe": ("dualm.pretrain.probe", "linear probes: can z and h_om see the obstacle ahead?"),
+    "pipeline": ("dualm.pretrain.pipeline", "collect, train-vae, train-models, figures in one go"),
     "coordinator": ("dualm.coordinator.service", "run CMA-ES over Zenoh: hand out episodes, collect returns (Alg. 1 step 4)"),
     "worker": ("dualm.worker.service", "evaluate episodes for whatever run a coordinator offers"),
     "evaluate": ("dualm.worker.evaluate", "score a run's policies on held-out terrains (full episodes)"),

@@ -10,8 +10,8 @@ import pytest
 
 from dualm.common.config import ConfigError, load_preset
 from dualm.common.env import make_env
-from dualm.coordinator.pretrain import collect
-from dualm.coordinator.pretrain.shards import (
+from dualm.pretrain import collect
+from dualm.pretrain.shards import (
     episode_offsets,
     list_shards,
     open_dataset,

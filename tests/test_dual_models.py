@@ -10,8 +10,8 @@ import torch
 
 from dualm.common.config import DualModelConfig
 from dualm.common.dual_models import ObservationModel, StateModel, squared_error
-from dualm.coordinator.pretrain.shards import EpisodeDataset
-from dualm.coordinator.pretrain.train_models import make_windows
+from dualm.pretrain.shards import EpisodeDataset
+from dualm.pretrain.train_models import make_windows
 
 
 @pytest.fixture(autouse=True)

@@ -85,8 +85,8 @@ def probe_scores(train: tuple[np.ndarray, np.ndarray, np.ndarray],
 def main(job: ProbeJob) -> dict:
     from dualm.common.bundle import load_bundle
     from dualm.common.env import make_env
-    from dualm.coordinator.pretrain.shards import open_dataset, split_episodes
-    from dualm.coordinator.pretrain.train_models import encode_frames, hidden_states_seen
+    from dualm.pretrain.shards import open_dataset, split_episodes
+    from dualm.pretrain.train_models import encode_frames, hidden_states_seen
 
     bundle = load_bundle(job.bundle)
     preset = bundle.preset
@@ -125,7 +125,7 @@ def main(job: ProbeJob) -> dict:
     report["kind_majority_accuracy"] = float(np.bincount(kv, minlength=len(kinds)).max() / len(kv))
     report["kind_share"] = {kinds[i]: float(c / len(kv)) for i, c in enumerate(np.bincount(kv, minlength=len(kinds)))}
     if job.out:
-        from dualm.coordinator.pretrain.shards import write_json
+        from dualm.pretrain.shards import write_json
 
         write_json(job.out, report)
     return report
@@ -151,7 +151,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dualm.coordinator.pretrain.train_vae import default_paths
+    from dualm.pretrain.train_vae import default_paths
 
     data, run_dir = default_paths(resolve(args.preset, args.config))
     bundle = args.bundle or run_dir / "bundle.pt"

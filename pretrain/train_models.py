@@ -31,9 +31,9 @@ from dualm.common.dual_models import DualModel, squared_error
 from dualm.common.errors import InvalidInput
 from dualm.common.policy_inputs import PolicyInputs
 from dualm.common.vae import VAE
-from dualm.coordinator.pretrain import override
-from dualm.coordinator.pretrain.shards import EpisodeDataset, open_dataset, split_episodes
-from dualm.coordinator.pretrain.train_vae import check_dataset, default_paths
+from dualm.pretrain import override
+from dualm.pretrain.shards import EpisodeDataset, open_dataset, split_episodes
+from dualm.pretrain.train_vae import check_dataset, default_paths
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ from matplotlib.figure import Figure
 from dualm.common.bundle import ModelBundle, load_bundle
 from dualm.common.env import CROP_H, make_env
 from dualm.common.errors import InvalidInput
-from dualm.coordinator.pretrain.collect import collect_episode
+from dualm.pretrain.collect import collect_episode
 
 
 @dataclass(frozen=True)

@@ -22,8 +22,8 @@ from dualm.common.cli import add_config_arguments
 from dualm.common.config import Preset, resolve
 from dualm.common.device import add_device_argument, resolve_device
 from dualm.common.errors import InvalidInput
-from dualm.coordinator.pretrain import collect, figures, override, train_models, train_vae
-from dualm.coordinator.pretrain.shards import write_json
+from dualm.pretrain import collect, figures, override, train_models, train_vae
+from dualm.pretrain.shards import write_json
 
 
 @dataclass(frozen=True)

@@ -28,8 +28,8 @@ from dualm.common.config import Preset, resolve
 from dualm.common.device import add_device_argument, resolve_device
 from dualm.common.errors import InvalidInput
 from dualm.common.vae import VAE
-from dualm.coordinator.pretrain import override
-from dualm.coordinator.pretrain.shards import EpisodeDataset, open_dataset, split_episodes
+from dualm.pretrain import override
+from dualm.pretrain.shards import EpisodeDataset, open_dataset, split_episodes
 
 
 @dataclass(frozen=True)

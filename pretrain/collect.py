@@ -16,7 +16,7 @@ its course, so the camera sees stairs and pits that a random walker never reache
 Episode i depends only on ``collect.seed + i``, so the data do not depend on the number of worker
 processes. Shard k holds episodes [kE, (k+1)E); a shard that exists and holds exactly those
 episodes is kept, so an interrupted collection resumes where it stopped. The shard layout is
-documented in :mod:`dualm.coordinator.pretrain.shards`.
+documented in :mod:`dualm.pretrain.shards`.
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ from dualm.common import env as env_module
 from dualm.common.cli import add_config_arguments
 from dualm.common.config import CollectConfig, Preset, resolve
 from dualm.common.errors import InvalidInput
-from dualm.coordinator.pretrain import override
-from dualm.coordinator.pretrain.shards import (
+from dualm.pretrain import override
+from dualm.pretrain.shards import (
     COVERAGE,
     FORMAT,
     MANIFEST,
