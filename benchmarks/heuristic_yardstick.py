@@ -1,0 +1,47 @@
+"""A yardstick for held-out returns: gymnasium's hand-written walking controller on our terrains.
+
+    python benchmarks/heuristic_yardstick.py [--episodes 64]
+
+gymnasium ships a heuristic state-machine gait for its walker (``BipedalWalkerHeuristics``,
+written for flat ground, using lidar only to look for the ground ahead). Run blind here (the
+lidar values it would read are zeros), on the same held-out terrains and with the same report as
+`dualm evaluate`: what a plain, reasonable gait scores on this course.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+from gymnasium.envs.box2d.bipedal_walker import BipedalWalkerHeuristics
+
+from dualm.common.config import load_preset
+from dualm.common.env import END_X, make_env
+from dualm.common.seeds import held_out_seeds
+from dualm.worker.evaluate import format_report, summarise
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=64)
+    a = ap.parse_args()
+    env = make_env(load_preset("fast").env)
+    episodes, courses = [], []
+    for seed in held_out_seeds(a.episodes):
+        obs, _ = env.reset(seed=seed)
+        controller, action = BipedalWalkerHeuristics(), np.zeros(4)
+        x0 = max_x = env.hull_x
+        total, steps, done, info = 0.0, 0, False, {"fell": False}
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(action)
+            total, steps, max_x = total + reward, steps + 1, max(max_x, env.hull_x)
+            action = controller.step_heuristic(np.concatenate([obs["state"], np.zeros(10)]))
+            done = terminated or truncated
+        episodes.append({"return": total, "steps": steps, "fell": info["fell"], "start_x": x0,
+                         "max_x": max_x})
+        courses.append(env.obstacles)
+    print(format_report("gymnasium's heuristic gait (blind)", summarise(episodes, courses, END_X)))
+
+
+if __name__ == "__main__":
+    main()
