@@ -20,3 +20,7 @@ class InvalidInput(UserError, ValueError):
 
 class MissingFile(UserError, FileNotFoundError):
     """A file or folder the user named (or a command needs) does not exist."""
+
+
+class StorageError(UserError, OSError):
+    """A file cannot be written (a full disk, permissions): what was written before is intact."""

@@ -38,7 +38,7 @@ import zenoh
 from dualm.common.atomic import write_atomic
 from dualm.common.cli import on_stop_signals
 from dualm.common.config import EvolutionConfig, PolicyConfig, resolve
-from dualm.common.errors import InvalidInput, MissingFile
+from dualm.common.errors import InvalidInput, MissingFile, StorageError
 from dualm.common.wire import (
     GenerationSummary,
     Keys,
@@ -606,7 +606,16 @@ class _Writer:
 
     def submit(self, fn, *args) -> None:
         self._raise_failed()
-        self._pending.append(self._pool.submit(fn, *args))
+        self._pending.append(self._pool.submit(self._guarded, fn, *args))
+
+    @staticmethod
+    def _guarded(fn, *args) -> None:
+        try:
+            fn(*args)
+        except OSError as exc:  # ENOSPC, EACCES, ...: one line, and the run stops
+            raise StorageError(f"cannot write the run directory ({exc.strerror or exc}: "
+                               f"{exc.filename or ''}); the checkpoints written before are "
+                               "intact: free space and --resume") from None
 
     def _raise_failed(self) -> None:
         done = [f for f in self._pending if f.done()]
