@@ -21,6 +21,7 @@ from typing import TextIO
 import zenoh
 
 from dualm.common.cli import on_stop_signals
+from dualm.common.events import CoordinatorLiveliness, Event, Stop, Summary
 from dualm.common.wire import (
     ALL_COORDINATORS,
     PREFIX,
@@ -55,7 +56,7 @@ class MonitorConfig:
 
 def _stop_after(stop: threading.Event, inbox: queue.SimpleQueue) -> None:
     stop.wait()
-    inbox.put(("stop",))
+    inbox.put(Stop())
 
 
 def _f(x: float | None, width: int, prec: int = 2) -> str:
@@ -85,27 +86,27 @@ def format_row(s: GenerationSummary) -> str:
 def main(cfg: MonitorConfig, out: TextIO = sys.stdout, stop: threading.Event | None = None,
          session: zenoh.Session | None = None) -> int:
     """Print the stream until the followed run ends (or ``stop`` is set, or SIGINT)."""
-    inbox: queue.SimpleQueue[tuple] = queue.SimpleQueue()
+    inbox: queue.SimpleQueue[Event] = queue.SimpleQueue()
     rejects = RejectCounter("monitor")
     stream_key = Keys(cfg.run).stream if cfg.run else f"{PREFIX}/*/stream"
     coord_key = Keys(cfg.run).coordinator if cfg.run else ALL_COORDINATORS
 
     def on_summary(sample: zenoh.Sample) -> None:
         try:
-            inbox.put(("summary", decode(sample.payload.to_bytes(), "generation_summary", cfg.run)))
+            inbox.put(Summary(decode(sample.payload.to_bytes(), "generation_summary", cfg.run)))
         except WireError as exc:
             rejects.note(exc.reason, exc.detail)
 
     def on_coordinator(sample: zenoh.Sample) -> None:
         try:
-            inbox.put(("coordinator", run_of_key(str(sample.key_expr)),
-                       sample.kind == zenoh.SampleKind.PUT))
+            inbox.put(CoordinatorLiveliness(run_of_key(str(sample.key_expr)),
+                                            sample.kind == zenoh.SampleKind.PUT))
         except ValueError:
             rejects.note("malformed", str(sample.key_expr))
 
     own = session is None
     session = session or open_session(cfg.zenoh)
-    restore = on_stop_signals(lambda _name: inbox.put(("stop",)))
+    restore = on_stop_signals(lambda _name: inbox.put(Stop()))
     if stop is not None:
         threading.Thread(target=_stop_after, args=(stop, inbox), daemon=True).start()
     sub = session.declare_subscriber(stream_key, on_summary)
@@ -120,17 +121,19 @@ def main(cfg: MonitorConfig, out: TextIO = sys.stdout, stop: threading.Event | N
                 ev = inbox.get(timeout=None if deadline is None else max(deadline - time.monotonic(), 0))
             except queue.Empty:
                 break
-            if ev[0] == "stop":
+            if isinstance(ev, Stop):
                 break
-            if ev[0] == "coordinator":
-                state = "up" if ev[2] else "gone"
-                print(f"-- coordinator of run {ev[1]} {state}", file=out, flush=True)
-                if not ev[2] and cfg.run and not cfg.follow:
+            if isinstance(ev, CoordinatorLiveliness):
+                state = "up" if ev.alive else "gone"
+                print(f"-- coordinator of run {ev.run} {state}", file=out, flush=True)
+                if not ev.alive and cfg.run and not cfg.follow:
                     # The token's DELETE can overtake the last summary (another path through a
                     # router): wait a moment for it before leaving.
                     deadline = time.monotonic() + GONE_GRACE_S
                 continue
-            s: GenerationSummary = ev[1]
+            if not isinstance(ev, Summary):
+                continue
+            s = ev.summary
             print(format_row(s), file=out, flush=True)
             seen += 1
             if cfg.max_generations is not None and seen >= cfg.max_generations:

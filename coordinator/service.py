@@ -39,6 +39,7 @@ from dualm.common.atomic import write_atomic
 from dualm.common.cli import on_stop_signals
 from dualm.common.config import EvolutionConfig, PolicyConfig, resolve
 from dualm.common.errors import InvalidInput, MissingFile, StorageError
+from dualm.common.events import Event, Results, Stop, TaskQuery, WorkerLiveliness
 from dualm.common.wire import (
     GenerationSummary,
     Keys,
@@ -161,7 +162,7 @@ class Coordinator:
         self.evo = evolution
         self.dispatcher = Dispatcher(cfg.dispatch)
         self.rejects = RejectCounter(f"coordinator {cfg.run}")
-        self.inbox: queue.SimpleQueue[tuple] = queue.SimpleQueue()
+        self.inbox: queue.SimpleQueue[Event] = queue.SimpleQueue()
         self.coordinator_id = f"c{os.getpid()}-{secrets.token_hex(4)}"
         self.live_workers: set[str] = set()
         self.identity = _identity(cfg, bundle_sha256, n_params)
@@ -211,7 +212,7 @@ class Coordinator:
             self.rejects.note(exc.reason, exc.detail)
             query.drop()
             return
-        self.inbox.put(("tasks", req, query))
+        self.inbox.put(TaskQuery(req, query))
 
     def _on_results(self, sample: zenoh.Sample) -> None:
         try:
@@ -219,7 +220,7 @@ class Coordinator:
         except WireError as exc:
             self.rejects.note(exc.reason, exc.detail)
             return
-        self.inbox.put(("results", batch))
+        self.inbox.put(Results(batch))
 
     def _on_worker(self, sample: zenoh.Sample) -> None:
         try:
@@ -227,11 +228,11 @@ class Coordinator:
         except ValueError as exc:
             self.rejects.note("malformed", str(exc))
             return
-        self.inbox.put(("worker", worker, sample.kind == zenoh.SampleKind.PUT))
+        self.inbox.put(WorkerLiveliness(worker, sample.kind == zenoh.SampleKind.PUT))
 
     def stop(self, reason: str) -> None:
         """Ask the loop to stop at its next event (safe from any thread or a signal handler)."""
-        self.inbox.put(("stop", reason))
+        self.inbox.put(Stop(reason))
 
     # -- the loop --------------------------------------------------------------------------------
     def serve(self, on_ready: Any = None) -> RunOutcome:
@@ -320,26 +321,27 @@ class Coordinator:
         deadlines += [p.deadline for p in self._parked[:1]]
         return max(0.0, min(deadlines) - now) if deadlines else 3600.0
 
-    def _handle(self, event: tuple, now: float) -> None:
-        kind = event[0]
-        if kind == "tasks":
-            self._on_task_request(event[1], event[2], now)
-        elif kind == "results":
-            self._on_result_batch(event[1])
-        elif kind == "worker":
-            _, worker, alive = event
-            if alive:
+    def _handle(self, event: Event, now: float) -> None:
+        match event:
+            case TaskQuery(request, query):
+                self._on_task_request(request, query, now)
+            case Results(batch):
+                self._on_result_batch(batch)
+            case WorkerLiveliness(worker, True):
                 self.live_workers.add(worker)
-            else:
-                self.live_workers.discard(worker)
-                for p in [p for p in self._parked if p.worker == worker]:
-                    self._parked.remove(p)
-                    p.query.drop()
-                if self.dispatcher.worker_lost(worker):
-                    log.info("worker %s left: its tasks are handed out again", worker)
-                    self._serve_parked(now)
-        elif kind == "stop":
-            self._stop_reason = event[1]
+            case WorkerLiveliness(worker, False):
+                self._on_worker_gone(worker, now)
+            case Stop(reason):
+                self._stop_reason = reason
+
+    def _on_worker_gone(self, worker: str, now: float) -> None:
+        self.live_workers.discard(worker)
+        for p in [p for p in self._parked if p.worker == worker]:
+            self._parked.remove(p)
+            p.query.drop()
+        if self.dispatcher.worker_lost(worker):
+            log.info("worker %s left: its tasks are handed out again", worker)
+            self._serve_parked(now)
 
     def _on_task_request(self, req: TaskRequest, query: Any, now: float) -> None:
         k = min(req.max_tasks, self.cfg.max_batch)
@@ -562,8 +564,8 @@ class Coordinator:
                 event = self.inbox.get_nowait()
             except queue.Empty:
                 break
-            if event[0] == "tasks":
-                event[2].drop()
+            if isinstance(event, TaskQuery):
+                event.query.drop()
         for handle in (getattr(self, "_token", None), *self._declared):
             if handle is not None:
                 with contextlib.suppress(zenoh.ZError):

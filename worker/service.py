@@ -38,6 +38,7 @@ import zenoh
 from dualm.common.atomic import write_atomic
 from dualm.common.cli import on_stop_signals
 from dualm.common.errors import InvalidInput
+from dualm.common.events import CoordinatorLiveliness, Event, QueryDone, Stop, TaskReply
 from dualm.common.wire import (
     ALL_COORDINATORS,
     Keys,
@@ -119,7 +120,7 @@ class Worker:
         self.cfg = cfg
         self.session = session
         self.worker_id = cfg.worker_id or default_worker_id()
-        self.inbox: queue.SimpleQueue[tuple] = queue.SimpleQueue()
+        self.inbox: queue.SimpleQueue[Event] = queue.SimpleQueue()
         self.rejects = RejectCounter(f"worker {self.worker_id}")
         self.coordinators: set[str] = set()
         self.stopping = False
@@ -136,11 +137,11 @@ class Worker:
         except ValueError as exc:
             self.rejects.note("malformed", str(exc))
             return
-        self.inbox.put(("coordinator", run, sample.kind == zenoh.SampleKind.PUT))
+        self.inbox.put(CoordinatorLiveliness(run, sample.kind == zenoh.SampleKind.PUT))
 
     def stop(self) -> None:
         """Leave the run and return from ``serve`` (safe from any thread or a signal handler)."""
-        self.inbox.put(("stop",))
+        self.inbox.put(Stop())
 
     # -- top level ------------------------------------------------------------------------------
     def serve(self) -> int:
@@ -156,16 +157,15 @@ class Worker:
             self._coord_sub.undeclare()
         return 0
 
-    def _event(self, ev: tuple) -> None:
+    def _event(self, ev: Event) -> None:
         """Book-keeping every state shares: coordinators up/down, stop."""
-        if ev[0] == "coordinator":
-            _, run, alive = ev
-            if alive:
+        match ev:
+            case CoordinatorLiveliness(run, True):
                 self.coordinators.add(run)
-            else:
+            case CoordinatorLiveliness(run, False):
                 self.coordinators.discard(run)
-        elif ev[0] == "stop":
-            self.stopping = True
+            case Stop():
+                self.stopping = True
 
     def _wait_for_run(self) -> str | None:
         """Block until a coordinator is up; its run name (None when stopping)."""
@@ -306,10 +306,10 @@ class _RunLoop:
         except WireError as exc:
             self.w.rejects.note(exc.reason, exc.detail)
             return
-        self.w.inbox.put(("batch", self, batch))
+        self.w.inbox.put(TaskReply(self, batch))
 
     def _on_done(self) -> None:
-        self.w.inbox.put(("request_done", self))
+        self.w.inbox.put(QueryDone(self))
 
     def run(self) -> None:
         try:
@@ -339,25 +339,25 @@ class _RunLoop:
                 return
             self._handle(ev)
 
-    def _handle(self, ev: tuple) -> None:
-        kind = ev[0]
+    def _handle(self, ev: Event) -> None:
         self.w._event(ev)
-        if kind == "stop":
-            raise _Leave("stopping")
-        if kind == "coordinator" and ev[1] == self.keys.run and not ev[2]:
-            raise _Leave("coordinator gone")
-        if kind in ("batch", "request_done") and ev[1] is not self:
-            return  # a late answer to a query of a run left before
-        if kind == "batch":
-            self.got_reply = True
-            self._take(ev[2])
-        elif kind == "request_done":
-            self.in_flight = False
-            if self.got_reply:
-                self.backoff = 0.1
-            else:  # no reply at all (no queryable right now): back off instead of spinning
-                self.retry_at = time.monotonic() + self.backoff
-                self.backoff = min(2.0, self.backoff * 2)
+        match ev:
+            case Stop():
+                raise _Leave("stopping")
+            case CoordinatorLiveliness(run, False) if run == self.keys.run:
+                raise _Leave("coordinator gone")
+            case TaskReply(loop, _) | QueryDone(loop) if loop is not self:
+                return  # a late answer to a query of a run left before
+            case TaskReply(_, batch):
+                self.got_reply = True
+                self._take(batch)
+            case QueryDone():
+                self.in_flight = False
+                if self.got_reply:
+                    self.backoff = 0.1
+                else:  # no reply at all (no queryable right now): back off instead of spinning
+                    self.retry_at = time.monotonic() + self.backoff
+                    self.backoff = min(2.0, self.backoff * 2)
 
     def _take(self, batch: TaskBatch) -> None:
         if batch.generation > self.generation:
