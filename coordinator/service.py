@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import logging
 import math
 import os
@@ -35,11 +34,11 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from dualm.common.atomic import write_atomic
 from dualm.common.cli import on_stop_signals
 from dualm.common.config import EvolutionConfig, PolicyConfig, resolve
 from dualm.common.errors import InvalidInput, MissingFile, StorageError
 from dualm.common.events import Event, Results, Stop, TaskQuery, WorkerLiveliness
+from dualm.common.run_dir import RunDir
 from dualm.common.wire import (
     GenerationSummary,
     Keys,
@@ -122,6 +121,10 @@ class CoordinatorConfig:
     @property
     def run_dir(self) -> Path:
         return Path(self.runs_dir) / self.run
+
+    @property
+    def files(self) -> RunDir:
+        return RunDir(self.run_dir)
 
 
 @dataclass(frozen=True)
@@ -532,18 +535,15 @@ class Coordinator:
         """The writer thread's part of a boundary, in crash-safe order: the summary line, then
         the checkpoint, then the policies `dualm evaluate` reads; then the summary goes out on
         the stream, so a generation that was published is on disk."""
-        run_dir = self.cfg.run_dir
-        with open(run_dir / "generations.jsonl", "a") as f:
-            f.write(json.dumps(_jsonable(summary)) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        save_checkpoint(run_dir, ckpt, self.cfg.keep_checkpoints)
-        _save_params(run_dir, "mean", mean, ckpt.generation)
+        files = self.cfg.files
+        files.append_summary(_jsonable(summary))
+        save_checkpoint(files.path, ckpt, self.cfg.keep_checkpoints)
+        files.save_policy("mean", mean, ckpt.generation)
         if best is not None:
-            _save_params(run_dir, "best", best, summary.generation)
+            files.save_policy("best", best, summary.generation)
         if validated is not None:
-            _save_params(run_dir, "validated", validated, summary.generation,
-                         validation_return=summary.held_out_mean)
+            files.save_policy("validated", validated, summary.generation,
+                              validation_return=summary.held_out_mean)
         self._publisher.put(encode(summary))
 
     def _rejected_counts(self) -> dict[str, int]:
@@ -638,36 +638,6 @@ def _held_out_fields(held) -> dict[str, Any]:
             "held_out_distance": held.distance}
 
 
-def _save_params(run_dir: Path, name: str, params: np.ndarray, generation: int,
-                 **extra: float) -> None:
-    """``<name>_params.npy`` (what `dualm evaluate` scores) and its generation beside it.
-
-    ``mean`` is the CMA mean after ``generation`` generations; ``best`` the best candidate, found
-    in ``generation``; ``validated`` the CMA mean (after ``generation`` generations) with the best
-    score on the validation terrains so far."""
-    import io
-
-    buf = io.BytesIO()
-    np.save(buf, np.asarray(params))
-    write_atomic(run_dir / f"{name}_params.npy", buf.getvalue())
-    write_atomic(run_dir / f"{name}_params.json",
-                 json.dumps({"generation": generation, **extra}).encode())
-
-
-def _truncate_history(path: Path, generation: int) -> None:
-    """Drop lines of generations >= ``generation`` (written after the checkpoint resumed from)."""
-    if not path.is_file():
-        return
-    keep = []
-    for line in path.read_text().splitlines():
-        try:
-            if json.loads(line).get("generation", -1) < generation:
-                keep.append(line)
-        except json.JSONDecodeError:
-            continue  # a line torn by kill -9
-    write_atomic(path, ("\n".join(keep) + "\n" if keep else "").encode())
-
-
 def load_bundle_bytes(path: str) -> tuple[bytes, str, Any]:
     """(file bytes, content sha256, ModelBundle) of a bundle file, verified."""
     from dualm.common.bundle import bundle_from_bytes
@@ -695,7 +665,7 @@ def main(cfg: CoordinatorConfig, session: zenoh.Session | None = None,
 def _main_locked(cfg: CoordinatorConfig, session: zenoh.Session | None, on_ready: Any) -> RunOutcome:
     from dualm.common.policy import fan_in_scales, policy_param_count, policy_shape
 
-    run_dir = cfg.run_dir
+    run_dir, files = cfg.run_dir, cfg.files
     existing = latest_checkpoint(run_dir)
     good = latest_good_checkpoint(run_dir) if cfg.resume and existing is not None else None
     if cfg.resume and existing is None:
@@ -717,19 +687,17 @@ def _main_locked(cfg: CoordinatorConfig, session: zenoh.Session | None, on_ready
         check_resumable(resumed, existing, cfg.run, identity)
         evolution = restore_evolution(resumed, existing, n_params, cfg.evolution)
         np.random.set_state(resumed.numpy_rng_state)
-        _truncate_history(run_dir / "generations.jsonl", resumed.generation)
+        files.truncate_history(resumed.generation)
         log.info("resuming %s at generation %d (%d results of it kept)", run_dir,
                  resumed.generation, len(resumed.partial))
     else:
         evolution = Evolution(n_params, cfg.evolution, stds)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_atomic(run_dir / "run.json", json.dumps(
+    files.write_settings(
         {"run": cfg.run, "bundle": str(cfg.bundle), "identity": identity.to_dict(),
          "evolution": asdict(cfg.evolution), "policy": asdict(cfg.policy),
          "max_episode_steps": cfg.max_episode_steps, "early_stop_steps": cfg.early_stop_steps,
          "target_return": cfg.target_return,
-         "time_budget": cfg.time_budget, "started": time.time(), "resumed": resumed is not None},
-        indent=2).encode())
+         "time_budget": cfg.time_budget, "started": time.time(), "resumed": resumed is not None})
     own = session is None
     session = session or open_session(cfg.zenoh)
     coord = Coordinator(cfg, session, data, sha, n_params, evolution, resumed)
@@ -841,15 +809,14 @@ IDENTITY_FLAGS = ("popsize", "sigma0", "episodes", "seed", "cma", *LEARNING_FLAG
 
 def _recorded_settings(run_dir: Path) -> dict | None:
     """The effective settings a run recorded in its run.json (None if it has none)."""
-    path = run_dir / "run.json"
-    if not path.is_file():
+    recorded = RunDir(run_dir).settings()
+    if recorded is None:
         return None
     try:
-        recorded = json.loads(path.read_text())
         EvolutionConfig(**recorded["evolution"]), PolicyConfig(**recorded["policy"])
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise InvalidInput(f"{path} is not a readable run description ({exc}); resume with "
-                           "the run's flags spelled out, or start a new --run") from None
+    except (KeyError, TypeError) as exc:
+        raise InvalidInput(f"{run_dir / 'run.json'} is not a readable run description ({exc}); "
+                           "resume with the run's flags spelled out, or start a new --run") from None
     return recorded
 
 

@@ -32,6 +32,7 @@ import numpy as np
 
 from dualm.common.config import PolicyConfig
 from dualm.common.errors import InvalidInput, MissingFile
+from dualm.common.run_dir import RunDir, load_params
 from dualm.common.seeds import held_out_seeds
 
 EVAL_EPISODES = 64
@@ -245,49 +246,26 @@ def read_seed_file(path: str | Path) -> tuple[int, ...]:
     return tuple(seeds)
 
 
-def load_params(path: str | Path) -> np.ndarray:
-    p = Path(path)
-    if not p.is_file():
-        raise MissingFile(f"parameter file not found: {p}")
-    try:
-        arr = np.load(p, allow_pickle=False)
-    except (ValueError, OSError) as exc:
-        raise InvalidInput(f"{p} is not a .npy parameter vector ({exc})") from None
-    if arr.ndim != 1 or not np.issubdtype(arr.dtype, np.floating):
-        raise InvalidInput(f"{p}: a policy parameter vector is a 1-D float array, got "
-                         f"{arr.dtype} of shape {arr.shape}")
-    return arr
-
-
 def run_policies(run_dir: Path, which: Sequence[str]) -> tuple[str, PolicyConfig, list[PolicyToScore]]:
-    """(bundle path, policy config, vectors) of a run directory: the CMA mean and the best."""
-    meta_path = run_dir / "run.json"
-    if not meta_path.is_file():
+    """(bundle path, policy config, vectors) of a run directory: those of ``which`` it has."""
+    files = RunDir(run_dir)
+    meta = files.settings()
+    if meta is None:
         raise MissingFile(f"{run_dir} is not a run directory (no run.json)")
     try:
-        meta = json.loads(meta_path.read_text())
         policy = PolicyConfig(**meta["policy"])
         bundle = str(meta["bundle"])
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise InvalidInput(f"{meta_path} is not a readable run description ({exc})") from None
-    files = {"validated": "validated_params.npy", "mean": "mean_params.npy",
-             "best": "best_params.npy"}
+    except (KeyError, TypeError) as exc:
+        raise InvalidInput(f"{run_dir / 'run.json'} is not a readable run description ({exc})") from None
     found = []
     for name in which:
-        path = run_dir / files[name]
-        if path.is_file():
-            found.append(PolicyToScore(name, load_params(path), _generation_of(run_dir, name)))
+        kept = files.policy(name)
+        if kept is not None:
+            params, side = kept
+            found.append(PolicyToScore(name, params, side.get("generation")))
     if not found:
-        raise MissingFile(f"{run_dir} has no {' or '.join(files[w] for w in which)} yet")
+        raise MissingFile(f"{run_dir} has no {' or '.join(f'{w}_params.npy' for w in which)} yet")
     return bundle, policy, found
-
-
-def _generation_of(run_dir: Path, name: str) -> int | None:
-    side = run_dir / f"{name}_params.json"
-    try:
-        return int(json.loads(side.read_text())["generation"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
