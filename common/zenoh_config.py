@@ -154,12 +154,14 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
     silently: while it waits it says on stderr what it waits for (a wrong port, a refused TLS
     handshake or wrong credentials look the same from here: nothing to connect to).
     """
-    where = ", ".join(cfg.listen or cfg.connect)
+    conf = build(cfg)
+    # Name the endpoints in force (a config file's when the command line gave none).
+    where = ", ".join(_file_list(conf, "listen/endpoints") or _file_list(conf, "connect/endpoints"))
     done = threading.Event()
     if cfg.mode == "client":
         threading.Thread(target=_say_while_waiting, args=(where, done), daemon=True).start()
     try:
-        return zenoh.open(build(cfg))
+        return zenoh.open(conf)
     except zenoh.ZError as exc:
         raise InvalidInput(f"cannot open zenoh session ({cfg.mode} on {where}): {exc}") from None
     finally:

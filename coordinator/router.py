@@ -39,8 +39,8 @@ def main(cfg: RouterConfig, stop: threading.Event | None = None) -> int:
         threading.Thread(target=_put_after, args=(stop, done), daemon=True).start()
     session = open_session(cfg.zenoh)
     try:
-        print(f"zenoh router {session.zid()} listening on {', '.join(cfg.zenoh.listen)}",
-              file=sys.stderr, flush=True)
+        where = ", ".join(cfg.zenoh.listen) or f"the endpoints of {cfg.zenoh.config_file}"
+        print(f"zenoh router {session.zid()} listening on {where}", file=sys.stderr, flush=True)
         done.get()
     finally:
         session.close()

@@ -125,7 +125,10 @@ def coord_cfg(bundle: Path, run: str, runs_dir: Path, endpoint: str, *, connect=
 class CoordinatorThread:
     """``coordinator.service.main`` in a thread of the test process (state inspectable)."""
 
-    def __init__(self, cfg: CoordinatorConfig):
+    def __init__(self, cfg: CoordinatorConfig, wait_workers: int = 0):
+        self.wait_workers = wait_workers
+        """Hold the first generation until this many workers hold liveliness tokens (a fleet
+        under load may take seconds to join, and a tiny run is over in less)."""
         self.ready = threading.Event()
         self.coord = None
         self.outcome = None
@@ -140,6 +143,10 @@ class CoordinatorThread:
             self.coord = c
             self._sub = c.session.declare_subscriber(c.keys.stream, lambda x: self.summaries.put(
                 wire.decode(x.payload.to_bytes(), "generation_summary")))
+            deadline = time.monotonic() + 60
+            while (len(list(c.session.liveliness().get(c.keys.workers, timeout=1.0)))
+                   < self.wait_workers and time.monotonic() < deadline):
+                time.sleep(0.2)
             self.ready.set()
 
         try:
@@ -166,7 +173,8 @@ def history(run_dir: Path) -> list[dict]:
 # -- end to end ----------------------------------------------------------------------------------
 def test_two_workers_evaluate_every_candidate_once_and_match_in_process(
         tiny_bundle_path, tmp_path, fleet, reference_means):
-    ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "e2e", tmp_path, fleet, generations=3))
+    ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "e2e", tmp_path, fleet, generations=3),
+                           wait_workers=2)
     out = ct.result()
     st = ct.coord.dispatcher.stats
     assert out.generation == 3 and out.stop_reason == "generations"
