@@ -26,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "figures": ("dualm.pretrain.figures", "draw the paper's Figs. 3-6 from a model bundle"),
     "probe": ("dualm.pretrain.probe", "linear probes: can z and h_om see the obstacle ahead?"),
     "pipeline": ("dualm.pretrain.pipeline", "collect, train-vae, train-models, figures in one go"),
-    "coordinator": ("dualm.coordinator.service", "run CMA-ES over Zenoh: hand out episodes, collect returns (Alg. 1 step 4)"),
+    "coordinator": ("dualm.coordinator.command", "run CMA-ES over Zenoh: hand out episodes, collect returns (Alg. 1 step 4)"),
     "worker": ("dualm.worker.service", "evaluate episodes for whatever run a coordinator offers"),
     "evaluate": ("dualm.worker.evaluate", "score a run's policies on held-out terrains (full episodes)"),
     "monitor": ("dualm.coordinator.monitor", "live terminal view of a run's generation stream"),

@@ -19,7 +19,6 @@ with an empty batch, so idle workers wait without polling.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import logging
 import math
@@ -35,7 +34,7 @@ import numpy as np
 import zenoh
 
 from dualm.common.cli import on_stop_signals
-from dualm.common.config import EvolutionConfig, PolicyConfig, resolve
+from dualm.common.config import EvolutionConfig, PolicyConfig
 from dualm.common.errors import InvalidInput, MissingFile, StorageError
 from dualm.common.events import Event, Results, Stop, TaskQuery, WorkerLiveliness
 from dualm.common.run_dir import RunDir
@@ -54,7 +53,7 @@ from dualm.common.wire import (
     encode,
     worker_of_key,
 )
-from dualm.common.zenoh_config import ZenohConfig, add_zenoh_arguments, for_endpoints, open_session
+from dualm.common.zenoh_config import ZenohConfig, for_endpoints, open_session
 from dualm.coordinator.checkpoint import (
     Checkpoint,
     CheckpointError,
@@ -708,158 +707,3 @@ def _main_locked(cfg: CoordinatorConfig, session: zenoh.Session | None, on_ready
         restore()
         if own:
             session.close()
-
-
-
-LEARNING_FLAGS = {
-    "init_scale": ("--init-scale", str, ("uniform", "fan_in")),
-    "obstacle_starts": ("--obstacle-starts", float, None),
-    "flat_starts": ("--flat-starts", float, None),
-    "flat_starts_until": ("--flat-starts-until", int, None),
-    "train_fall_penalty": ("--train-fall-penalty", float, None),
-    "held_out_every": ("--held-out-every", int, None),
-    "held_out_episodes": ("--held-out-episodes", int, None),
-}
-"""EvolutionConfig fields of the learning study, as flags (``[evolution]`` in the preset)."""
-
-
-def add_learning_arguments(parser: argparse.ArgumentParser) -> None:
-    for name, (flag, typ, choices) in LEARNING_FLAGS.items():
-        parser.add_argument(flag, type=typ, choices=choices, default=None,
-                            help=f"override evolution.{name} of the preset")
-    parser.add_argument("--standardise-inputs", choices=("on", "off"), default=None,
-                        help="override policy.standardise_inputs of the preset")
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from dualm.common.cli import add_config_arguments
-
-    parser.add_argument("--bundle", default=None,
-                        help="model bundle file (a --resume reads it from the run's run.json)")
-    parser.add_argument("--run", default=None, help="run name (default: the --resume directory's name)")
-    parser.add_argument("--runs-dir", default="runs", help="directory of run directories")
-    add_config_arguments(parser)
-    parser.add_argument("--popsize", type=int)
-    parser.add_argument("--sigma0", type=float)
-    parser.add_argument("--episodes", type=int, help="episodes per candidate")
-    parser.add_argument("--generations", type=int)
-    parser.add_argument("--seed", type=int, help="run seed (CMA sampling, episode seeds)")
-    parser.add_argument("--cma", choices=("full", "sep"))
-    parser.add_argument("--policy", choices=("dualm", "so"))
-    parser.add_argument("--target-return", type=float)
-    parser.add_argument("--time-budget", type=float, metavar="SECONDS")
-    parser.add_argument("--max-episode-steps", type=int)
-    parser.add_argument("--early-stop-steps", type=int)
-    add_learning_arguments(parser)
-    parser.add_argument("--lease-timeout", type=float, default=DispatchConfig.lease_timeout,
-                        help="seconds before a held task is handed out again")
-    parser.add_argument("--max-copies", type=int, default=DispatchConfig.max_copies,
-                        help="most workers running one task at once (1 = no backup tasks)")
-    parser.add_argument("--backup-after", type=float, default=DispatchConfig.backup_after,
-                        help="seconds a task must be out before an idle worker gets a backup copy")
-    parser.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR",
-                        help="continue from the latest checkpoint (of RUN_DIR, or of --runs-dir/--run)")
-    parser.add_argument("--log-level", default="INFO")
-    add_zenoh_arguments(parser)
-
-
-def config_from_args(args: argparse.Namespace) -> CoordinatorConfig:
-    run, runs_dir = args.run, args.runs_dir
-    if isinstance(args.resume, str):
-        rd = Path(args.resume)
-        if run is not None and run != rd.name:
-            raise InvalidInput(f"--run {run!r} does not match --resume {args.resume}")
-        run, runs_dir = rd.name, str(rd.parent)
-    if run is None:
-        raise InvalidInput("--run NAME is required (or --resume RUN_DIR)")
-    check_run_name(run)
-    recorded = _recorded_settings(Path(runs_dir) / run) if args.resume else None
-    if recorded is not None:
-        return _resumed_config(args, run, runs_dir, recorded)
-    if not args.bundle:
-        raise InvalidInput("--bundle FILE is required (a resumed run reads it from its run.json)")
-    if args.preset or args.config:
-        preset = resolve(args.preset, args.config)
-    else:
-        from dualm.common.bundle import load_bundle
-
-        preset = load_bundle(args.bundle).preset if Path(args.bundle).is_file() else resolve()
-    names = ("popsize", "sigma0", "episodes", "generations", "seed", "cma", *LEARNING_FLAGS)
-    over = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
-    evolution = replace(preset.evolution, **over)
-    policy = replace(preset.policy, kind=args.policy) if args.policy else preset.policy
-    if args.standardise_inputs is not None:
-        policy = replace(policy, standardise_inputs=args.standardise_inputs == "on")
-    return CoordinatorConfig(
-        bundle=args.bundle, run=run, runs_dir=runs_dir, evolution=evolution, policy=policy,
-        target_return=args.target_return, time_budget=args.time_budget,
-        # Flags win over the preset; 0 in the preset means "off / the env's limit".
-        max_episode_steps=args.max_episode_steps or evolution.max_episode_steps or None,
-        early_stop_steps=args.early_stop_steps or evolution.early_stop_steps or None,
-        resume=bool(args.resume),
-        zenoh=for_endpoints(args.listen, args.connect, args.zenoh_config, server=True),
-        dispatch=DispatchConfig(lease_timeout=args.lease_timeout, max_copies=args.max_copies,
-                                backup_after=args.backup_after),
-    )
-
-
-IDENTITY_FLAGS = ("popsize", "sigma0", "episodes", "seed", "cma", *LEARNING_FLAGS)
-"""Evolution settings a resume must keep (``generations`` may grow)."""
-
-
-def _recorded_settings(run_dir: Path) -> dict | None:
-    """The effective settings a run recorded in its run.json (None if it has none)."""
-    recorded = RunDir(run_dir).settings()
-    if recorded is None:
-        return None
-    try:
-        EvolutionConfig(**recorded["evolution"]), PolicyConfig(**recorded["policy"])
-    except (KeyError, TypeError) as exc:
-        raise InvalidInput(f"{run_dir / 'run.json'} is not a readable run description ({exc}); "
-                           "resume with the run's flags spelled out, or start a new --run") from None
-    return recorded
-
-
-def _resumed_config(args: argparse.Namespace, run: str, runs_dir: str,
-                    recorded: dict) -> CoordinatorConfig:
-    """``--resume``: the run's own recorded settings; flags given again must agree with them
-    (every difference is named), except the stop rules, which may change."""
-    evolution = EvolutionConfig(**recorded["evolution"])
-    policy = PolicyConfig(**recorded["policy"])
-    given = {k: getattr(args, k) for k in IDENTITY_FLAGS if getattr(args, k) is not None}
-    if args.policy is not None:
-        given["policy"] = args.policy
-    if args.standardise_inputs is not None:
-        given["standardise_inputs"] = args.standardise_inputs == "on"
-    for name in ("max_episode_steps", "early_stop_steps", "bundle"):
-        if getattr(args, name):
-            given[name] = getattr(args, name)
-    saved = {**asdict(evolution), "policy": policy.kind, "standardise_inputs": policy.standardise_inputs,
-             "max_episode_steps": recorded.get("max_episode_steps"),
-             "early_stop_steps": recorded.get("early_stop_steps"), "bundle": recorded["bundle"]}
-    diffs = [f"--{k.replace('_', '-')} {v} (the run has {saved[k]})" for k, v in given.items()
-             if v != saved[k] and not (k == "bundle" and Path(v).resolve() == Path(saved[k]).resolve())]
-    if diffs:
-        raise InvalidInput(f"--resume: {'; '.join(diffs)}: drop these flags to continue the run "
-                           "as it was, or start a new --run")
-    if args.generations is not None:
-        evolution = replace(evolution, generations=args.generations)
-    return CoordinatorConfig(
-        bundle=recorded["bundle"], run=run, runs_dir=runs_dir, evolution=evolution, policy=policy,
-        target_return=args.target_return, time_budget=args.time_budget,
-        max_episode_steps=recorded.get("max_episode_steps"),
-        early_stop_steps=recorded.get("early_stop_steps"), resume=True,
-        zenoh=for_endpoints(args.listen, args.connect, args.zenoh_config, server=True),
-        dispatch=DispatchConfig(lease_timeout=args.lease_timeout, max_copies=args.max_copies,
-                                backup_after=args.backup_after),
-    )
-
-
-def run(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
-    cfg = config_from_args(args)
-    out = main(cfg)
-    print(f"run {cfg.run}: {out.generation} generations, stopped by {out.stop_reason}; "
-          f"best mean return {out.best_return:.3f}; {out.evaluations} episodes; "
-          f"checkpoints in {out.run_dir / 'checkpoints'}")
-    return 0

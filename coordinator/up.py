@@ -158,9 +158,9 @@ def _set_after(wait, event: threading.Event) -> None:
 
 
 def _recorded_bundle(run_dir: Path) -> str:
-    from dualm.coordinator.service import _recorded_settings
+    from dualm.coordinator.command import recorded_settings
 
-    recorded = _recorded_settings(run_dir)
+    recorded = recorded_settings(run_dir)
     if recorded is None:
         from dualm.common.errors import MissingFile
 
@@ -206,29 +206,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, default=None, help="loopback port (default: free)")
     parser.add_argument("--no-monitor", action="store_true")
     parser.add_argument("--cache-dir", default=None)
-    for flag, typ in (("--popsize", int), ("--sigma0", float), ("--episodes", int),
-                      ("--generations", int), ("--seed", int), ("--target-return", float),
-                      ("--time-budget", float), ("--max-episode-steps", int),
-                      ("--early-stop-steps", int)):
-        parser.add_argument(flag, type=typ, default=None)
-    parser.add_argument("--cma", choices=("full", "sep"))
-    parser.add_argument("--policy", choices=("dualm", "so"))
-    from dualm.coordinator.service import add_learning_arguments
+    from dualm.common.options import add_flags
+    from dualm.coordinator.command import RUN_FLAGS
 
-    add_learning_arguments(parser)
+    add_flags(parser, RUN_FLAGS)  # the coordinator's own flags, forwarded as given
     parser.add_argument("--resume", action="store_true", help="continue the run's last checkpoint")
 
 
 def run(args: argparse.Namespace) -> int:
-    extra: list[str] = []
-    from dualm.coordinator.service import LEARNING_FLAGS
+    from dualm.common.options import to_argv
+    from dualm.coordinator.command import RUN_FLAGS
 
-    for name in ("popsize", "sigma0", "episodes", "generations", "seed", "target_return",
-                 "time_budget", "max_episode_steps", "early_stop_steps", "cma", "policy",
-                 *LEARNING_FLAGS, "standardise_inputs"):
-        v = getattr(args, name)
-        if v is not None:
-            extra += [f"--{name.replace('_', '-')}", str(v)]
+    extra = to_argv(args, RUN_FLAGS)
     if args.resume:
         extra.append("--resume")
     cfg = UpConfig(workers=args.workers, bundle=args.bundle, run=args.run, runs_dir=args.runs_dir,

@@ -119,6 +119,10 @@ def _evolution_run(cfg: Table1Config, method: str, seed: int) -> dict:
                                  runs_dir=str(runs_dir), coordinator_args=tuple(args),
                                  monitor=False))
         record["wall_s"] += time.monotonic() - t0
+        if rc == 2:  # the coordinator refused (its one-line reason is printed above)
+            raise InvalidInput(f"{run}: the evolution refused to start; a run left in "
+                               f"{runs_dir / run} by other settings or another bundle must be "
+                               "moved away, or use another --work")
         if rc != 0:
             raise RuntimeError(f"{run}: the evolution stopped with exit code {rc}")
         bundle, policy, policies = evaluate.run_policies(runs_dir / run, ("mean",))
