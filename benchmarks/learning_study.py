@@ -27,9 +27,11 @@ import numpy as np
 
 from dualm.common.bundle import load_bundle
 from dualm.common.config import load_preset
+from dualm.common.options import add_flags, given
 from dualm.common.policy import fan_in_scales, policy_shape
 from dualm.common.seeds import held_out_seeds
 from dualm.common.wire import Result
+from dualm.coordinator.command import RUN_FLAGS
 from dualm.coordinator.evolution import Evolution
 from dualm.coordinator.generation import Generation
 from dualm.worker.engine import EpisodeTask, RolloutEngine
@@ -45,24 +47,17 @@ def held_out(engine: RolloutEngine, mean: np.ndarray, n: int) -> dict:
             "dist": round(float(np.mean([x.max_x - x.start_x for x in res])), 2)}
 
 
+STUDY_FLAGS = tuple(f for f in RUN_FLAGS if f.section != "run" and f.name not in
+                    ("generations", "held_out_every", "held_out_episodes"))
+"""The coordinator's evolution and policy flags that make sense in-process (the budget and the
+held-out scoring are this script's own)."""
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bundle", default="runs/pretrain-fast/bundle.pt")
     ap.add_argument("--out", required=True, help="JSON lines written here")
-    ap.add_argument("--policy", choices=("dualm", "so"), default=None)
-    ap.add_argument("--standardise-inputs", choices=("on", "off"), default=None)
-    ap.add_argument("--sigma0", type=float)
-    ap.add_argument("--popsize", type=int)
-    ap.add_argument("--episodes", type=int)
-    ap.add_argument("--cma", choices=("sep", "full"))
-    ap.add_argument("--seed", type=int)
-    ap.add_argument("--init-scale", choices=("uniform", "fan_in"))
-    ap.add_argument("--obstacle-starts", type=float)
-    ap.add_argument("--flat-starts", type=float)
-    ap.add_argument("--flat-starts-until", type=int)
-    ap.add_argument("--train-fall-penalty", type=float)
-    ap.add_argument("--early-stop-steps", type=int)
-    ap.add_argument("--max-episode-steps", type=int)
+    add_flags(ap, STUDY_FLAGS)  # the coordinator's own flags: one declaration
     ap.add_argument("--slots", type=int, default=16)
     ap.add_argument("--budget-episodes", type=int, default=12000)
     ap.add_argument("--time-budget", type=float, default=2700.0, help="training wall seconds")
@@ -72,16 +67,10 @@ def main() -> None:
 
     bundle = load_bundle(a.bundle)
     preset = bundle.preset
-    policy = preset.policy
-    if a.policy:
-        policy = replace(policy, kind=a.policy)
-    if a.standardise_inputs:
-        policy = replace(policy, standardise_inputs=a.standardise_inputs == "on")
-    names = ("sigma0", "popsize", "episodes", "cma", "seed", "init_scale", "obstacle_starts",
-             "flat_starts", "flat_starts_until", "train_fall_penalty", "early_stop_steps", "max_episode_steps")
+    over = given(a, STUDY_FLAGS)
+    policy = replace(preset.policy, **over.get("policy", {}))
     # The current defaults of the bundle's preset (the bundle embeds the ones it was built with).
-    ev = replace(load_preset(preset.name).evolution,
-                 **{k: getattr(a, k) for k in names if getattr(a, k) is not None},
+    ev = replace(load_preset(preset.name).evolution, **over.get("evolution", {}),
                  held_out_every=0)  # scored here instead, every --eval-every episodes
     shape = policy_shape(policy, preset)
     evo = Evolution(shape.n_params, ev, fan_in_scales(shape) if ev.init_scale == "fan_in" else None)
