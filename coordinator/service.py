@@ -66,7 +66,7 @@ from dualm.coordinator.checkpoint import (
 )
 from dualm.coordinator.dispatch import DispatchConfig, Dispatcher, Outcome
 from dualm.coordinator.evolution import Evolution
-from dualm.coordinator.generation import Generation
+from dualm.coordinator.run import Closed, EvolutionRun
 from dualm.coordinator.run_lock import RunLock, refuse_if_served
 
 log = logging.getLogger("dualm.coordinator")
@@ -173,16 +173,11 @@ class Coordinator:
         self._stop_reason: str | None = None
         self._t_start = time.monotonic()
         self._deadline = self._t_start + cfg.time_budget if cfg.time_budget else None
-        self._elapsed_before = resumed.elapsed_s if resumed else 0.0
-        self._evaluations = resumed.evaluations if resumed else 0
-        self._best_validated = resumed.best_validated if resumed else -math.inf
-        self._partial = dict(resumed.partial) if resumed else {}
-        self._boundary_state = evolution.state_bytes()
-        self._boundary_rng = np.random.get_state()
+        self.run = EvolutionRun(cfg.run, self.identity.to_dict(), cfg.evolution, evolution, resumed)
+        """The evolution itself (I/O-free); this class is its Zenoh, clock and file adapter."""
         self._writer = _Writer()
         self._gen_seconds: list[float] = []
         self._busy = 0.0
-        self._gen: Generation | None = None
         self._t_gen = 0.0
         self.summaries: list[GenerationSummary] = []
         self._info = RunInfo(
@@ -266,7 +261,8 @@ class Coordinator:
                 self._step()
             if self.dispatcher.generation == self.evo.generation and not self.dispatcher.done:
                 # keep what this generation already has
-                self._writer.submit(save_checkpoint, self.cfg.run_dir, self._checkpoint(partial=True),
+                self._writer.submit(save_checkpoint, self.cfg.run_dir,
+                                    self.run.checkpoint(self._elapsed(), partial=True),
                                     self.cfg.keep_checkpoints)
         finally:
             try:
@@ -276,7 +272,7 @@ class Coordinator:
         return RunOutcome(
             run_dir=self.cfg.run_dir, generation=self.evo.generation,
             stop_reason=self._stop_reason or "stopped", best_return=self.evo.best_return,
-            mean=self.evo.mean, evaluations=self._evaluations,
+            mean=self.evo.mean, evaluations=self.run.evaluations,
             duplicates=self.dispatcher.stats.duplicates + self.dispatcher.stats.stale,
             rejected=self._rejected_counts(),
         )
@@ -357,7 +353,8 @@ class Coordinator:
 
     def _reply(self, query: Any, worker: str, keys: list[TaskKey], cancel: list[TaskKey],
                finished: bool = False) -> None:
-        gen = self._generation()
+        gen = self.run.current
+        assert gen is not None  # queries are answered from the first generation on
         tasks = tuple(replace(gen.task(k), token=self.dispatcher.token_of(k, worker)) for k in keys)
         batch = TaskBatch(run=self.cfg.run, generation=self.evo.generation, n_params=self.n_params,
                           tasks=tasks, cancel=tuple(cancel), finished=finished,
@@ -394,7 +391,7 @@ class Coordinator:
             self.rejects.note("instance", f"{len(batch.results)} results for coordinator "
                               f"{batch.coordinator_id!r} from {batch.worker_id!r}")
             return
-        gen = self._gen
+        gen = self.run.current
         for r in batch.results:
             if gen is not None and r.generation == gen.index and not gen.is_task(r.key):
                 self.rejects.note("range", f"result for unknown task {r.key}")
@@ -414,11 +411,8 @@ class Coordinator:
 
     # -- generations -----------------------------------------------------------------------------
     def _begin_generation(self) -> None:
-        mean = self.evo.mean  # before ask: the mean this generation's candidates are drawn around
-        self._gen = Generation(self.evo.generation, self.cfg.evolution, self.evo.ask(), mean)
-        done = self._gen.restore(self._partial)
-        self._partial = {}
-        self.dispatcher.start_generation(self._gen.index, self._gen.task_keys(), done)
+        gen, done = self.run.begin()
+        self.dispatcher.start_generation(gen.index, gen.task_keys(), done)
         self._t_gen = time.monotonic()
         self._busy = 0.0
         self._serve_parked(self._t_gen)
@@ -431,53 +425,44 @@ class Coordinator:
         while the next generation runs. The line is appended before the checkpoint, so a kill -9 in between
         leaves a line that the resume (from the older checkpoint) drops and rewrites -- never a
         gap; a kill -9 before the checkpoint only costs the generation just finished.
-        Overhead accounting: a generation's ``overhead_s`` is its dispatch work plus its tell
-        and summary; the snapshot, the next ask and the writes count against the next one.
+        Overhead accounting: a generation's ``overhead_s`` is its dispatch work plus its tell,
+        state snapshot and summary; the next ask and the writes count against the next one.
         """
         t0 = time.perf_counter()
-        now = time.monotonic()
-        seconds = now - self._t_gen
-        gen = self._generation()
-        g = gen.index
-        steps = gen.training_steps()
-        evaluations = gen.training_episodes
-        stats = self.evo.tell(gen.training_returns())
-        held = gen.held_out_score()
-        validated = None
-        if held is not None and held.mean > self._best_validated:
-            # The best CMA mean on the validation terrains so far: the run's pick (early
-            # stopping), scored on other terrains by `dualm evaluate`.
-            self._best_validated, validated = held.mean, gen.cma_mean.copy()
-        self._evaluations += evaluations
+        seconds = time.monotonic() - self._t_gen
+        closed = self.run.close(self._elapsed())
+        gen, stats, held = closed.generation, closed.stats, closed.held_out
         self._gen_seconds.append(seconds)
         self._stop_reason = self._stop_condition()
-        eta = self._eta() if self._stop_reason is None else 0.0
-        st = self.dispatcher.stats
-        summary = GenerationSummary(
-            run=self.cfg.run, generation=g, best=stats.best, mean=stats.mean, median=stats.median,
-            std=stats.std, worst=stats.worst, sigma=stats.sigma, best_so_far=stats.best_so_far,
-            best_generation=stats.best_generation, evaluations=evaluations, env_steps=steps,
-            seconds=seconds, evaluations_per_s=evaluations / max(seconds, 1e-9),
-            env_steps_per_s=steps / max(seconds, 1e-9), live_workers=len(self.live_workers),
-            eta_s=eta, overhead_s=self._busy + (time.perf_counter() - t0),
-            duplicates=st.duplicates + st.stale, rejected=sum(self._rejected_counts().values()),
-            reissued=st.reissued, total_episodes=self._evaluations, elapsed_s=self._elapsed(),
-            **_held_out_fields(held), final=self._stop_reason is not None,
-            stop_reason=self._stop_reason or "", time=time.time(),
-        )
+        summary = self._summary(closed, seconds, overhead=self._busy + (time.perf_counter() - t0))
         t1 = time.perf_counter()
         self.summaries.append(summary)
-        self._snapshot_boundary()
-        ckpt = self._checkpoint(partial=False, generation=g + 1)
-        mean = self.evo.mean
-        best = self.evo.best_params.copy() if self.evo.best_generation == g else None
         if self._stop_reason is None:
             self._begin_generation()  # resets self._busy for the new generation
-        self._writer.submit(self._write_generation, summary, ckpt, mean, best, validated)
+        self._writer.submit(self._write_generation, summary, closed)
         log.info("gen %d: best %.2f mean %.2f sigma %.4f | %.1f eval/s, %d workers%s",
-                 g, stats.best, stats.mean, stats.sigma, summary.evaluations_per_s,
+                 gen.index, stats.best, stats.mean, stats.sigma, summary.evaluations_per_s,
                  len(self.live_workers), f" | held-out {held.mean:.2f}" if held else "")
         self._busy += time.perf_counter() - t1
+
+    def _summary(self, closed: Closed, seconds: float, overhead: float) -> GenerationSummary:
+        """The generation's line of the stream and of generations.jsonl."""
+        gen, stats = closed.generation, closed.stats
+        steps, evaluations = gen.training_steps(), gen.training_episodes
+        st = self.dispatcher.stats
+        return GenerationSummary(
+            run=self.cfg.run, generation=gen.index, best=stats.best, mean=stats.mean,
+            median=stats.median, std=stats.std, worst=stats.worst, sigma=stats.sigma,
+            best_so_far=stats.best_so_far, best_generation=stats.best_generation,
+            evaluations=evaluations, env_steps=steps, seconds=seconds,
+            evaluations_per_s=evaluations / max(seconds, 1e-9),
+            env_steps_per_s=steps / max(seconds, 1e-9), live_workers=len(self.live_workers),
+            eta_s=self._eta() if self._stop_reason is None else 0.0, overhead_s=overhead,
+            duplicates=st.duplicates + st.stale, rejected=sum(self._rejected_counts().values()),
+            reissued=st.reissued, total_episodes=self.run.evaluations, elapsed_s=self._elapsed(),
+            **_held_out_fields(closed.held_out), final=self._stop_reason is not None,
+            stop_reason=self._stop_reason or "", time=time.time(),
+        )
 
     def _eta(self) -> float:
         """Seconds to the stop rule that comes first: the generation cap or the time budget (a
@@ -489,59 +474,30 @@ class Coordinator:
         return eta
 
     def _stop_condition(self) -> str | None:
-        ev = self.cfg.evolution
         if self._stop_reason is not None:
             return self._stop_reason
-        if self.evo.generation >= ev.generations:
-            return "generations"
-        if self.cfg.target_return is not None and self.evo.best_return >= self.cfg.target_return:
-            return "target_return"
+        reached = self.run.finished(self.cfg.target_return)
+        if reached is not None:
+            return reached
         if self._deadline is not None and time.monotonic() >= self._deadline:
             return "time_budget"
         return None
 
     def _elapsed(self) -> float:
-        return self._elapsed_before + time.monotonic() - self._t_start
+        return self.run.elapsed_before + time.monotonic() - self._t_start
 
-    def _generation(self) -> Generation:
-        """The generation in progress (there is one from the first ``_begin_generation`` on)."""
-        if self._gen is None:
-            raise RuntimeError("no generation has begun")
-        return self._gen
-
-    def _snapshot_boundary(self) -> None:
-        """The state a checkpoint holds, taken at the boundary (after tell, before the next ask),
-        numpy's global RNG with it."""
-        self._boundary_state = self.evo.state_bytes()
-        self._boundary_rng = np.random.get_state()
-
-    def _checkpoint(self, partial: bool, generation: int | None = None) -> Checkpoint:
-        """Boundary checkpoint (after tell), optionally with the current generation's results."""
-        if generation is None:
-            generation = self.evo.generation
-        got = self._gen.partial() if partial and self._gen is not None else {}
-        return Checkpoint(
-            run=self.cfg.run, identity=self.identity.to_dict(), generation=generation,
-            evolution_state=self._boundary_state, numpy_rng_state=self._boundary_rng,
-            best_return=self.evo.best_return, best_params=self.evo.best_params,
-            best_generation=self.evo.best_generation,
-            elapsed_s=self._elapsed(), evaluations=self._evaluations, partial=got,
-            best_validated=self._best_validated,
-        )
-
-    def _write_generation(self, summary: GenerationSummary, ckpt: Checkpoint, mean: np.ndarray,
-                          best: np.ndarray | None, validated: np.ndarray | None = None) -> None:
+    def _write_generation(self, summary: GenerationSummary, closed: Closed) -> None:
         """The writer thread's part of a boundary, in crash-safe order: the summary line, then
         the checkpoint, then the policies `dualm evaluate` reads; then the summary goes out on
         the stream, so a generation that was published is on disk."""
-        files = self.cfg.files
+        files, ckpt = self.cfg.files, closed.checkpoint
         files.append_summary(_jsonable(summary))
         save_checkpoint(files.path, ckpt, self.cfg.keep_checkpoints)
-        files.save_policy("mean", mean, ckpt.generation)
-        if best is not None:
-            files.save_policy("best", best, summary.generation)
-        if validated is not None:
-            files.save_policy("validated", validated, summary.generation,
+        files.save_policy("mean", closed.mean, ckpt.generation)
+        if closed.best is not None:
+            files.save_policy("best", closed.best, summary.generation)
+        if closed.validated is not None:
+            files.save_policy("validated", closed.validated, summary.generation,
                               validation_return=summary.held_out_mean)
         self._publisher.put(encode(summary))
 
