@@ -69,6 +69,10 @@ def test_cma_improves_and_is_independent_of_global_rng(cma):
     assert np.array_equal(a.mean, b.mean)
     assert a.best_return > first and sa.best_so_far == a.best_return
     assert a.generation == 30
+    # Progress toward the optimum, not just luck: the mean's squared distance to it drops from
+    # 3.6 (x0 = 0) to below 1.0 in 240 evaluations; random search's best of the same 240 draws
+    # around x0 is about 2.8.
+    assert float(((a.mean - 0.3) ** 2).sum()) < 1.0
 
 
 def test_state_bytes_resume_is_bit_exact():

@@ -52,7 +52,10 @@ def test_bad_endpoints_and_modes_are_one_line_errors():
                                   "tls-router", "tls-client"])
 def test_deploy_configs_load_and_keep_scouting_off(name):
     path = DEPLOY / f"{name}.json5"
-    zenoh.Config.from_file(str(path))  # Zenoh's own parser rejects unknown keys
+    raw = zenoh.Config.from_file(str(path))  # Zenoh's own parser rejects unknown keys
+    # As a stock zenohd reads the file, without our builder: the file itself turns scouting off.
+    assert get(raw, "scouting/multicast/enabled") is False, f"{name}: multicast scouting is on"
+    assert get(raw, "scouting/gossip/enabled") is False, f"{name}: gossip is on"
     conf = zc.build(zc.for_endpoints(config_file=str(path)))
     assert get(conf, "scouting/multicast/enabled") is False
     assert get(conf, "scouting/gossip/enabled") is False
