@@ -125,7 +125,11 @@ def coord_cfg(bundle: Path, run: str, runs_dir: Path, endpoint: str, *, connect=
 class CoordinatorThread:
     """``coordinator.service.main`` in a thread of the test process (state inspectable)."""
 
-    def __init__(self, cfg: CoordinatorConfig, wait_workers: int = 0):
+    def __init__(self, cfg: CoordinatorConfig, wait_workers: int = 0,
+                 hold: threading.Event | None = None):
+        self.hold = hold
+        """If given, the first generation waits until it is set (a test sends its messages
+        first, so they meet generation 0 whatever the machine's speed)."""
         self.wait_workers = wait_workers
         """Hold the first generation until this many workers hold liveliness tokens (a fleet
         under load may take seconds to join, and a tiny run is over in less)."""
@@ -148,6 +152,8 @@ class CoordinatorThread:
                    < self.wait_workers and time.monotonic() < deadline):
                 time.sleep(0.2)
             self.ready.set()
+            if self.hold is not None:
+                self.hold.wait(60)
 
         try:
             self.outcome = coordinator_main(cfg, on_ready=on_ready)
@@ -301,8 +307,9 @@ def test_coordinator_exits_cleanly_on_sigterm(tiny_bundle_path, tmp_path, procs)
 
 def test_bad_messages_are_rejected_counted_and_change_nothing(
         tiny_bundle_path, tmp_path, fleet, reference_means):
+    hold = threading.Event()
     ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "bad", tmp_path, fleet, generations=3,
-                                     park_s=0.5))
+                                     park_s=0.5), hold=hold)
     assert ct.ready.wait(60)
     keys = wire.Keys("bad")
     me = ct.coord.coordinator_id
@@ -338,6 +345,10 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(
                                        "run": "bad"})):
             replies = list(s.get(keys.tasks, payload=payload, timeout=2.0))
             assert not [r for r in replies if r.ok is not None]
+        # A round trip behind the puts on the same link: they have reached the coordinator's
+        # inbox, ahead of generation 0's first event.
+        assert [r for r in s.get(keys.info, timeout=5.0) if r.ok is not None]
+        hold.set()
         out = ct.result()
     for reason in junk:
         assert out.rejected.get(reason, 0) >= len(junk[reason]), (reason, out.rejected)
