@@ -189,7 +189,9 @@ def table_markdown(runs: list[dict], budgets: tuple[int, ...]) -> str:
              "|---|---|---|---|---|---|---|"]
     for method in METHODS:
         mine = [r for r in runs if r["method"] == method]
-        if not mine:
+        p1, p2 = PAPER[method]
+        if not mine:  # the paper's figures stay visible beside the gap
+            lines.append(f"| {NAMES[method]} | {p1} | {p2} | not run | not run | 0 | - |")
             continue
         cells = []
         for b in (first, last):
@@ -197,7 +199,6 @@ def table_markdown(runs: list[dict], budgets: tuple[int, ...]) -> str:
             cells.append(f"{np.mean(vals):.1f} ± {np.std(vals):.1f}" if vals else "-")
         falls = [r["budgets"][last]["held_out"]["fell"] for r in mine if last in r["budgets"]]
         fall = f"{100 * np.mean(falls):.0f}%" if falls else "-"
-        p1, p2 = PAPER[method]
         lines.append(f"| {NAMES[method]} | {p1} | {p2} | {cells[0]} | {cells[1]} | {len(mine)} | {fall} |")
     return "\n".join(lines) + "\n"
 

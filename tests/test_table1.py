@@ -58,4 +58,5 @@ def test_table_writer_on_fixed_json():
     md = table1.table_markdown(runs, (1500, 6000))
     assert "| DualM-Control | 25 | 48 | 3.0 ± 1.0 | 7.0 ± 1.0 | 2 | 38% |" in md
     assert "| Proximal Policy Optimization (PPO) | -4 | -3 | -5.0 ± 0.0 | -4.0 ± 0.0 | 1 | 100% |" in md
-    assert "S and O" not in md  # methods without runs are left out
+    # methods without runs keep a row: the paper's figures beside the gap
+    assert "| Control with S and O | 35 | 39 | not run | not run | 0 | - |" in md
