@@ -21,6 +21,7 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import io
+import pickle
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -225,8 +226,15 @@ def _first_line(exc: BaseException) -> str:
 def _read_payload(data: bytes, source: str) -> dict:
     if not data:
         raise BundleError(f"bundle {source}: empty file")
+    if not data.startswith(b"PK"):  # torch.save writes a zip archive
+        raise BundleError(f"bundle {source}: not a model bundle (not a torch.save archive; "
+                          "bundles come from `dualm train-models` or `dualm pipeline`)")
     try:
         payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        # torch's text here is a paragraph about weights_only; the point is what the file holds.
+        raise BundleError(f"bundle {source}: holds objects other than plain data and tensors "
+                          "(not a DualM bundle, or one from an untrusted source): refused") from None
     except Exception as exc:  # torch raises many types for bad bytes; all mean "not readable"
         raise BundleError(f"bundle {source}: unreadable, truncated or corrupt ({_first_line(exc)})") from None
     if not isinstance(payload, dict) or payload.get("magic") != MAGIC:

@@ -94,7 +94,12 @@ def test_truncated_and_garbage_files(tiny_bundle_path, tmp_path):
     (tmp_path / "empty.pt").write_bytes(b"")
     expect_error(tmp_path / "empty.pt", "empty")
     (tmp_path / "text.pt").write_bytes(b"not a bundle at all")
-    expect_error(tmp_path / "text.pt", "corrupt")
+    expect_error(tmp_path / "text.pt", "not a torch.save archive")
+    # A torch.save archive holding an arbitrary object: refused without torch's paragraph.
+    import torch
+
+    torch.save({"model": torch.nn.Linear(2, 2)}, tmp_path / "module.pt")
+    expect_error(tmp_path / "module.pt", "objects other than plain data")
     expect_error(tmp_path / "missing.pt", "cannot read")
 
 
