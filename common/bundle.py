@@ -21,8 +21,8 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import io
-import pickle
 import json
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
