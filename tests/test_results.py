@@ -34,7 +34,10 @@ def test_committed_policies_reproduce_their_held_out_returns(preset):
     bundle = load_bundle(folder / "bundle.pt")
     policy = PolicyConfig(**report["policy"])
     engine = RolloutEngine(bundle, policy, slots=EPISODES)
-    for name in ("mean", "best"):
+    names = [n for n in ("validated", "mean", "best")
+             if n in report["policies"] and (folder / f"{n}_params.npy").is_file()]
+    assert names, f"{folder}: no kept policy of evaluate.json has its .npy beside it"
+    for name in names:
         params = np.load(folder / f"{name}_params.npy")
         seeds = report["seeds"][:EPISODES]
         got = engine.run([EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)])
