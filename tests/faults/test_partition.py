@@ -70,7 +70,9 @@ def test_a_partitioned_worker_loses_its_leases_and_its_late_results_are_dropped(
     far, near = f"tcp/{HOST_IP}:{port}", loopback_endpoint(free_port())
     cfg = coord_cfg(tiny_bundle_path, "cut", tmp_path, near)
     cfg = type(cfg)(**{**cfg.__dict__, "zenoh": ZenohConfig(mode="peer", listen=(far, near)),
-                       "dispatch": DispatchConfig(lease_timeout=4.0)})
+                       # No backup copies: the far worker's tasks must come back through
+                       # its leases ending, not through a backup that an idle worker won.
+                       "dispatch": DispatchConfig(lease_timeout=4.0, max_copies=1)})
     ct = CoordinatorThread(cfg)
     assert ct.ready.wait(60)
     with open(tmp_path / "far-worker.log", "wb") as log:
