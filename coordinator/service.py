@@ -161,7 +161,6 @@ class Coordinator:
         self.bundle_bytes = bundle_bytes
         self.bundle_sha256 = bundle_sha256
         self.n_params = n_params
-        self.evo = evolution
         self.dispatcher = Dispatcher(cfg.dispatch)
         self.rejects = RejectCounter(f"coordinator {cfg.run}")
         self.inbox: queue.SimpleQueue[Event] = queue.SimpleQueue()
@@ -190,6 +189,11 @@ class Coordinator:
         )
         self._info_bytes = encode(self._info)
         self._declared: list[Any] = []
+
+    @property
+    def evo(self) -> Evolution:
+        """The CMA-ES the run drives (one owner: ``self.run``)."""
+        return self.run.evo
 
     # -- Zenoh handlers (Zenoh threads: decode, validate, enqueue) -------------------------------
     def _on_info(self, query: zenoh.Query) -> None:
