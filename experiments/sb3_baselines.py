@@ -19,9 +19,11 @@ the same terrain distribution as evolution; budgets are counted in finished epis
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
@@ -31,6 +33,7 @@ from dualm.common.config import Preset
 from dualm.common.device import resolve_device
 from dualm.common.errors import InvalidInput, MissingFile
 from dualm.common.vae import _padding, stage_sizes
+from dualm.worker.engine import PROGRESS_EPS
 
 METHODS = ("ppo", "td3")
 
@@ -93,10 +96,37 @@ class BaselineConfig:
     """Training episode cap (None: the env's limit); evaluation always runs full episodes."""
     td3_train_every: int = 4
     """TD3: env steps per gradient step (1 is the usual ratio; a CPU-time compromise here)."""
+    early_stop_steps: int = 0
+    """End a training episode after this many steps without forward progress (0: never): the
+    rule the CMA-ES methods' training episodes end by, so that an "episode" of the budget is
+    the same thing for every method. Truncation, not termination: the value is bootstrapped."""
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise InvalidInput(f"baseline method must be one of {METHODS}, got {self.method!r}")
+
+
+class StallStop(gym.Wrapper):
+    """Truncates an episode after ``steps`` steps without new forward progress (more than
+    ``PROGRESS_EPS`` past the furthest x so far): the rollout engine's early-stop rule."""
+
+    def __init__(self, env: gym.Env, steps: int):
+        super().__init__(env)
+        self.steps = steps
+        self._best_x, self._stalled = 0.0, 0
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self._best_x, self._stalled = self.env.unwrapped.hull_x, 0  # type: ignore[attr-defined]
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if info["hull_x"] > self._best_x + PROGRESS_EPS:
+            self._best_x, self._stalled = info["hull_x"], 0
+        else:
+            self._stalled += 1
+        return obs, reward, terminated, truncated or self._stalled >= self.steps, info
 
 
 def make_vec_env(cfg: BaselineConfig):
@@ -110,11 +140,19 @@ def make_vec_env(cfg: BaselineConfig):
               "stumps": env_cfg.stumps,
               "max_episode_steps": cfg.max_episode_steps or env_cfg.max_episode_steps}
     vec_cls = SubprocVecEnv if cfg.n_envs > 1 else DummyVecEnv
+    # The stall rule goes inside SB3's Monitor, so that its episode records end where ours do.
+    env_id = partial(_stall_stopped, cfg.early_stop_steps) if cfg.early_stop_steps else DualMWalker
     # make_vec_env seeds env i with seed + i (a training-half seed); its auto-resets then draw
     # fresh terrains from the training half of the seed space (DualMWalker._walker_seed), so
     # the baselines never train on a held-out terrain either.
-    return sb3_make_vec_env(DualMWalker, n_envs=cfg.n_envs, seed=cfg.seed, env_kwargs=kwargs,
+    return sb3_make_vec_env(env_id, n_envs=cfg.n_envs, seed=cfg.seed, env_kwargs=kwargs,
                             vec_env_cls=vec_cls)
+
+
+def _stall_stopped(steps: int, **env_kwargs) -> gym.Env:
+    from dualm.common.env import DualMWalker
+
+    return StallStop(DualMWalker(**env_kwargs), steps)
 
 
 def build_model(cfg: BaselineConfig, env) -> Any:

@@ -23,12 +23,14 @@ import argparse
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from dualm.common.errors import InvalidInput, MissingFile
 from dualm.common.seeds import held_out_seeds
@@ -149,7 +151,8 @@ def _sb3_run(cfg: Table1Config, method: str, seed: int) -> dict:
 
     preset = load_bundle(cfg.bundle).preset
     base = sb.BaselineConfig(method, preset, seed=seed, n_envs=cfg.workers, device=cfg.device,
-                             max_episode_steps=cfg.max_episode_steps)
+                             max_episode_steps=cfg.max_episode_steps,
+                             early_stop_steps=preset.evolution.early_stop_steps)
     work = cfg.work / "sb3" / f"{method}-seed{seed}"
     work.mkdir(parents=True, exist_ok=True)
     state_path = work / "state.json"
@@ -157,9 +160,12 @@ def _sb3_run(cfg: Table1Config, method: str, seed: int) -> dict:
         "episodes": 0, "env_steps": 0, "wall_s": 0.0, "curve": [], "budgets": {}}
     model = sb.load(work / "model.zip", method, cfg.device) if state["episodes"] else None
     marks = sorted({*range(cfg.curve_every, cfg.budgets[-1] + 1, cfg.curve_every), *cfg.budgets})
+    bar = tqdm(total=cfg.budgets[-1], initial=state["episodes"], unit="ep",
+               desc=f"{method} seed {seed}", disable=not sys.stderr.isatty())
     for mark in (m for m in marks if m > state["episodes"]):
         t0 = time.monotonic()
-        model, done = sb.train(base, mark - state["episodes"], model)
+        model, done = sb.train(base, mark - state["episodes"], model,
+                               on_episode=lambda _n, _steps: bar.update())
         state["wall_s"] += time.monotonic() - t0
         state["episodes"] += done
         state["env_steps"] = int(model.num_timesteps)
@@ -173,8 +179,14 @@ def _sb3_run(cfg: Table1Config, method: str, seed: int) -> dict:
                                            "env_steps": state["env_steps"], "held_out": held}
             model.save(work / f"model-{mark}.zip")
         write_atomic(state_path, json.dumps(state).encode())  # the leg's record survives a crash
+        print(f"[table1] {method} seed {seed}: {state['episodes']} episodes, "
+              f"{state['env_steps']:,} env-steps, {state['wall_s']:.0f} s; held-out "
+              f"{held['mean']:.2f} on {n} terrains", flush=True)
+    bar.close()
     curve = state["curve"]
     return {"method": method, "seed": seed, "budgets": state["budgets"], "wall_s": state["wall_s"],
+            "training": {"n_envs": base.n_envs, "early_stop_steps": base.early_stop_steps,
+                         "max_episode_steps": base.max_episode_steps},
             "curve": {"episodes": [c["episodes"] for c in curve],
                       "wall_s": [c["wall_s"] for c in curve],
                       "held_out_mean": [c["held_out_mean"] for c in curve]}}
@@ -229,31 +241,55 @@ def plot(runs: list[dict], path: Path) -> Path:
     return path
 
 
-def main(cfg: Table1Config) -> list[dict]:
+def recorded_runs(out: Path) -> list[dict]:
+    """Every run record under ``OUT/runs`` (whatever invocation trained it), in table order."""
+    runs = []
+    for path in sorted((out / "runs").glob("*.json")):
+        try:
+            record = json.loads(path.read_text())
+            _ = record["method"], record["seed"], record["budgets"]
+        except (ValueError, KeyError, TypeError):
+            raise InvalidInput(f"{path} is not a Table I run record; move it away") from None
+        if record["method"] in METHODS:
+            runs.append(record)
+    return sorted(runs, key=lambda r: (METHODS.index(r["method"]), r["seed"]))
+
+
+def table_budgets(runs: list[dict]) -> tuple[int, ...]:
+    """The budgets any run was scored at, in order (the table shows the first and the last)."""
+    return tuple(sorted({int(b) for r in runs for b in r["budgets"]}))
+
+
+def main(cfg: Table1Config, train: bool = True) -> list[dict]:
+    """Train the missing (method, seed) runs (unless ``train`` is False), then write the table
+    from every run recorded under ``OUT/runs``: runs trained by earlier invocations (other
+    ``--methods`` or ``--seeds``) stay in it."""
     from dualm.common.atomic import write_atomic
 
     (cfg.out / "runs").mkdir(parents=True, exist_ok=True)
-    runs = []
-    for method in cfg.methods:
+    for method in cfg.methods if train else ():
         for seed in cfg.seeds:
             path = cfg.out / "runs" / f"{method}-seed{seed}.json"
             if path.is_file():
                 done = json.loads(path.read_text())
                 if all(str(b) in done["budgets"] for b in cfg.budgets):
                     print(f"[table1] {method} seed {seed}: done already ({path})")
-                    runs.append(done)
                     continue
-            print(f"[table1] {method} seed {seed}: training to {cfg.budgets[-1]} episodes")
+            print(f"[table1] {method} seed {seed}: training to {cfg.budgets[-1]} episodes", flush=True)
             record = (_evolution_run if method in ("dualm", "so") else _sb3_run)(cfg, method, seed)
             write_atomic(path, json.dumps(record, indent=1).encode())
             last = record["budgets"][str(cfg.budgets[-1])]["held_out"]
             print(f"[table1] {method} seed {seed}: held-out {last['mean']:.2f} ± {last['ci95']:.2f} "
-                  f"after {cfg.budgets[-1]} episodes ({record['wall_s']:.0f} s)")
-            runs.append(record)
-    summary = {"bundle": cfg.bundle, "budgets": list(cfg.budgets), "seeds": list(cfg.seeds),
-               "eval_episodes": cfg.eval_episodes, "paper": PAPER, "runs": runs}
+                  f"after {cfg.budgets[-1]} episodes ({record['wall_s']:.0f} s)", flush=True)
+    runs = recorded_runs(cfg.out)
+    if not runs:
+        raise MissingFile(f"no Table I runs recorded in {cfg.out / 'runs'}")
+    budgets = table_budgets(runs)
+    summary = {"bundle": cfg.bundle, "budgets": list(budgets),
+               "seeds": sorted({r["seed"] for r in runs}), "eval_episodes": cfg.eval_episodes,
+               "paper": PAPER, "runs": runs}
     write_atomic(cfg.out / "table1.json", json.dumps(summary, indent=1).encode())
-    table = table_markdown(runs, cfg.budgets)
+    table = table_markdown(runs, budgets)
     write_atomic(cfg.out / "table1.md", table.encode())
     plot(runs, cfg.out / "table1.png")
     print(table)
@@ -281,6 +317,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--curve-episodes", type=int, default=16)
     p.add_argument("--curve-every", type=int, default=500)
     p.add_argument("--device", default="auto", help="SB3 device: auto (CUDA when present), cpu, cuda")
+    p.add_argument("--table-only", action="store_true",
+                   help="train nothing: rewrite the table, JSON and plot from the recorded runs")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -293,5 +331,5 @@ def run(args: argparse.Namespace) -> int:
                        workers=args.workers, eval_episodes=args.eval_episodes,
                        curve_episodes=args.curve_episodes, curve_every=args.curve_every,
                        device=args.device)
-    main(cfg)
+    main(cfg, train=not args.table_only)
     return 0

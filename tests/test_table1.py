@@ -7,6 +7,8 @@ import json
 import subprocess
 import sys
 
+import gymnasium as gym
+import numpy as np
 import pytest
 
 from dualm.experiments import table1
@@ -37,6 +39,11 @@ def test_four_methods_tiny_budget_then_resume_and_evaluate_sb3(tiny_bundle_path,
     before = {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir()}
     table1.main(cfg)
     assert before == {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir()}
+    # A table-only call with one method still tabulates every recorded run.
+    again = table1.main(table1.Table1Config(bundle=cfg.bundle, out=out, methods=("ppo",)),
+                        train=False)
+    assert [r["method"] for r in again] == ["dualm", "so", "ppo", "td3"]
+    assert runs[2]["training"]["n_envs"] == 1
     # The PPO model of the last budget scores through `dualm evaluate --sb3`.
     model = cfg.work / "sb3" / "ppo-seed0" / "model-8.zip"
     res = subprocess.run([sys.executable, "-m", "dualm.common.cli", "evaluate", "--sb3",
@@ -60,3 +67,40 @@ def test_table_writer_on_fixed_json():
     assert "| Proximal Policy Optimization (PPO) | -4 | -3 | -5.0 ± 0.0 | -4.0 ± 0.0 | 1 | 100% |" in md
     # methods without runs keep a row: the paper's figures beside the gap
     assert "| Control with S and O | 35 | 39 | not run | not run | 0 | - |" in md
+
+
+def test_table_spans_the_budgets_of_every_recorded_run():
+    held = {"held_out": {"mean": 1.0, "fell": 0.0}}
+    runs = [{"method": "dualm", "seed": 0, "budgets": {"1500": held, "4500": held}},
+            {"method": "ppo", "seed": 0, "budgets": {"1500": held}}]
+    budgets = table1.table_budgets(runs)
+    assert budgets == (1500, 4500)
+    md = table1.table_markdown(runs, budgets)
+    assert "| Proximal Policy Optimization (PPO) | -4 | -3 | 1.0 ± 0.0 | - | 1 | - |" in md
+
+
+class _Track(gym.Env):
+    """A one-dimensional track: the action is the step forward (the wrapper reads hull_x)."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,))
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,))
+
+    def reset(self, *, seed=None, options=None):
+        self.hull_x = 0.0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.hull_x += float(action[0])
+        return np.zeros(1, np.float32), 0.0, False, False, {"hull_x": self.hull_x}
+
+
+def test_stall_stop_truncates_by_the_engines_early_stop_rule():
+    from dualm.experiments.sb3_baselines import StallStop
+
+    env = StallStop(_Track(), steps=3)
+    env.reset()
+    # progress of 2 cm resets the count; 0.5 cm steps do not count as progress
+    flags = [env.step(np.array([a]))[3] for a in (0.02, 0.005, 0.005, 0.02, 0.0, 0.0, 0.0)]
+    assert flags == [False, False, False, False, False, False, True]
+    env.reset()
+    assert not env.step(np.array([0.0]))[3]  # a reset starts the count again

@@ -37,6 +37,9 @@ from dualm.common.policy import BatchedWeights, check_params, policy_shape
 
 KERNEL_BATCH = 8
 """Rows of every network call. Part of the numerics: changing it changes returns (not determinism)."""
+PROGRESS_EPS = 0.01
+"""Forward progress (world units, 1 cm) that counts as progress for the early-stop rule; the SB3
+baselines' training episodes end by the same rule (``experiments/sb3_baselines.StallStop``)."""
 
 
 @dataclass(frozen=True)
@@ -255,7 +258,7 @@ class RolloutEngine:
         """Track the furthest x; True when the early-stop rule fires: no new forward progress
         (beyond 1 cm) for ``early_stop_steps`` steps."""
         slot.max_x = max(slot.max_x, x)
-        if x > slot.best_x + 0.01:
+        if x > slot.best_x + PROGRESS_EPS:
             slot.best_x, slot.stalled = x, 0
         else:
             slot.stalled += 1
