@@ -100,6 +100,38 @@ class VAE(nn.Module):
         w, b = self.enc_head.weight[: self.n_z], self.enc_head.bias[: self.n_z]
         return F.linear(self._features(images_uint8), w, b)
 
+    def encode_mean_of(self, images_uint8: Tensor, live: list[int]) -> Tensor:
+        """:meth:`encode_mean` of a block whose rows outside ``live`` are idle: the convolutions
+        run on the live rows only, the head on the whole block (its shape fixed, like every
+        network call of the rollout engine); idle rows get the head's bias.
+
+        A live row's z is bit-identical to :meth:`encode_mean`'s only where the convolutions
+        are batch-invariant: check :meth:`convs_batch_invariant` first.
+        """
+        features = self._features(images_uint8[live])
+        block = features.new_zeros((images_uint8.shape[0], features.shape[1]))
+        block[live] = features
+        w, b = self.enc_head.weight[: self.n_z], self.enc_head.bias[: self.n_z]
+        return F.linear(block, w, b)
+
+    def convs_batch_invariant(self, image_shape: tuple[int, int], block: int, trials: int = 2) -> bool:
+        """Whether every row of the convolutions' output is bit for bit the same at every batch
+        size from 1 to ``block`` (random images; the kernel choice depends on shapes, not values).
+
+        oneDNN's channels-last kernels are (measured: every size, both presets); a backend whose
+        blocking depends on the batch size is not, and then a block runs whole.
+        """
+        g = torch.Generator().manual_seed(0)
+        with torch.inference_mode():
+            for _ in range(trials):
+                images = torch.randint(0, 256, (block, *image_shape), dtype=torch.uint8, generator=g)
+                whole = self._features(images)
+                for n in range(1, block):
+                    rows = torch.randperm(block, generator=g)[:n]
+                    if not torch.equal(self._features(images[rows]), whole[rows]):
+                        return False
+        return True
+
     # ------------------------------------------------------------------------------- decoder
     def decode(self, z: Tensor) -> Tensor:
         """[B, N_z] -> [B, H, W] float in [0, 1]."""

@@ -51,6 +51,26 @@ def test_return_is_bit_identical_alone_in_a_full_batch_in_another_slot_and_batch
         assert got.steps == alone.steps
 
 
+def test_a_part_full_block_convolves_its_live_rows_only_and_gets_the_same_bits(bundle):
+    vae = bundle.vae.channels_last()
+    h, w = bundle.preset.env.image_shape
+    assert vae.convs_batch_invariant((h, w), KERNEL_BATCH)  # true of oneDNN here; else no gather
+    images = torch.randint(0, 256, (KERNEL_BATCH, h, w), dtype=torch.uint8,
+                           generator=torch.Generator().manual_seed(3))
+    with torch.inference_mode():
+        whole = vae.encode_mean(images)
+        for live in ([0], [5], [1, 2, 7], list(range(KERNEL_BATCH - 1))):
+            assert torch.equal(vae.encode_mean_of(images, live)[live], whole[live]), live
+    # The same episodes with the gather turned off (every block computed whole): same returns.
+    params = candidates(bundle, 3, seed=4)
+    tasks = [EpisodeTask(i, params[i], seed=20 + i) for i in range(3)]
+    gathered = RolloutEngine(bundle, slots=3, max_episode_steps=STEPS)
+    whole_blocks = RolloutEngine(bundle, slots=3, max_episode_steps=STEPS)
+    whole_blocks._gather = False
+    assert [r.episode_return for r in gathered.run(tasks)] == \
+        [r.episode_return for r in whole_blocks.run(tasks)]
+
+
 def test_evaluate_is_independent_of_slot_count_and_order(bundle):
     params = candidates(bundle, 5, seed=2)
     seeds = [11, 12]

@@ -141,6 +141,9 @@ class RolloutEngine:
         self._c_om = torch.zeros(rows, m.obs_hidden)
         self._weights = BatchedWeights(self.shape, rows)
         self._slots: list[_Slot | None] = [None] * slots
+        # A block with idle rows (one episode alone, a generation's tail) convolves only its live
+        # images where that gives the same bits; the encoder is most of a block's network time.
+        self._gather = bundle.vae.convs_batch_invariant(env_cfg.image_shape, KERNEL_BATCH)
 
     # --------------------------------------------------------------------------------- queries
     @property
@@ -205,8 +208,9 @@ class RolloutEngine:
         finished: list[EpisodeResult] = []
         for start in range(0, len(self._slots), KERNEL_BATCH):
             block = range(start, min(start + KERNEL_BATCH, len(self._slots)))
-            if any(self._slots[r] is not None for r in block):
-                actions = self._act(slice(start, start + KERNEL_BATCH))
+            live = [r - start for r in block if self._slots[r] is not None]
+            if live:
+                actions = self._act(slice(start, start + KERNEL_BATCH), live)
                 for r in block:
                     if self._slots[r] is not None:
                         result = self._env_step(r, actions[r - start])
@@ -214,12 +218,16 @@ class RolloutEngine:
                             finished.append(result)
         return finished
 
-    def _act(self, rows: slice) -> np.ndarray:
-        """Networks for one block of KERNEL_BATCH rows: encoder, policy, both LSTM steps."""
+    def _act(self, rows: slice, live: list[int]) -> np.ndarray:
+        """Networks for one block of KERNEL_BATCH rows (``live``: the busy ones, block-relative):
+        encoder, policy, both LSTM steps."""
         b = self.bundle
         with torch.inference_mode():
             s = self._state_t[rows]
-            z = b.vae.encode_mean(self._image_t[rows])
+            if self._gather and len(live) < KERNEL_BATCH:
+                z = b.vae.encode_mean_of(self._image_t[rows], live)
+            else:
+                z = b.vae.encode_mean(self._image_t[rows])
             if self.shape.uses_hidden_states:
                 x = torch.cat([s, z, self._h_sm[rows], self._h_om[rows]], dim=1)
             else:
