@@ -72,9 +72,11 @@ class WorkerConfig:
     """Episodes run in lockstep (the engine's batch)."""
     prefetch: int | None = None
     """Tasks kept buffered beyond the free slots, so a slot that frees is refilled at once
-    (default: a quarter of the slots, at least 1). Used only while the coordinator's queue
-    holds at least ``slots`` tasks; near a generation's end a freed slot asks instead, so the
-    last tasks go to whichever worker is free."""
+    (default: half the slots, at least 1); the buffer is topped up once it has run dry, so a
+    request carries about this many tasks instead of one per finished episode (each request
+    costs the coordinator a reply). Used only while the coordinator's queue holds at least
+    ``slots`` tasks; near a generation's end a freed slot asks instead, so the last tasks go
+    to whichever worker is free."""
     run: str | None = None
     """Join only this run (default: any run whose coordinator is up)."""
     cache_dir: str = DEFAULT_CACHE
@@ -97,7 +99,7 @@ class WorkerConfig:
 
     @property
     def prefetch_tasks(self) -> int:
-        return self.prefetch if self.prefetch is not None else max(1, self.slots // 4)
+        return self.prefetch if self.prefetch is not None else max(1, self.slots // 2)
 
 
 def default_worker_id() -> str:
@@ -396,8 +398,8 @@ class _RunLoop:
         # tasks should go to whichever slot frees first, not wait in one worker's buffer.
         prefetch = cfg.prefetch_tasks if self.queued >= cfg.slots else 0
         want = cfg.slots + prefetch - len(self.buffer) - self.engine.live
-        if want <= 0:
-            return
+        if want <= 0 or (self.buffer and want < prefetch):
+            return  # the buffer still refills the slots that free: ask when it has run dry
         held = len(self.buffer) + self.engine.live
         req = TaskRequest(run=self.keys.run, worker_id=self.w.worker_id, max_tasks=want, held=held)
         self.in_flight = True
@@ -450,7 +452,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(parser)
     parser.add_argument("--slots", type=int, default=8, help="episodes run in lockstep")
     parser.add_argument("--prefetch", type=int, default=None,
-                        help="tasks buffered beyond the free slots (default slots/4, used while the queue is long)")
+                        help="tasks buffered beyond the free slots, topped up once used (default slots/2, while the queue is long)")
     parser.add_argument("--run", default=None, help="join only this run")
     parser.add_argument("--cache-dir", default=DEFAULT_CACHE, help="bundle cache directory")
     parser.add_argument("--once", action="store_true", help="exit when the first run joined ends")
