@@ -210,6 +210,9 @@ class EvolutionConfig:
     """Stop after this many generations (the whole run, resumes included)."""
     cma: str = "sep"
     """``full`` covariance or ``sep`` (diagonal, linear cost in the parameter count)."""
+    mirrored: bool = False
+    """Mirrored (antithetic) sampling: candidates come in pairs m + sigma*y and m - sigma*y
+    (pycma's unconditional mirroring), as estool and OpenAI-ES sample; needs an even popsize."""
     seed: int = 0
     """Run seed: CMA-ES sampling and the episode seeds."""
     early_stop_steps: int = 0
@@ -250,6 +253,8 @@ class EvolutionConfig:
             raise ConfigError(f"evolution.flat_starts_until must be >= 0, got {self.flat_starts_until}")
         if self.held_out_every < 0 or self.held_out_episodes < 1:
             raise ConfigError("evolution: held_out_every >= 0 and held_out_episodes >= 1 are required")
+        if self.mirrored and self.popsize % 2:
+            raise ConfigError(f"evolution.mirrored needs an even popsize, got {self.popsize}")
         if self.popsize < 2 or self.episodes < 1 or self.sigma0 <= 0:
             raise ConfigError("evolution: popsize >= 2, episodes >= 1 and sigma0 > 0 are required")
         if self.early_stop_steps < 0 or self.max_episode_steps < 0:

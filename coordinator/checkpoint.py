@@ -30,7 +30,7 @@ import hashlib
 import logging
 import pickle
 import re
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -73,14 +73,17 @@ class RunIdentity:
     train_fall_penalty: float = -10.0
     held_out_every: int = 0
     held_out_episodes: int = 16
+    mirrored: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
 
     def first_difference(self, other: dict[str, Any]) -> str | None:
         """'name: saved X, now Y' for the first field that differs, or None."""
+        # A setting newer than the checkpoint was, when it was written, its default behaviour.
+        defaults = {f.name: f.default for f in fields(self) if f.default is not MISSING}
         for name, now in self.to_dict().items():
-            saved = other.get(name, "<missing>")
+            saved = other.get(name, defaults.get(name, "<missing>"))
             if saved != now:
                 return f"{name} was {saved!r} in the checkpoint, is {now!r} now"
         return None

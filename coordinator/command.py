@@ -23,7 +23,7 @@ from dualm.common.zenoh_config import add_zenoh_arguments, for_endpoints
 from dualm.coordinator.dispatch import DispatchConfig
 from dualm.coordinator.service import CoordinatorConfig, main
 
-EVOLUTION_FIELDS = ("popsize", "sigma0", "episodes", "generations", "seed", "cma",
+EVOLUTION_FIELDS = ("popsize", "sigma0", "episodes", "generations", "seed", "cma", "mirrored",
                     "max_episode_steps", "early_stop_steps", "init_scale", "obstacle_starts",
                     "flat_starts", "flat_starts_until", "train_fall_penalty", "held_out_every",
                     "held_out_episodes")

@@ -104,6 +104,10 @@ class Evolution:
             "verb_log": 0,
             "verb_filenameprefix": "",
         }
+        if cfg.mirrored:
+            # Every candidate's antithetic twin, unconditionally (pycma's default mirrors only
+            # populations under 6, selectively).
+            opts.update(CMA_mirrors=cfg.popsize // 2, CMA_mirrormethod=0)
         if stds is not None:
             if np.shape(stds) != (self.n_params,):
                 raise ValueError(f"stds must have {self.n_params} entries, got {np.shape(stds)}")

@@ -542,7 +542,7 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         init_scale=ev.init_scale, obstacle_starts=float(ev.obstacle_starts),
         flat_starts=float(ev.flat_starts), flat_starts_until=ev.flat_starts_until,
         train_fall_penalty=float(ev.train_fall_penalty), held_out_every=ev.held_out_every,
-        held_out_episodes=ev.held_out_episodes,
+        held_out_episodes=ev.held_out_episodes, mirrored=ev.mirrored,
     )
 
 

@@ -117,6 +117,28 @@ def checkpoint(g: int, ident: RunIdentity) -> Checkpoint:
                       elapsed_s=1.0, evaluations=6 * g, partial={(g, 0, 0): (1.5, 60)})
 
 
+def test_mirrored_sampling_pairs_every_candidate_with_its_twin():
+    cfg = EvolutionConfig(popsize=8, sigma0=0.3, episodes=1, seed=2, mirrored=True)
+    evo = Evolution(N, cfg)
+    for _ in range(3):
+        x, m = evo.ask().astype(np.float64), evo.mean
+        assert np.allclose(x[0::2] - m, -(x[1::2] - m), atol=1e-6)
+        evo.tell(quadratic_returns(evo.ask(), 1))
+    plain = Evolution(N, EvolutionConfig(popsize=8, sigma0=0.3, episodes=1, seed=2))
+    assert not np.allclose(plain.ask()[0], -plain.ask()[1])
+    with pytest.raises(ValueError, match="even popsize"):
+        EvolutionConfig(popsize=7, mirrored=True)
+
+
+def test_a_checkpoint_older_than_a_setting_resumes_with_its_default(tmp_path):
+    path = save_checkpoint(tmp_path, checkpoint(2, identity()))
+    ck = load_checkpoint(path)
+    del ck.identity["mirrored"]  # written before the option existed
+    check_resumable(ck, path, "r1", identity())  # mirrored=False is what it ran
+    with pytest.raises(CheckpointError, match="mirrored"):
+        check_resumable(ck, path, "r1", identity(mirrored=True))
+
+
 def test_checkpoints_are_atomic_kept_and_reloaded(tmp_path):
     ident = identity()
     for g in range(1, 6):
