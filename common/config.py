@@ -212,7 +212,10 @@ class EvolutionConfig:
     """``full`` covariance or ``sep`` (diagonal, linear cost in the parameter count)."""
     mirrored: bool = False
     """Mirrored (antithetic) sampling: candidates come in pairs m + sigma*y and m - sigma*y
-    (pycma's unconditional mirroring), as estool and OpenAI-ES sample; needs an even popsize."""
+    (pycma's unconditional mirroring), as estool and OpenAI-ES sample; needs an even popsize.
+    pycma selects the twins independently, not pairwise, so twins selected together cancel in
+    the mean's step and the step size drifts down where fitness is pure noise (a known bias of
+    this combination; in the learning study's real runs sigma did not fall faster)."""
     seed: int = 0
     """Run seed: CMA-ES sampling and the episode seeds."""
     early_stop_steps: int = 0

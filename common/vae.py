@@ -50,6 +50,7 @@ class VAE(nn.Module):
         self.n_z = cfg.n_z
         self.kl_weight = cfg.kl_weight
         self._nhwc = False
+        self._invariant: dict[tuple, bool] = {}  # convs_batch_invariant, per shape and layout
         stages = cfg.encoder
         sizes = stage_sizes(self.image_shape, stages)
         channels = [c for c, _, _ in stages]
@@ -121,6 +122,12 @@ class VAE(nn.Module):
         oneDNN's channels-last kernels are (measured: every size, both presets); a backend whose
         blocking depends on the batch size is not, and then a block runs whole.
         """
+        key = (tuple(image_shape), block, torch.get_num_threads(), self._nhwc)
+        if key not in self._invariant:  # every engine asks; the answer depends on shapes only
+            self._invariant[key] = self._check_invariant(image_shape, block, trials)
+        return self._invariant[key]
+
+    def _check_invariant(self, image_shape: tuple[int, int], block: int, trials: int) -> bool:
         g = torch.Generator().manual_seed(0)
         with torch.inference_mode():
             for _ in range(trials):

@@ -85,7 +85,8 @@ class RunIdentity:
         for name, now in self.to_dict().items():
             saved = other.get(name, defaults.get(name, "<missing>"))
             if saved != now:
-                return f"{name} was {saved!r} in the checkpoint, is {now!r} now"
+                was = repr(saved) if name in other else f"absent (default {saved!r})"
+                return f"{name} was {was} in the checkpoint, is {now!r} now"
         return None
 
 

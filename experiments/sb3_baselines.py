@@ -117,7 +117,7 @@ class StallStop(gym.Wrapper):
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        self._best_x, self._stalled = self.env.unwrapped.hull_x, 0  # type: ignore[attr-defined]
+        self._best_x, self._stalled = self.env.unwrapped.hull_x, 0
         return obs, info
 
     def step(self, action):

@@ -93,6 +93,29 @@ def score(episodes: list[dict], env_cfg) -> dict:
     return {**summarise(episodes, courses, END_X), "returns": [e["return"] for e in episodes]}
 
 
+def evolution_settings(cfg: Table1Config, preset):
+    """The [evolution] settings the CMA-ES runs get: the bundle's preset's current defaults
+    with ``evolution_args`` applied -- also where the SB3 runs take their stall rule from, so
+    that a training episode ends by the same rule for every method."""
+    from dataclasses import replace
+
+    from dualm.common.config import load_preset
+    from dualm.common.options import add_flags, given
+    from dualm.coordinator.command import RUN_FLAGS
+
+    parser = argparse.ArgumentParser(add_help=False)
+    add_flags(parser, RUN_FLAGS)
+    args, _ = parser.parse_known_args(list(cfg.evolution_args))
+    return replace(load_preset(preset.name).evolution, **given(args, RUN_FLAGS).get("evolution", {}))
+
+
+def _provenance(cfg: Table1Config, preset) -> dict:
+    from dualm.common.bundle import load_bundle
+
+    return {"bundle_sha256": load_bundle(cfg.bundle).sha256, "eval_episodes": cfg.eval_episodes,
+            "preset": preset.name}
+
+
 # ----------------------------------------------------------------------------- CMA-ES methods
 def _evolution_run(cfg: Table1Config, method: str, seed: int) -> dict:
     """DualM-Control or S-and-O through `dualm up`, one leg per budget, scored after each."""
@@ -102,12 +125,13 @@ def _evolution_run(cfg: Table1Config, method: str, seed: int) -> dict:
     from dualm.worker import evaluate
 
     preset = load_bundle(cfg.bundle).preset
-    ev = preset.evolution
+    ev = evolution_settings(cfg, preset)
     per_generation = ev.popsize * ev.episodes
     run = f"{method}-seed{seed}"
     runs_dir = cfg.work / "evolution"
     every = max(1, round(cfg.curve_every / per_generation))
-    record: dict[str, Any] = {"method": method, "seed": seed, "budgets": {}, "wall_s": 0.0}
+    record: dict[str, Any] = {"method": method, "seed": seed, "budgets": {}, "wall_s": 0.0,
+                              **_provenance(cfg, preset)}
     for budget in cfg.budgets:
         generations = math.ceil(budget / per_generation)
         resume = (runs_dir / run / "checkpoints").is_dir()
@@ -145,14 +169,13 @@ def _evolution_run(cfg: Table1Config, method: str, seed: int) -> dict:
 def _sb3_run(cfg: Table1Config, method: str, seed: int) -> dict:
     """PPO or TD3 in legs of ``curve_every`` episodes: a curve point after each, a full score at
     each budget; the model is saved after every leg."""
-    from dualm.common.atomic import write_atomic
     from dualm.common.bundle import load_bundle
     from dualm.experiments import sb3_baselines as sb
 
     preset = load_bundle(cfg.bundle).preset
     base = sb.BaselineConfig(method, preset, seed=seed, n_envs=cfg.workers, device=cfg.device,
                              max_episode_steps=cfg.max_episode_steps,
-                             early_stop_steps=preset.evolution.early_stop_steps)
+                             early_stop_steps=evolution_settings(cfg, preset).early_stop_steps)
     work = cfg.work / "sb3" / f"{method}-seed{seed}"
     work.mkdir(parents=True, exist_ok=True)
     state_path = work / "state.json"
@@ -160,36 +183,47 @@ def _sb3_run(cfg: Table1Config, method: str, seed: int) -> dict:
         "episodes": 0, "env_steps": 0, "wall_s": 0.0, "curve": [], "budgets": {}}
     model = sb.load(work / "model.zip", method, cfg.device) if state["episodes"] else None
     marks = sorted({*range(cfg.curve_every, cfg.budgets[-1] + 1, cfg.curve_every), *cfg.budgets})
-    bar = tqdm(total=cfg.budgets[-1], initial=state["episodes"], unit="ep",
-               desc=f"{method} seed {seed}", disable=not sys.stderr.isatty())
-    for mark in (m for m in marks if m > state["episodes"]):
-        t0 = time.monotonic()
-        model, done = sb.train(base, mark - state["episodes"], model,
-                               on_episode=lambda _n, _steps: bar.update())
-        state["wall_s"] += time.monotonic() - t0
-        state["episodes"] += done
-        state["env_steps"] = int(model.num_timesteps)
-        model.save(work / "model.zip")
-        n = cfg.eval_episodes if mark in cfg.budgets else cfg.curve_episodes
-        held = score(sb.held_out_episodes(model, preset.env, held_out_seeds(n)), preset.env)
-        state["curve"].append({"episodes": state["episodes"], "wall_s": state["wall_s"],
-                               "held_out_mean": held["mean"]})
-        if mark in cfg.budgets:
-            state["budgets"][str(mark)] = {"episodes": state["episodes"],
-                                           "env_steps": state["env_steps"], "held_out": held}
-            model.save(work / f"model-{mark}.zip")
-        write_atomic(state_path, json.dumps(state).encode())  # the leg's record survives a crash
-        print(f"[table1] {method} seed {seed}: {state['episodes']} episodes, "
-              f"{state['env_steps']:,} env-steps, {state['wall_s']:.0f} s; held-out "
-              f"{held['mean']:.2f} on {n} terrains", flush=True)
-    bar.close()
+    with tqdm(total=cfg.budgets[-1], initial=state["episodes"], unit="ep",
+              desc=f"{method} seed {seed}", disable=not sys.stderr.isatty()) as bar:
+        for mark in (m for m in marks if m > state["episodes"]):
+            model = _sb3_leg(cfg, base, work, state, mark, model, bar)
     curve = state["curve"]
     return {"method": method, "seed": seed, "budgets": state["budgets"], "wall_s": state["wall_s"],
+            **_provenance(cfg, preset),
             "training": {"n_envs": base.n_envs, "early_stop_steps": base.early_stop_steps,
                          "max_episode_steps": base.max_episode_steps},
             "curve": {"episodes": [c["episodes"] for c in curve],
                       "wall_s": [c["wall_s"] for c in curve],
                       "held_out_mean": [c["held_out_mean"] for c in curve]}}
+
+
+def _sb3_leg(cfg: Table1Config, base, work: Path, state: dict, mark: int, model, bar):
+    """Train to ``mark`` episodes, save, score (the full score at a budget), record the leg."""
+    from dualm.common.atomic import write_atomic
+    from dualm.experiments import sb3_baselines as sb
+
+    preset, method, seed = base.preset, base.method, base.seed
+    t0 = time.monotonic()
+    model, done = sb.train(base, mark - state["episodes"], model,
+                           on_episode=lambda _n, _steps: bar.update())
+    state["wall_s"] += time.monotonic() - t0
+    state["episodes"] += done
+    state["env_steps"] = int(model.num_timesteps)
+    model.save(work / "model.zip")
+    n = cfg.eval_episodes if mark in cfg.budgets else cfg.curve_episodes
+    held = score(sb.held_out_episodes(model, preset.env, held_out_seeds(n)), preset.env)
+    state["curve"].append({"episodes": state["episodes"], "wall_s": state["wall_s"],
+                           "held_out_mean": held["mean"]})
+    if mark in cfg.budgets:
+        state["budgets"][str(mark)] = {"episodes": state["episodes"],
+                                       "env_steps": state["env_steps"], "held_out": held}
+        model.save(work / f"model-{mark}.zip")
+    write_atomic(work / "state.json", json.dumps(state).encode())  # the leg survives a crash
+    bar.write(f"[table1] {method} seed {seed}: {state['episodes']} episodes, "
+              f"{state['env_steps']:,} env-steps, {state['wall_s']:.0f} s; held-out "
+              f"{held['mean']:.2f} on {n} terrains")
+    sys.stdout.flush()
+    return model
 
 
 # ------------------------------------------------------------------------------------- output
@@ -284,8 +318,16 @@ def main(cfg: Table1Config, train: bool = True) -> list[dict]:
     runs = recorded_runs(cfg.out)
     if not runs:
         raise MissingFile(f"no Table I runs recorded in {cfg.out / 'runs'}")
+    shas = sorted({r["bundle_sha256"] for r in runs if "bundle_sha256" in r})
+    if len(shas) > 1:
+        raise InvalidInput(f"the runs in {cfg.out / 'runs'} used {len(shas)} different bundles "
+                           f"({', '.join(s[:12] for s in shas)}): one table needs one bundle")
     budgets = table_budgets(runs)
-    summary = {"bundle": cfg.bundle, "budgets": list(budgets),
+    bundle = cfg.bundle
+    if not train and (cfg.out / "table1.json").is_file():  # --table-only: the runs' bundle
+        bundle = json.loads((cfg.out / "table1.json").read_text()).get("bundle", bundle)
+    summary = {"bundle": bundle, "bundle_sha256": shas[0] if shas else None,
+               "budgets": list(budgets),
                "seeds": sorted({r["seed"] for r in runs}), "eval_episodes": cfg.eval_episodes,
                "paper": PAPER, "runs": runs}
     write_atomic(cfg.out / "table1.json", json.dumps(summary, indent=1).encode())
@@ -322,7 +364,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not Path(args.bundle).is_file():
+    if not args.table_only and not Path(args.bundle).is_file():
         raise MissingFile(f"bundle not found: {args.bundle} (run `dualm pipeline` first)")
     cfg = Table1Config(bundle=args.bundle, out=args.out, work=args.work,
                        budgets=_ints(args.budget_episodes, "--budget-episodes"),

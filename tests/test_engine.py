@@ -54,7 +54,8 @@ def test_return_is_bit_identical_alone_in_a_full_batch_in_another_slot_and_batch
 def test_a_part_full_block_convolves_its_live_rows_only_and_gets_the_same_bits(bundle):
     vae = bundle.vae.channels_last()
     h, w = bundle.preset.env.image_shape
-    assert vae.convs_batch_invariant((h, w), KERNEL_BATCH)  # true of oneDNN here; else no gather
+    if not vae.convs_batch_invariant((h, w), KERNEL_BATCH):
+        pytest.skip("this backend's convolutions depend on the batch size: blocks run whole")
     images = torch.randint(0, 256, (KERNEL_BATCH, h, w), dtype=torch.uint8,
                            generator=torch.Generator().manual_seed(3))
     with torch.inference_mode():

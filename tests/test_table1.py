@@ -44,6 +44,7 @@ def test_four_methods_tiny_budget_then_resume_and_evaluate_sb3(tiny_bundle_path,
                         train=False)
     assert [r["method"] for r in again] == ["dualm", "so", "ppo", "td3"]
     assert runs[2]["training"]["n_envs"] == 1
+    assert len({r["bundle_sha256"] for r in runs}) == 1 and runs[0]["eval_episodes"] == 2
     # The PPO model of the last budget scores through `dualm evaluate --sb3`.
     model = cfg.work / "sb3" / "ppo-seed0" / "model-8.zip"
     res = subprocess.run([sys.executable, "-m", "dualm.common.cli", "evaluate", "--sb3",
@@ -104,3 +105,25 @@ def test_stall_stop_truncates_by_the_engines_early_stop_rule():
     assert flags == [False, False, False, False, False, False, True]
     env.reset()
     assert not env.step(np.array([0.0]))[3]  # a reset starts the count again
+
+
+def test_sb3_runs_take_the_stall_rule_of_the_evolution_settings(tiny_bundle_path):
+    from dualm.common.bundle import load_bundle
+
+    preset = load_bundle(tiny_bundle_path).preset
+    plain = table1.Table1Config(bundle=str(tiny_bundle_path))
+    assert table1.evolution_settings(plain, preset).early_stop_steps == 100  # the preset's
+    told = table1.Table1Config(bundle=str(tiny_bundle_path),
+                               evolution_args=("--popsize", "4", "--early-stop-steps", "7"))
+    ev = table1.evolution_settings(told, preset)
+    assert (ev.early_stop_steps, ev.popsize) == (7, 4)
+
+
+def test_a_table_of_runs_from_two_bundles_is_refused(tmp_path):
+    held = {"held_out": {"mean": 1.0, "fell": 0.0}}
+    (tmp_path / "runs").mkdir()
+    for i, sha in enumerate(("aa" * 32, "bb" * 32)):
+        record = {"method": "dualm", "seed": i, "budgets": {"1500": held}, "bundle_sha256": sha}
+        (tmp_path / "runs" / f"dualm-seed{i}.json").write_text(json.dumps(record))
+    with pytest.raises(table1.InvalidInput, match="2 different bundles"):
+        table1.main(table1.Table1Config(bundle="unused", out=tmp_path), train=False)

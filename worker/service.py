@@ -7,9 +7,10 @@ Life of a worker:
 2. Join a run: ask ``dualm/<run>/info`` for the RunInfo, get the model bundle by its sha256 from
    the local cache (``~/.cache/dualm/bundles/<sha>.pt``) or from ``dualm/<run>/bundle/<sha>``
    (verified either way), build the rollout engine, declare ``dualm/<run>/workers/<id>``.
-3. Work: keep ``slots + prefetch`` tasks in hand (running or buffered) by asking the ``tasks``
-   queryable for what is missing, one query in flight at a time, answered asynchronously; the
-   rollout loop steps the engine and never waits on the network while it has episodes to run.
+3. Work: keep up to ``slots + prefetch`` tasks in hand (running or buffered) by asking the
+   ``tasks`` queryable for what is missing once the buffer has run dry, one query in flight at a
+   time, answered asynchronously; the rollout loop steps the engine and never waits on the
+   network while it has episodes to run.
    Finished episodes go back as one ResultBatch per engine step.
 4. Leave when the coordinator's token goes away (or its reply says the run is finished): drop
    everything in hand, undeclare the token, go back to 1 (or exit with ``--once``).
@@ -71,12 +72,12 @@ class WorkerConfig:
     slots: int = 8
     """Episodes run in lockstep (the engine's batch)."""
     prefetch: int | None = None
-    """Tasks kept buffered beyond the free slots, so a slot that frees is refilled at once
-    (default: half the slots, at least 1); the buffer is topped up once it has run dry, so a
-    request carries about this many tasks instead of one per finished episode (each request
-    costs the coordinator a reply). Used only while the coordinator's queue holds at least
-    ``slots`` tasks; near a generation's end a freed slot asks instead, so the last tasks go
-    to whichever worker is free."""
+    """Tasks kept buffered beyond the slots, so that slots that free are refilled without a
+    round trip (default: half the slots, at least 1). The buffer is topped up once it has run
+    dry, so a request carries about this many tasks instead of one per finished episode (each
+    request costs the coordinator a reply); a slot that frees during that one round trip waits
+    for it. Used only while the coordinator's queue holds at least ``slots`` tasks; near a
+    generation's end a freed slot asks instead, so the last tasks go to whichever worker is free."""
     run: str | None = None
     """Join only this run (default: any run whose coordinator is up)."""
     cache_dir: str = DEFAULT_CACHE
@@ -398,8 +399,10 @@ class _RunLoop:
         # tasks should go to whichever slot frees first, not wait in one worker's buffer.
         prefetch = cfg.prefetch_tasks if self.queued >= cfg.slots else 0
         want = cfg.slots + prefetch - len(self.buffer) - self.engine.live
-        if want <= 0 or (self.buffer and want < prefetch):
-            return  # the buffer still refills the slots that free: ask when it has run dry
+        if want <= 0 or self.buffer:
+            # Slots are filled before this runs, so tasks still buffered mean every slot is
+            # busy: ask once the buffer has run dry, for a whole buffer's worth at once.
+            return
         held = len(self.buffer) + self.engine.live
         req = TaskRequest(run=self.keys.run, worker_id=self.w.worker_id, max_tasks=want, held=held)
         self.in_flight = True
