@@ -83,15 +83,17 @@ def main() -> None:
     wall = episodes = steps = 0
     next_eval = 0
     while True:
-        if episodes >= next_eval:
+        stop = episodes >= a.budget_episodes or wall >= a.time_budget
+        if episodes >= next_eval or (stop and episodes > next_eval - a.eval_every):
+            # (also where the run stops between two scores: its final mean is scored)
             row = {"type": "eval", "episodes": episodes, "generation": evo.generation,
                    "steps": steps, "wall": round(wall, 1), **held_out(scorer, evo.mean, a.eval_episodes)}
             np.save(out.with_name(f"{out.stem}_mean_{episodes}.npy"), evo.mean)
             with out.open("a") as f:
                 f.write(json.dumps(row) + "\n")
             print(json.dumps(row), flush=True)
-            next_eval += a.eval_every
-        if episodes >= a.budget_episodes or wall >= a.time_budget:
+            next_eval = max(next_eval, episodes) // a.eval_every * a.eval_every + a.eval_every
+        if stop:
             break
         t0 = time.perf_counter()
         gen = Generation(evo.generation, ev, evo.ask(), evo.mean)
