@@ -10,7 +10,8 @@ The same computation as `dualm up` with those flags (the service's own ``Evoluti
 ``Generation`` and ``RolloutEngine``; the distributed run equals the in-process one bit for bit,
 ``tests/test_service.py``), without the processes: two settings can be compared side by side on
 a 2-core machine, one per core. Every ``--eval-every`` training episodes the CMA mean is scored on
-``--eval-episodes`` full held-out episodes (`dualm evaluate`'s seeds and rules) and a line is
+``--eval-episodes`` full held-out episodes (`dualm evaluate`'s rules, on the validation terrains
+by default, ``--terrains test`` for its test terrains as rounds 1-3 were) and a line is
 appended to ``--out``; the mean is saved beside it (``<out>_mean_<episodes>.npy``). Wall-clock
 counts training only (the scoring is not part of the learning budget).
 """
@@ -29,7 +30,7 @@ from dualm.common.bundle import load_bundle
 from dualm.common.config import load_preset
 from dualm.common.options import add_flags, given
 from dualm.common.policy import fan_in_scales, policy_shape
-from dualm.common.seeds import held_out_seeds
+from dualm.common.seeds import held_out_seeds, validation_seeds
 from dualm.common.wire import Result
 from dualm.coordinator.command import RUN_FLAGS
 from dualm.coordinator.evolution import Evolution
@@ -37,8 +38,9 @@ from dualm.coordinator.generation import Generation
 from dualm.worker.engine import EpisodeTask, RolloutEngine
 
 
-def held_out(engine: RolloutEngine, mean: np.ndarray, n: int) -> dict:
-    seeds = held_out_seeds(n)
+def held_out(engine: RolloutEngine, mean: np.ndarray, n: int, terrains: str = "test") -> dict:
+    """Full episodes of ``mean`` on the first ``n`` test (or validation) terrains."""
+    seeds = held_out_seeds(n) if terrains == "test" else validation_seeds(n)
     res = engine.run([EpisodeTask(i, mean.astype(np.float32), s, full=True)
                       for i, s in enumerate(seeds)])
     r = np.array([x.episode_return for x in res])
@@ -63,6 +65,10 @@ def main() -> None:
     ap.add_argument("--time-budget", type=float, default=2700.0, help="training wall seconds")
     ap.add_argument("--eval-every", type=int, default=1500)
     ap.add_argument("--eval-episodes", type=int, default=32)
+    ap.add_argument("--terrains", choices=("test", "validation"), default="validation",
+                    help="score on the validation stream (default: choosing a setting then does "
+                         "not look at the terrains results are reported on) or on the test "
+                         "terrains `dualm evaluate` uses (rounds 1-3 of the study)")
     a = ap.parse_args()
 
     bundle = load_bundle(a.bundle)
@@ -78,7 +84,8 @@ def main() -> None:
                           max_episode_steps=ev.max_episode_steps or None)
     scorer = RolloutEngine(bundle, policy, slots=a.slots)
     out = Path(a.out)
-    out.write_text(json.dumps({"type": "config", "bundle": a.bundle, "policy": policy.__dict__,
+    out.write_text(json.dumps({"type": "config", "bundle": a.bundle, "terrains": a.terrains,
+                               "policy": policy.__dict__,
                                "evolution": ev.__dict__}) + "\n")
     wall = episodes = steps = 0
     next_eval = 0
@@ -87,7 +94,7 @@ def main() -> None:
         if episodes >= next_eval or (stop and episodes > next_eval - a.eval_every):
             # (also where the run stops between two scores: its final mean is scored)
             row = {"type": "eval", "episodes": episodes, "generation": evo.generation,
-                   "steps": steps, "wall": round(wall, 1), **held_out(scorer, evo.mean, a.eval_episodes)}
+                   "steps": steps, "wall": round(wall, 1), **held_out(scorer, evo.mean, a.eval_episodes, a.terrains)}
             np.save(out.with_name(f"{out.stem}_mean_{episodes}.npy"), evo.mean)
             with out.open("a") as f:
                 f.write(json.dumps(row) + "\n")
