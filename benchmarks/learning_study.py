@@ -88,18 +88,19 @@ def main() -> None:
                                "policy": policy.__dict__,
                                "evolution": ev.__dict__}) + "\n")
     wall = episodes = steps = 0
-    next_eval = 0
+    next_eval, scored = 0, -1
     while True:
         stop = episodes >= a.budget_episodes or wall >= a.time_budget
-        if episodes >= next_eval or (stop and episodes > next_eval - a.eval_every):
-            # (also where the run stops between two scores: its final mean is scored)
+        if episodes >= next_eval or (stop and episodes != scored):  # the final mean is scored too
             row = {"type": "eval", "episodes": episodes, "generation": evo.generation,
                    "steps": steps, "wall": round(wall, 1), **held_out(scorer, evo.mean, a.eval_episodes, a.terrains)}
             np.save(out.with_name(f"{out.stem}_mean_{episodes}.npy"), evo.mean)
             with out.open("a") as f:
                 f.write(json.dumps(row) + "\n")
             print(json.dumps(row), flush=True)
-            next_eval = max(next_eval, episodes) // a.eval_every * a.eval_every + a.eval_every
+            if episodes >= next_eval:
+                next_eval += a.eval_every
+            scored = episodes
         if stop:
             break
         t0 = time.perf_counter()

@@ -92,28 +92,23 @@ class VAE(nn.Module):
         mu, logvar = self.enc_head(self._features(images_uint8)).chunk(2, dim=1)
         return mu, logvar
 
-    def encode_mean(self, images_uint8: Tensor) -> Tensor:
+    def encode_mean(self, images_uint8: Tensor, live: list[int] | None = None) -> Tensor:
         """[B, H, W] uint8 -> mu [B, N_z]: z_t as the policy and observation model see it.
 
         The rollout engine calls this batched under ``torch.inference_mode``; only the mu half of
-        the head is computed.
+        the head is computed. ``live``: the rows that matter in a block whose other rows are
+        idle -- the convolutions then run on those rows only and the head on the whole block
+        (its shape fixed, like every network call of the engine; idle rows get the bias). A
+        live row's z is then bit-identical only where :meth:`convs_batch_invariant` holds.
         """
+        if live is None:
+            features = self._features(images_uint8)
+        else:
+            gathered = self._features(images_uint8[live])
+            features = gathered.new_zeros((images_uint8.shape[0], gathered.shape[1]))
+            features[live] = gathered
         w, b = self.enc_head.weight[: self.n_z], self.enc_head.bias[: self.n_z]
-        return F.linear(self._features(images_uint8), w, b)
-
-    def encode_mean_of(self, images_uint8: Tensor, live: list[int]) -> Tensor:
-        """:meth:`encode_mean` of a block whose rows outside ``live`` are idle: the convolutions
-        run on the live rows only, the head on the whole block (its shape fixed, like every
-        network call of the rollout engine); idle rows get the head's bias.
-
-        A live row's z is bit-identical to :meth:`encode_mean`'s only where the convolutions
-        are batch-invariant: check :meth:`convs_batch_invariant` first.
-        """
-        features = self._features(images_uint8[live])
-        block = features.new_zeros((images_uint8.shape[0], features.shape[1]))
-        block[live] = features
-        w, b = self.enc_head.weight[: self.n_z], self.enc_head.bias[: self.n_z]
-        return F.linear(block, w, b)
+        return F.linear(features, w, b)
 
     def convs_batch_invariant(self, image_shape: tuple[int, int], block: int, trials: int = 2) -> bool:
         """Whether every row of the convolutions' output is bit for bit the same at every batch

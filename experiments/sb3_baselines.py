@@ -31,6 +31,7 @@ from torch import nn
 
 from dualm.common.config import Preset
 from dualm.common.device import resolve_device
+from dualm.common.env import DualMWalker, make_env
 from dualm.common.errors import InvalidInput, MissingFile
 from dualm.common.vae import _padding, stage_sizes
 from dualm.worker.engine import PROGRESS_EPS
@@ -133,8 +134,6 @@ def make_vec_env(cfg: BaselineConfig):
     from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    from dualm.common.env import DualMWalker
-
     env_cfg = cfg.preset.env
     kwargs = {"image_shape": env_cfg.image_shape, "terrain": env_cfg.terrain,
               "stumps": env_cfg.stumps,
@@ -150,8 +149,6 @@ def make_vec_env(cfg: BaselineConfig):
 
 
 def _stall_stopped(steps: int, **env_kwargs) -> gym.Env:
-    from dualm.common.env import DualMWalker
-
     return StallStop(DualMWalker(**env_kwargs), steps)
 
 
@@ -238,8 +235,6 @@ def load(path: str | Path, method: str, device: str = "cpu"):
 def held_out_episodes(model, env_cfg, seeds) -> list[dict]:
     """Full episodes of the deterministic SB3 policy on ``seeds``, in the shape of
     ``worker.evaluate``'s episode records."""
-    from dualm.common.env import make_env
-
     env = make_env(env_cfg)
     out = []
     for seed in seeds:

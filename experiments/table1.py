@@ -109,11 +109,9 @@ def evolution_settings(cfg: Table1Config, preset):
     return replace(load_preset(preset.name).evolution, **given(args, RUN_FLAGS).get("evolution", {}))
 
 
-def _provenance(cfg: Table1Config, preset) -> dict:
-    from dualm.common.bundle import load_bundle
-
-    return {"bundle_sha256": load_bundle(cfg.bundle).sha256, "eval_episodes": cfg.eval_episodes,
-            "preset": preset.name}
+def _provenance(cfg: Table1Config, bundle) -> dict:
+    return {"bundle_sha256": bundle.sha256, "eval_episodes": cfg.eval_episodes,
+            "preset": bundle.preset.name}
 
 
 # ----------------------------------------------------------------------------- CMA-ES methods
@@ -124,14 +122,15 @@ def _evolution_run(cfg: Table1Config, method: str, seed: int) -> dict:
     from dualm.coordinator.plot import held_out_curve, read_history
     from dualm.worker import evaluate
 
-    preset = load_bundle(cfg.bundle).preset
+    bundle = load_bundle(cfg.bundle)
+    preset = bundle.preset
     ev = evolution_settings(cfg, preset)
     per_generation = ev.popsize * ev.episodes
     run = f"{method}-seed{seed}"
     runs_dir = cfg.work / "evolution"
     every = max(1, round(cfg.curve_every / per_generation))
     record: dict[str, Any] = {"method": method, "seed": seed, "budgets": {}, "wall_s": 0.0,
-                              **_provenance(cfg, preset)}
+                              **_provenance(cfg, bundle)}
     for budget in cfg.budgets:
         generations = math.ceil(budget / per_generation)
         resume = (runs_dir / run / "checkpoints").is_dir()
@@ -172,7 +171,8 @@ def _sb3_run(cfg: Table1Config, method: str, seed: int) -> dict:
     from dualm.common.bundle import load_bundle
     from dualm.experiments import sb3_baselines as sb
 
-    preset = load_bundle(cfg.bundle).preset
+    bundle = load_bundle(cfg.bundle)
+    preset = bundle.preset
     base = sb.BaselineConfig(method, preset, seed=seed, n_envs=cfg.workers, device=cfg.device,
                              max_episode_steps=cfg.max_episode_steps,
                              early_stop_steps=evolution_settings(cfg, preset).early_stop_steps)
@@ -189,7 +189,7 @@ def _sb3_run(cfg: Table1Config, method: str, seed: int) -> dict:
             model = _sb3_leg(cfg, base, work, state, mark, model, bar)
     curve = state["curve"]
     return {"method": method, "seed": seed, "budgets": state["budgets"], "wall_s": state["wall_s"],
-            **_provenance(cfg, preset),
+            **_provenance(cfg, bundle),
             "training": {"n_envs": base.n_envs, "early_stop_steps": base.early_stop_steps,
                          "max_episode_steps": base.max_episode_steps},
             "curve": {"episodes": [c["episodes"] for c in curve],

@@ -61,7 +61,7 @@ def test_a_part_full_block_convolves_its_live_rows_only_and_gets_the_same_bits(b
     with torch.inference_mode():
         whole = vae.encode_mean(images)
         for live in ([0], [5], [1, 2, 7], list(range(KERNEL_BATCH - 1))):
-            assert torch.equal(vae.encode_mean_of(images, live)[live], whole[live]), live
+            assert torch.equal(vae.encode_mean(images, live)[live], whole[live]), live
     # The same episodes with the gather turned off (every block computed whole): same returns.
     params = candidates(bundle, 3, seed=4)
     tasks = [EpisodeTask(i, params[i], seed=20 + i) for i in range(3)]

@@ -211,11 +211,10 @@ class RolloutEngine:
             live = [r - start for r in block if self._slots[r] is not None]
             if live:
                 actions = self._act(slice(start, start + KERNEL_BATCH), live)
-                for r in block:
-                    if self._slots[r] is not None:
-                        result = self._env_step(r, actions[r - start])
-                        if result is not None:
-                            finished.append(result)
+                for i in live:
+                    result = self._env_step(start + i, actions[i])
+                    if result is not None:
+                        finished.append(result)
         return finished
 
     def _act(self, rows: slice, live: list[int]) -> np.ndarray:
@@ -224,10 +223,8 @@ class RolloutEngine:
         b = self.bundle
         with torch.inference_mode():
             s = self._state_t[rows]
-            if self._gather and len(live) < KERNEL_BATCH:
-                z = b.vae.encode_mean_of(self._image_t[rows], live)
-            else:
-                z = b.vae.encode_mean(self._image_t[rows])
+            gather = self._gather and len(live) < KERNEL_BATCH
+            z = b.vae.encode_mean(self._image_t[rows], live if gather else None)
             if self.shape.uses_hidden_states:
                 x = torch.cat([s, z, self._h_sm[rows], self._h_om[rows]], dim=1)
             else:
