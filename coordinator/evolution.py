@@ -74,6 +74,12 @@ class GenerationStats:
     """Candidates whose mean return was not finite (ranked worst)."""
 
 
+_SCRATCH: dict[str, Any] = {"ary": [], "pop_sorted": None, "_tell2_args": {}}
+"""pycma attributes written by one tell() and not read by the next ask()/tell() (pycma 4.x sets
+``ary = []`` at the next ask; ``pop_sorted`` is read only by integer centring and surrogate
+models, and ``_tell2_args`` never), with the value a checkpoint stores for each."""
+
+
 class Evolution:
     """CMA-ES ask/tell over ``n_params`` policy parameters; no I/O, no clocks.
 
@@ -175,16 +181,24 @@ class Evolution:
         """
         if self._asked is not None:
             raise RuntimeError("state is taken between tell() and the next ask()")
-        return pickle.dumps(
-            {
-                "es": self._es,
-                "generation": self.generation,
-                "best_return": self.best_return,
-                "best_params": self.best_params,
-                "best_generation": self.best_generation,
-            },
-            protocol=pickle.HIGHEST_PROTOCOL,
-        )
+        es = self._es.__dict__
+        # The last iteration's scratch arrays (three popsize x n copies of the population: 90% of
+        # a sep-CMA state) are not read again: the next ask() starts from empty ones.
+        scratch = {k: es[k] for k in _SCRATCH if k in es}
+        es.update(_SCRATCH)
+        try:
+            return pickle.dumps(
+                {
+                    "es": self._es,
+                    "generation": self.generation,
+                    "best_return": self.best_return,
+                    "best_params": self.best_params,
+                    "best_generation": self.best_generation,
+                },
+                protocol=pickle.HIGHEST_PROTOCOL,
+            )
+        finally:
+            es.update(scratch)
 
     @classmethod
     def from_state_bytes(cls, data: bytes, n_params: int, cfg: EvolutionConfig) -> Evolution:

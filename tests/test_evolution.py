@@ -75,11 +75,14 @@ def test_cma_improves_and_is_independent_of_global_rng(cma):
     assert float(((a.mean - 0.3) ** 2).sum()) < 1.0
 
 
-def test_state_bytes_resume_is_bit_exact():
-    cfg = EvolutionConfig(popsize=6, sigma0=0.1, episodes=1, generations=10, seed=9)
+@pytest.mark.parametrize("cma,mirrored", [("sep", False), ("full", False), ("sep", True)])
+def test_state_bytes_resume_is_bit_exact(cma, mirrored):
+    cfg = EvolutionConfig(popsize=6, sigma0=0.1, episodes=1, generations=10, seed=9, cma=cma,
+                          mirrored=mirrored)
     straight = Evolution(N, cfg)
     stopped = Evolution(N, cfg)
     for g in range(10):
+        straight.state_bytes()  # a snapshot leaves the live strategy as it was
         if g == 4:
             stopped = Evolution.from_state_bytes(stopped.state_bytes(), N, cfg)
         for evo in (straight, stopped):
@@ -88,6 +91,16 @@ def test_state_bytes_resume_is_bit_exact():
     assert np.array_equal(straight.best_params, stopped.best_params)
     with pytest.raises(ValueError):
         Evolution.from_state_bytes(straight.state_bytes(), N + 1, cfg)
+
+
+def test_state_bytes_leave_out_the_last_population():
+    """A sep-CMA checkpoint holds the strategy, not three copies of the last population."""
+    n, cfg = 3044, EvolutionConfig(popsize=64, episodes=1, cma="sep", seed=1)
+    evo = Evolution(n, cfg)
+    evo.ask()
+    evo.tell(np.zeros((64, 1)))
+    population_bytes = 64 * n * 8
+    assert len(evo.state_bytes()) < population_bytes / 2
 
 
 def test_nan_candidates_rank_last_and_stats_ignore_them():
