@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -58,7 +59,7 @@ def _window(t0: float, s0: list, t1: float, s1: list, evals: int, steps: int) ->
 
 
 def fleet(bundle: Path, workdir: Path, n_workers: int, evo: EvolutionConfig, max_steps: int,
-          slots: int, max_copies: int) -> dict:
+          slots: int, max_copies: int, worker_args: tuple[str, ...] = ()) -> dict:
     from dualm.coordinator.dispatch import DispatchConfig
 
     endpoint = loopback_endpoint(free_port())
@@ -69,7 +70,7 @@ def fleet(bundle: Path, workdir: Path, n_workers: int, evo: EvolutionConfig, max
         with open(workdir / f"{run}-w{i}.log", "wb") as f:
             workers.append(subprocess.Popen(
                 [*CLI, "worker", "--connect", endpoint, "--once", "--slots", str(slots),
-                 "--cache-dir", str(workdir / "cache"), "--log-level", "WARNING"],
+                 "--cache-dir", str(workdir / "cache"), "--log-level", "WARNING", *worker_args],
                 stdout=f, stderr=subprocess.STDOUT))
     try:
         cfg = CoordinatorConfig(
@@ -196,10 +197,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="rounds of (1 worker, 2 workers, Pool), interleaved; best of each kept "
                          "(the machine is shared: the best round is the least disturbed)")
     ap.add_argument("--skip-pool", action="store_true")
+    ap.add_argument("--variant", action="append", default=[], metavar="ARGS",
+                    help="also run the 2-worker fleet with these extra worker options (e.g. "
+                    "'--prefetch 4 --result-hold 0'), interleaved in every round")
     args = ap.parse_args(argv)
     evo = replace(EvolutionConfig(), popsize=args.popsize, episodes=args.episodes,
                   generations=args.generations, sigma0=0.1, cma="sep", seed=1)
     names = ["fleet, 1 worker", "fleet, 2 workers", "multiprocessing.Pool(2) + evaluate"]
+    variants = {f"fleet, 2 workers, {v}": tuple(shlex.split(v)) for v in args.variant}
+    rows = (names if not args.skip_pool else names[:2]) + list(variants)
     best: dict[tuple[str, str], dict] = {}
     means = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -214,14 +220,15 @@ def main(argv: list[str] | None = None) -> int:
               f"{args.slots} slots/worker, {evo.generations} generations "
               f"(the first ones, until all workers are in, untimed)")
         for rnd in range(args.repeat):
-            for name in names if not args.skip_pool else names[:2]:
+            for name in rows:
                 cap = parallel_capacity()
                 if name == names[2]:
                     r = pool(bundle, 2, evo, args.max_episode_steps, args.slots, skip=2)
                 else:
                     n = 1 if name == names[0] else 2
-                    r = fleet(bundle, work / f"r{rnd}", n, evo, args.max_episode_steps,
-                              args.slots, args.max_copies)
+                    r = fleet(bundle, work / f"r{rnd}" / str(rows.index(name)), n, evo,
+                              args.max_episode_steps,
+                              args.slots, args.max_copies, variants.get(name, ()))
                 r["capacity"] = cap
                 means.append(r["mean"])
                 print(f"  round {rnd}: {name:<36} {r['evals_per_s']:7.2f} eval/s, uncontended "
@@ -233,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     print("best of rounds; 'uncontended' = with the compute processes' CPU waiting removed")
     print(f"{'':<36} {'eval/s':>8} {'steps/s':>9} {'busy':>6} {'waited':>7} {'coord':>7} "
           f"{'uncont.':>8}")
-    for name in names if not args.skip_pool else names[:2]:
+    for name in rows:
         r = best[(name, "evals_per_s")]
         u = best[(name, "uncontended_evals_per_s")]
         ovh = f"{100 * r['overhead_share']:.2f}%" if "overhead_share" in r else "-"
@@ -254,6 +261,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fleet (2 workers) vs Pool(2): {ratio(names[1], names[2], 'evals_per_s'):.3f}x "
               f"wall-clock, {ratio(names[1], names[2], 'uncontended_evals_per_s'):.3f}x "
               f"uncontended (target >= 0.97x)")
+    for name in variants:
+        print(f"{name} vs default: {ratio(name, names[1], 'evals_per_s'):.3f}x wall-clock, "
+              f"{ratio(name, names[1], 'uncontended_evals_per_s'):.3f}x uncontended")
     same = all(np.array_equal(means[0], m) for m in means)
     print(f"final CMA means identical across all runs: {same}")
     return 0 if same else 1

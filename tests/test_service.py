@@ -202,6 +202,30 @@ def test_one_worker_gives_the_same_final_mean(tiny_bundle_path, tmp_path, procs,
     assert np.array_equal(out.mean, reference_means[2])
 
 
+def test_results_go_out_together_while_the_queue_is_long(tiny_bundle_path, tmp_path, procs):
+    """32 tasks a generation for one 4-slot worker: most of each generation is spent with a long
+    queue, where finished results wait for the next task request instead of one message per
+    episode; every task is still evaluated exactly once."""
+    endpoint = loopback_endpoint(free_port())
+    procs.worker(endpoint, tmp_path / "cache", "batcher", "--once")
+    go = threading.Event()
+    cfg = coord_cfg(tiny_bundle_path, "hold", tmp_path, endpoint, popsize=16, episodes=2,
+                    generations=2, sigma0=1.0)
+    # Long enough episodes that they end at different steps (falls, the stall rule).
+    ct = CoordinatorThread(replace(cfg, max_episode_steps=400), wait_workers=1, hold=go)
+    assert ct.ready.wait(60)
+    batches: list[int] = []
+    sub = ct.coord.session.declare_subscriber(ct.coord.keys.results, lambda x: batches.append(
+        len(wire.decode(x.payload.to_bytes(), "result_batch", "hold").results)))
+    go.set()
+    out = ct.result()
+    sub.undeclare()
+    st = ct.coord.dispatcher.stats
+    assert out.generation == 2 and st.completed == 64 == sum(batches)
+    assert st.duplicates == 0 and st.reissued == 0
+    assert len(batches) < 64 * 0.75, batches  # one message per episode without the hold
+
+
 def test_kill_9_of_a_worker_mid_generation_loses_nothing(
         tiny_bundle_path, tmp_path, procs, reference_means):
     endpoint = loopback_endpoint(free_port())

@@ -11,7 +11,8 @@ Life of a worker:
    ``tasks`` queryable for what is missing once the buffer has run dry, one query in flight at a
    time, answered asynchronously; the rollout loop steps the engine and never waits on the
    network while it has episodes to run.
-   Finished episodes go back as one ResultBatch per engine step.
+   Finished episodes go back in ResultBatches, held back and sent together while the
+   coordinator's queue is long (see ``WorkerConfig.result_hold_s``).
 4. Leave when the coordinator's token goes away (or its reply says the run is finished): drop
    everything in hand, undeclare the token, go back to 1 (or exit with ``--once``).
 
@@ -86,6 +87,13 @@ class WorkerConfig:
     """Exit after the first run joined ends, instead of waiting for the next coordinator."""
     worker_id: str | None = None
     """Liveliness id (default: host-pid-random)."""
+    result_hold_s: float = 0.5
+    """Longest a finished episode's result is held back to go out with others. Results are sent
+    at once near a generation's end (the coordinator's queue shorter than the slots), before
+    every task request, and when no task of their generation is left in hand, so holding them
+    never delays a generation's close; while the queue is long it turns ~one message per
+    episode into ~one per task request, each of which costs the coordinator a decode and a
+    dispatch update."""
     query_timeout: float = 30.0
     """Seconds a task query may wait for its reply (the coordinator answers within its park
     time, 5 s by default)."""
@@ -97,6 +105,8 @@ class WorkerConfig:
             raise InvalidInput(f"--slots must be at least 1, got {self.slots}")
         if self.prefetch is not None and self.prefetch < 0:
             raise InvalidInput(f"--prefetch must be >= 0, got {self.prefetch}")
+        if not self.result_hold_s >= 0:
+            raise InvalidInput(f"--result-hold must be >= 0 seconds, got {self.result_hold_s}")
 
     @property
     def prefetch_tasks(self) -> int:
@@ -290,6 +300,9 @@ class _RunLoop:
         self.retry_at = 0.0
         self.backoff = 0.1
         self.queued = 0  # the coordinator's queue length, as of the last reply
+        self.held: list[Result] = []
+        """Finished results not sent yet, and when the oldest of them finished."""
+        self.held_since = 0.0
         self.publisher = worker.session.declare_publisher(
             keys.results, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
 
@@ -322,9 +335,15 @@ class _RunLoop:
                 self._fill_slots()
                 self._maybe_request()
                 if self.engine.live:
-                    self._send(self.engine.step())
+                    self._collect(self.engine.step())
+                if self.held and self._flush_due():
+                    self._flush()
         finally:
-            self.publisher.undeclare()
+            try:
+                if self.held:  # a worker asked to stop still hands in what it finished
+                    self._flush()
+            finally:
+                self.publisher.undeclare()
 
     def _drain(self, block: bool) -> None:
         while True:
@@ -412,23 +431,37 @@ class _RunLoop:
             payload=encode(req), timeout=self.w.cfg.query_timeout,
         )
 
-    def _send(self, finished: list) -> None:
+    def _collect(self, finished: list) -> None:
         if not finished:
             return
-        results = tuple(
+        if not self.held:
+            self.held_since = time.monotonic()
+        self.held.extend(
             Result(*r.task_id, episode_return=r.episode_return, steps=r.steps, fell=r.fell,
                    distance=r.max_x - r.start_x, token=self.tokens.pop(r.task_id, 0))
-            for r in finished
-            if r.task_id[0] >= self.generation  # older generations are closed already
-        )
+            for r in finished)
         self.w.completed += len(finished)
         if len(self.tokens) > 4 * (self.engine.live + len(self.buffer)) + 64:
             held = set(self.engine.running) | {t.key for t in self.buffer}
             self.tokens = {k: v for k, v in self.tokens.items() if k in held}  # cancelled tasks
+
+    def _flush_due(self) -> bool:
+        """Whether the held results must go now (see ``WorkerConfig.result_hold_s``)."""
+        if self.queued < self.w.cfg.slots:
+            return True  # a generation's tail: any result may be the one it waits for
+        if time.monotonic() - self.held_since >= self.w.cfg.result_hold_s:
+            return True
+        newest = max(r.generation for r in self.held)
+        in_hand = any(k[0] <= newest for k in self.engine.running) or any(
+            t.generation <= newest for t in self.buffer)
+        return not in_hand  # nothing left here that their generation's close waits on anyway
+
+    def _flush(self) -> None:
+        results = tuple(r for r in self.held if r.generation >= self.generation)
+        self.held = []  # results of closed generations would only be counted stale
         if results:
             self.publisher.put(encode(ResultBatch(self.keys.run, self.w.worker_id, results,
                                                   coordinator_id=self.info.coordinator_id)))
-
 
 def main(cfg: WorkerConfig, session: zenoh.Session | None = None,
          on_ready: Any = None) -> int:
@@ -456,6 +489,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--slots", type=int, default=8, help="episodes run in lockstep")
     parser.add_argument("--prefetch", type=int, default=None,
                         help="tasks buffered beyond the free slots, topped up once used (default slots/2, while the queue is long)")
+    parser.add_argument("--result-hold", type=float, default=0.5,
+                        help="seconds a finished result may wait to go out with others while the "
+                        "coordinator's queue is long (sent at once near a generation's end)")
     parser.add_argument("--run", default=None, help="join only this run")
     parser.add_argument("--cache-dir", default=DEFAULT_CACHE, help="bundle cache directory")
     parser.add_argument("--once", action="store_true", help="exit when the first run joined ends")
@@ -473,7 +509,7 @@ def run(args: argparse.Namespace) -> int:
         check_worker_id(args.id)
     cfg = WorkerConfig(
         zenoh=for_endpoints(args.listen, args.connect, args.zenoh_config),
-        slots=args.slots, prefetch=args.prefetch, run=args.run, cache_dir=args.cache_dir,
+        slots=args.slots, prefetch=args.prefetch, result_hold_s=args.result_hold, run=args.run, cache_dir=args.cache_dir,
         once=args.once, worker_id=args.id,
     )
     return main(cfg)
