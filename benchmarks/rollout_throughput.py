@@ -67,21 +67,22 @@ def closed_loop(bundle, slots: int, steps: int, long: bool = False) -> tuple[flo
 STAND = np.array([3.0, 0.0, -3.0, 0.0], np.float32)
 """Output bias of a policy that holds the walker up (actions near [1, 0, -1, 0])."""
 
-def _groups() -> dict[str, tuple[str, int | None, str]]:
-    """Label -> (file, first line or None, function): non-nested functions whose cumulative time
-    is one component of the closed loop. The walker's own step (physics) and the env's step share
+def _groups() -> dict[str, list[tuple[str, int | None, str]]]:
+    """Label -> [(file, first line or None, function)]: non-nested functions whose cumulative
+    times sum to one component of the closed loop. The walker's own step (physics) and the env's step share
     a name, so the physics one is told apart by its code's first line."""
     from dualm.common import env as env_module
 
     physics = env_module._CourseWalker.step.__code__
     return {
-        "physics (Box2D world step + motor/state code)": ("env.py", physics.co_firstlineno, "step"),
-        "course build (per reset)": ("env.py", None, "_generate_terrain"),
-        "terrain strip drawing (per new course)": ("env.py", None, "_draw_terrain"),
-        "render (slice strip + draw walker)": ("env.py", None, "_frame"),
-        "VAE encoder": ("vae.py", None, "encode_mean"),
-        "LSTM steps (both models)": ("dual_models.py", None, "advance"),
-        "policy (batched matmul)": ("policy.py", None, "forward"),
+        "physics (Box2D world step + motor/state code)": [("env.py", physics.co_firstlineno, "step")],
+        "course build (per reset)": [("env.py", None, "_generate_terrain")],
+        "terrain strip drawing (per new course)": [("env.py", None, "_draw_terrain")],
+        "render (slice strip + draw walker)": [("env.py", None, "_frame")],
+        # the engine calls the two halves of encode_mean itself (the convolutions for all slots)
+        "VAE encoder": [("vae.py", None, "conv_features"), ("vae.py", None, "mean_head")],
+        "LSTM steps (both models)": [("dual_models.py", None, "advance")],
+        "policy (batched matmul)": [("policy.py", None, "forward")],
     }
 
 
@@ -98,7 +99,7 @@ def time_split(bundle, slots: int, steps: int) -> dict[str, float]:
         return sum(v[3] for (path, ln, fn), v in stats.items()
                    if path.endswith(file) and fn == name and line in (None, ln))
 
-    shares = {label: cumtime(*where) / total for label, where in _groups().items()}
+    shares = {label: sum(cumtime(*w) for w in where) / total for label, where in _groups().items()}
     shares["overhead (engine, env wrapper, copies)"] = 1.0 - sum(shares.values())
     return shares
 

@@ -101,12 +101,20 @@ class VAE(nn.Module):
         (its shape fixed, like every network call of the engine; idle rows get the bias). A
         live row's z is then bit-identical only where :meth:`convs_batch_invariant` holds.
         """
+        return self.mean_head(self.conv_features(images_uint8, live))
+
+    def conv_features(self, images_uint8: Tensor, live: list[int] | None = None) -> Tensor:
+        """[B, H, W] uint8 -> [B, C*h*w]: the convolutions of :meth:`encode_mean`, computed for the
+        ``live`` rows only when given (the others are zeros)."""
         if live is None:
-            features = self._features(images_uint8)
-        else:
-            gathered = self._features(images_uint8[live])
-            features = gathered.new_zeros((images_uint8.shape[0], gathered.shape[1]))
-            features[live] = gathered
+            return self._features(images_uint8)
+        gathered = self._features(images_uint8[live])
+        features = gathered.new_zeros((images_uint8.shape[0], gathered.shape[1]))
+        features[live] = gathered
+        return features
+
+    def mean_head(self, features: Tensor) -> Tensor:
+        """[B, C*h*w] -> mu [B, N_z]: the mu half of the encoder's head."""
         w, b = self.enc_head.weight[: self.n_z], self.enc_head.bias[: self.n_z]
         return F.linear(features, w, b)
 

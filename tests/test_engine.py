@@ -72,6 +72,20 @@ def test_a_part_full_block_convolves_its_live_rows_only_and_gets_the_same_bits(b
         [r.episode_return for r in whole_blocks.run(tasks)]
 
 
+def test_all_slots_convolved_in_one_call_give_the_blocks_bits(bundle):
+    """With 20 slots (blocks of 8, 8 and a part-full 4) the step convolves every live image in
+    one call; turned off, each block convolves its own: the same returns, bit for bit."""
+    params = candidates(bundle, 20, seed=6)
+    tasks = [EpisodeTask(i, params[i], seed=40 + i) for i in range(20)]
+    at_once = RolloutEngine(bundle, slots=20, max_episode_steps=STEPS)
+    if not at_once._convs_at_once:
+        pytest.skip("this backend's convolutions depend on the batch size: blocks run whole")
+    per_block = RolloutEngine(bundle, slots=20, max_episode_steps=STEPS)
+    per_block._convs_at_once = False
+    assert [r.episode_return for r in at_once.run(tasks)] == \
+        [r.episode_return for r in per_block.run(tasks)]
+
+
 def test_evaluate_is_independent_of_slot_count_and_order(bundle):
     params = candidates(bundle, 5, seed=2)
     seeds = [11, 12]

@@ -144,6 +144,11 @@ class RolloutEngine:
         # A block with idle rows (one episode alone, a generation's tail) convolves only its live
         # images where that gives the same bits; the encoder is most of a block's network time.
         self._gather = bundle.vae.convs_batch_invariant(env_cfg.image_shape, KERNEL_BATCH)
+        # Where the convolutions give every image the same bits at any batch size up to the slot
+        # count, all live images of a step go through them in one call (a quarter less time per
+        # image at 32 than at 8); the head, policy and LSTMs keep their fixed blocks.
+        self._convs_at_once = slots > KERNEL_BATCH and self._gather and \
+            bundle.vae.convs_batch_invariant(env_cfg.image_shape, slots)
 
     # --------------------------------------------------------------------------------- queries
     @property
@@ -206,25 +211,35 @@ class RolloutEngine:
     def step(self) -> list[EpisodeResult]:
         """Advance every live episode by one environment step; return the episodes that ended."""
         finished: list[EpisodeResult] = []
+        features = None
+        if self._convs_at_once:
+            live_rows = [r for r, s in enumerate(self._slots) if s is not None]
+            with torch.inference_mode():
+                whole = len(live_rows) == len(self._image)
+                features = self.bundle.vae.conv_features(self._image_t, None if whole else live_rows)
         for start in range(0, len(self._slots), KERNEL_BATCH):
             block = range(start, min(start + KERNEL_BATCH, len(self._slots)))
             live = [r - start for r in block if self._slots[r] is not None]
             if live:
-                actions = self._act(slice(start, start + KERNEL_BATCH), live)
+                rows = slice(start, start + KERNEL_BATCH)
+                actions = self._act(rows, live, None if features is None else features[rows])
                 for i in live:
                     result = self._env_step(start + i, actions[i])
                     if result is not None:
                         finished.append(result)
         return finished
 
-    def _act(self, rows: slice, live: list[int]) -> np.ndarray:
+    def _act(self, rows: slice, live: list[int], features: torch.Tensor | None) -> np.ndarray:
         """Networks for one block of KERNEL_BATCH rows (``live``: the busy ones, block-relative):
-        encoder, policy, both LSTM steps."""
+        encoder, policy, both LSTM steps. ``features``: the block's convolution outputs when the
+        step computed them for all slots at once."""
         b = self.bundle
         with torch.inference_mode():
             s = self._state_t[rows]
-            gather = self._gather and len(live) < KERNEL_BATCH
-            z = b.vae.encode_mean(self._image_t[rows], live if gather else None)
+            if features is None:
+                gather = self._gather and len(live) < KERNEL_BATCH
+                features = b.vae.conv_features(self._image_t[rows], live if gather else None)
+            z = b.vae.mean_head(features)
             if self.shape.uses_hidden_states:
                 x = torch.cat([s, z, self._h_sm[rows], self._h_om[rows]], dim=1)
             else:
