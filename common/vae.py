@@ -108,9 +108,12 @@ class VAE(nn.Module):
         ``live`` rows only when given (the others are zeros)."""
         if live is None:
             return self._features(images_uint8)
-        gathered = self._features(images_uint8[live])
+        lo, hi = live[0], live[-1] + 1
+        # consecutive rows (one episode alone, a block's head): a view instead of an index copy
+        rows: slice | list[int] = slice(lo, hi) if hi - lo == len(live) else live
+        gathered = self._features(images_uint8[rows])
         features = gathered.new_zeros((images_uint8.shape[0], gathered.shape[1]))
-        features[live] = gathered
+        features[rows] = gathered
         return features
 
     def mean_head(self, features: Tensor) -> Tensor:

@@ -129,3 +129,16 @@ def test_windows_cover_every_transition_once_with_targets_one_step_ahead(phase):
     assert obs_rows == expected
     episode = torch.bucketize(x.contiguous(), torch.tensor([5.5, 15.5]))
     assert torch.equal(a, x - episode)
+
+
+def test_advance_is_the_written_out_cell_bit_for_bit():
+    """``advance`` runs ATen's fused cell; the rollouts' bits must be those of the equations."""
+    torch.manual_seed(3)
+    for model in models():
+        for batch in (1, 8, 32):
+            x = torch.randn(batch, model.n_x)
+            a = torch.rand(batch, model.n_action) * 2 - 1
+            hc = (torch.randn(batch, model.hidden).tanh(), torch.randn(batch, model.hidden))
+            with torch.inference_mode():
+                got, want = model.advance(x, a, hc), model._cell(x, a, hc)
+            assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
