@@ -151,14 +151,14 @@ def component_overhead(n_params: int, popsize: int, episodes: int, work: Path, r
 
 
 def real_generation(bundle: Path, work: Path, popsize: int, episodes: int, generations: int,
-                    max_steps: int, workers: int, worker_args: tuple[str, ...] = ()) -> list:
+                    max_steps: int, workers: int) -> list:
     from dualm.common.config import EvolutionConfig
     from dualm.coordinator.service import CoordinatorConfig
     from dualm.coordinator.service import main as coordinator_main
 
     endpoint = loopback_endpoint(free_port())
     procs = [subprocess.Popen([*CLI, "worker", "--connect", endpoint, "--once", "--cache-dir",
-                               str(work / "cache"), "--log-level", "WARNING", *worker_args])
+                               str(work / "cache"), "--log-level", "WARNING"])
              for _ in range(workers)]
     holder = {}
     try:

@@ -105,7 +105,7 @@ class VAE(nn.Module):
 
     def conv_features(self, images_uint8: Tensor, live: list[int] | None = None) -> Tensor:
         """[B, H, W] uint8 -> [B, C*h*w]: the convolutions of :meth:`encode_mean`, computed for the
-        ``live`` rows only when given (the others are zeros)."""
+        ``live`` rows only when given (sorted, distinct; the others are zeros)."""
         if live is None:
             return self._features(images_uint8)
         lo, hi = live[0], live[-1] + 1

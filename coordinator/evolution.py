@@ -185,7 +185,7 @@ class Evolution:
         # The last iteration's scratch arrays (three popsize x n copies of the population: 90% of
         # a sep-CMA state) are not read again: the next ask() starts from empty ones.
         scratch = {k: es[k] for k in _SCRATCH if k in es}
-        es.update(_SCRATCH)
+        es.update(_SCRATCH)  # (before the first tell some of them do not exist yet)
         try:
             return pickle.dumps(
                 {
@@ -198,6 +198,8 @@ class Evolution:
                 protocol=pickle.HIGHEST_PROTOCOL,
             )
         finally:
+            for k in _SCRATCH.keys() - scratch.keys():
+                del es[k]
             es.update(scratch)
 
     @classmethod

@@ -204,7 +204,7 @@ def test_one_worker_gives_the_same_final_mean(tiny_bundle_path, tmp_path, procs,
 
 def test_results_go_out_together_while_the_queue_is_long(tiny_bundle_path, tmp_path, procs):
     """32 tasks a generation for one 4-slot worker: most of each generation is spent with a long
-    queue, where finished results wait for the next task request instead of one message per
+    queue, where finished results are held and sent together instead of one message per
     episode; every task is still evaluated exactly once."""
     endpoint = loopback_endpoint(free_port())
     procs.worker(endpoint, tmp_path / "cache", "batcher", "--once")

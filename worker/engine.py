@@ -212,8 +212,9 @@ class RolloutEngine:
         """Advance every live episode by one environment step; return the episodes that ended."""
         finished: list[EpisodeResult] = []
         features = None
-        if self._convs_at_once:
-            live_rows = [r for r, s in enumerate(self._slots) if s is not None]
+        live_rows = [r for r, s in enumerate(self._slots) if s is not None] \
+            if self._convs_at_once else []
+        if live_rows:
             with torch.inference_mode():
                 whole = len(live_rows) == len(self._image)
                 features = self.bundle.vae.conv_features(self._image_t, None if whole else live_rows)

@@ -89,11 +89,11 @@ class WorkerConfig:
     """Liveliness id (default: host-pid-random)."""
     result_hold_s: float = 0.5
     """Longest a finished episode's result is held back to go out with others. Results are sent
-    at once near a generation's end (the coordinator's queue shorter than the slots), before
-    every task request, and when no task of their generation is left in hand, so holding them
-    never delays a generation's close; while the queue is long it turns ~one message per
-    episode into ~one per task request, each of which costs the coordinator a decode and a
-    dispatch update."""
+    at once near a generation's end (the coordinator's queue shorter than the slots, as of the
+    last reply) and when no task of their generation is left in hand, where the close would wait
+    on them alone. The last reply can be stale, so a close can wait up to this long, when every
+    other task of the generation is done elsewhere (a backup copy, a cancel not seen yet); while
+    the queue is long it turns ~one message per finished episode into ~one per hold."""
     query_timeout: float = 30.0
     """Seconds a task query may wait for its reply (the coordinator answers within its park
     time, 5 s by default)."""
@@ -393,6 +393,8 @@ class _RunLoop:
             cancel = set(batch.cancel)
             self.buffer = deque(t for t in self.buffer if t.key not in cancel)
             self.engine.cancel(cancel)
+            # finished here but done elsewhere first: sending them would only count duplicates
+            self.held = [r for r in self.held if (r.generation, r.candidate, r.episode) not in cancel]
         fresh = [t for t in batch.tasks if t.generation >= self.generation]
         self.buffer.extend(fresh)
         self.tokens.update((t.key, t.token) for t in fresh)
@@ -463,6 +465,7 @@ class _RunLoop:
             self.publisher.put(encode(ResultBatch(self.keys.run, self.w.worker_id, results,
                                                   coordinator_id=self.info.coordinator_id)))
 
+
 def main(cfg: WorkerConfig, session: zenoh.Session | None = None,
          on_ready: Any = None) -> int:
     """Serve runs until stopped (SIGINT/SIGTERM) or, with ``once``, until the first run ends."""
@@ -509,7 +512,8 @@ def run(args: argparse.Namespace) -> int:
         check_worker_id(args.id)
     cfg = WorkerConfig(
         zenoh=for_endpoints(args.listen, args.connect, args.zenoh_config),
-        slots=args.slots, prefetch=args.prefetch, result_hold_s=args.result_hold, run=args.run, cache_dir=args.cache_dir,
+        slots=args.slots, prefetch=args.prefetch, result_hold_s=args.result_hold, run=args.run,
+        cache_dir=args.cache_dir,
         once=args.once, worker_id=args.id,
     )
     return main(cfg)
