@@ -181,7 +181,7 @@ def _sb3_run(cfg: Table1Config, method: str, seed: int) -> dict:
     state_path = work / "state.json"
     state: dict[str, Any] = json.loads(state_path.read_text()) if state_path.is_file() else {
         "episodes": 0, "env_steps": 0, "wall_s": 0.0, "curve": [], "budgets": {}}
-    model = sb.load(work / "model.zip", method, cfg.device) if state["episodes"] else None
+    model = _sb3_resume(work, state, method, cfg.device) if state["episodes"] else None
     marks = sorted({*range(cfg.curve_every, cfg.budgets[-1] + 1, cfg.curve_every), *cfg.budgets})
     with tqdm(total=cfg.budgets[-1], initial=state["episodes"], unit="ep",
               desc=f"{method} seed {seed}", disable=not sys.stderr.isatty()) as bar:
@@ -197,9 +197,46 @@ def _sb3_run(cfg: Table1Config, method: str, seed: int) -> dict:
                       "held_out_mean": [c["held_out_mean"] for c in curve]}}
 
 
+def _sb3_resume(work: Path, state: dict, method: str, device: str):
+    """The model (and an off-policy method's replay buffer) of the last recorded leg."""
+    from dualm.common.errors import MissingFile
+    from dualm.experiments import sb3_baselines as sb
+
+    model = sb.load(work / state.get("model", "model.zip"), method, device)
+    if hasattr(model, "load_replay_buffer"):
+        replay = state.get("replay")
+        if replay is None or not (work / replay).is_file():
+            raise MissingFile(f"{work}: the replay buffer of the leg at {state['episodes']} "
+                              "episodes is missing; delete the directory to start this run over")
+        model.load_replay_buffer(work / replay)
+    return model
+
+
+def _sb3_save_leg(work: Path, state: dict, model) -> None:
+    """Commit a leg: its model and (off-policy) replay buffer under names of their own, then
+    ``state.json`` naming them (one atomic rename), then the previous leg's buffer goes. A
+    crash at any point leaves a state whose files exist and agree with its episode count."""
+    import shutil
+
+    from dualm.common.atomic import write_atomic
+
+    n = state["episodes"]
+    old_replay = state.get("replay")
+    model.save(work / f"model-{n}.zip")
+    state["model"] = f"model-{n}.zip"
+    if hasattr(model, "save_replay_buffer"):
+        tmp = work / f"replay-{n}.pkl.tmp"
+        model.save_replay_buffer(tmp)
+        tmp.replace(work / f"replay-{n}.pkl")
+        state["replay"] = f"replay-{n}.pkl"
+    write_atomic(work / "state.json", json.dumps(state).encode())
+    if old_replay and old_replay != state.get("replay"):
+        (work / old_replay).unlink(missing_ok=True)
+    shutil.copyfile(work / state["model"], work / "model.zip")  # the latest, for users
+
+
 def _sb3_leg(cfg: Table1Config, base, work: Path, state: dict, mark: int, model, bar):
     """Train to ``mark`` episodes, save, score (the full score at a budget), record the leg."""
-    from dualm.common.atomic import write_atomic
     from dualm.experiments import sb3_baselines as sb
 
     preset, method, seed = base.preset, base.method, base.seed
@@ -209,7 +246,6 @@ def _sb3_leg(cfg: Table1Config, base, work: Path, state: dict, mark: int, model,
     state["wall_s"] += time.monotonic() - t0
     state["episodes"] += done
     state["env_steps"] = int(model.num_timesteps)
-    model.save(work / "model.zip")
     n = cfg.eval_episodes if mark in cfg.budgets else cfg.curve_episodes
     held = score(sb.held_out_episodes(model, preset.env, held_out_seeds(n)), preset.env)
     state["curve"].append({"episodes": state["episodes"], "wall_s": state["wall_s"],
@@ -217,8 +253,7 @@ def _sb3_leg(cfg: Table1Config, base, work: Path, state: dict, mark: int, model,
     if mark in cfg.budgets:
         state["budgets"][str(mark)] = {"episodes": state["episodes"],
                                        "env_steps": state["env_steps"], "held_out": held}
-        model.save(work / f"model-{mark}.zip")
-    write_atomic(work / "state.json", json.dumps(state).encode())  # the leg survives a crash
+    _sb3_save_leg(work, state, model)  # the leg survives a crash
     bar.write(f"[table1] {method} seed {seed}: {state['episodes']} episodes, "
               f"{state['env_steps']:,} env-steps, {state['wall_s']:.0f} s; held-out "
               f"{held['mean']:.2f} on {n} terrains")

@@ -3,6 +3,7 @@ policy scored by `dualm evaluate`, and the table writer on fixed JSON."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -11,6 +12,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from dualm.common.errors import MissingFile
 from dualm.experiments import table1
 
 pytest.importorskip("stable_baselines3")
@@ -54,6 +56,31 @@ def test_four_methods_tiny_budget_then_resume_and_evaluate_sb3(tiny_bundle_path,
     report = json.loads(res.stdout)
     scored = report["policies"]["ppo:model-8"]
     assert scored["returns"] == runs[2]["budgets"]["8"]["held_out"]["returns"]
+
+
+def test_an_off_policy_run_resumes_with_its_replay_buffer(tiny_bundle_path, tmp_path):
+    """TD3 stopped after its first budget and continued by a second call: the continuation
+    starts from the saved leg's model *and* replay buffer, and only the newest buffer is kept."""
+    cfg = table1.Table1Config(
+        bundle=str(tiny_bundle_path), out=tmp_path / "out", work=tmp_path / "work",
+        budgets=(4,), seeds=(0,), methods=("td3",), workers=1, eval_episodes=1,
+        curve_episodes=1, curve_every=4, max_episode_steps=30)
+    table1.main(cfg)
+    work = cfg.work / "sb3" / "td3-seed0"
+    state = json.loads((work / "state.json").read_text())
+    assert state["model"] == "model-4.zip" and state["replay"] == "replay-4.pkl"
+    stored = table1._sb3_resume(work, state, "td3", "cpu").replay_buffer.size()
+    # SB3 does not store the transition of the step on which the budget stopped learn()
+    assert stored == state["env_steps"] - 1 > 0
+    table1.main(dataclasses.replace(cfg, budgets=(4, 8)))
+    state = json.loads((work / "state.json").read_text())
+    assert state["episodes"] == 8 and state["replay"] == "replay-8.pkl"
+    assert sorted(p.name for p in work.glob("replay-*")) == ["replay-8.pkl"]
+    resumed = table1._sb3_resume(work, state, "td3", "cpu")
+    assert resumed.replay_buffer.size() == state["env_steps"] - 2  # the first leg's too
+    (work / "replay-8.pkl").unlink()
+    with pytest.raises(MissingFile, match="replay buffer"):
+        table1._sb3_resume(work, state, "td3", "cpu")
 
 
 def test_table_writer_on_fixed_json():
