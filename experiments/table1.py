@@ -277,7 +277,11 @@ def table_markdown(runs: list[dict], budgets: tuple[int, ...]) -> str:
         cells = []
         for b in (first, last):
             vals = [r["budgets"][b]["held_out"]["mean"] for r in mine if b in r["budgets"]]
-            cells.append(f"{np.mean(vals):.1f} ± {np.std(vals):.1f}" if vals else "-")
+            cell = f"{np.mean(vals):.1f} ± {np.std(vals):.1f}" if len(vals) > 1 else \
+                f"{vals[0]:.1f}" if vals else "-"
+            if vals and len(vals) < len(mine):  # a budget not every seed has reached yet
+                cell += f" ({len(vals)} of {len(mine)} seeds)"
+            cells.append(cell)
         falls = [r["budgets"][last]["held_out"]["fell"] for r in mine if last in r["budgets"]]
         fall = f"{100 * np.mean(falls):.0f}%" if falls else "-"
         lines.append(f"| {NAMES[method]} | {p1} | {p2} | {cells[0]} | {cells[1]} | {len(mine)} | {fall} |")
@@ -296,9 +300,19 @@ def plot(runs: list[dict], path: Path) -> Path:
         if not curves:
             continue
         grid = np.unique(np.concatenate([c["episodes"] for c in curves]))
-        ys = np.array([np.interp(grid, c["episodes"], c["held_out_mean"]) for c in curves])
-        line, = ax.plot(grid, ys.mean(0), label=f"{NAMES[method]} ({len(curves)} seeds)")
-        ax.fill_between(grid, ys.min(0), ys.max(0), alpha=0.15, color=line.get_color())
+        # a seed counts only up to where its run has got (no flat extrapolation past its end)
+        ys = np.array([np.where(grid <= c["episodes"][-1],
+                                np.interp(grid, c["episodes"], c["held_out_mean"]), np.nan)
+                       for c in curves])
+        mean, lo, hi = np.nanmean(ys, 0), np.nanmin(ys, 0), np.nanmax(ys, 0)
+        every = np.isfinite(ys).all(0)
+        last_full = int(np.flatnonzero(every)[-1])
+        line, = ax.plot(grid[:last_full + 1], mean[:last_full + 1],
+                        label=f"{NAMES[method]} ({len(curves)} seeds)")
+        if last_full + 1 < len(grid):  # where only some seeds have got to: dashed
+            ax.plot(grid[last_full:], mean[last_full:], ls="--", color=line.get_color(),
+                    label=f"{NAMES[method]}, fewer seeds")
+        ax.fill_between(grid, lo, hi, alpha=0.15, color=line.get_color())
     ax.set_xlabel("training episodes")
     ax.set_ylabel("held-out return (mean over seeds; band: min-max)")
     ax.set_title("Table I rerun: held-out return against training episodes")

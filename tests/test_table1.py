@@ -89,12 +89,16 @@ def test_table_writer_on_fixed_json():
         return {"method": method, "seed": seed,
                 "budgets": {"1500": {"held_out": held(first)}, "6000": {"held_out": held(last)}}}
 
-    runs = [run("dualm", 0, 2.0, 6.0, 0.5), run("dualm", 1, 4.0, 8.0, 0.25), run("ppo", 0, -5.0, -4.0, 1.0)]
+    runs = [run("dualm", 0, 2.0, 6.0, 0.5), run("dualm", 1, 4.0, 8.0, 0.25), run("ppo", 0, -5.0, -4.0, 1.0),
+            run("so", 0, 1.0, 3.0, 0.5), run("so", 1, 2.0, 5.0, 0.5)]
+    del runs[-1]["budgets"]["6000"]  # a seed still on its way to the last budget
     md = table1.table_markdown(runs, (1500, 6000))
     assert "| DualM-Control | 25 | 48 | 3.0 ± 1.0 | 7.0 ± 1.0 | 2 | 38% |" in md
-    assert "| Proximal Policy Optimization (PPO) | -4 | -3 | -5.0 ± 0.0 | -4.0 ± 0.0 | 1 | 100% |" in md
+    # one value is a value, not a spread of zero; a cell short of seeds says how many it has
+    assert "| Proximal Policy Optimization (PPO) | -4 | -3 | -5.0 | -4.0 | 1 | 100% |" in md
+    assert "| Control with S and O | 35 | 39 | 1.5 ± 0.5 | 3.0 (1 of 2 seeds) | 2 | 50% |" in md
     # methods without runs keep a row: the paper's figures beside the gap
-    assert "| Control with S and O | 35 | 39 | not run | not run | 0 | - |" in md
+    assert "| Twin Delayed DDPG (TD3) | -3 | -3 | not run | not run | 0 | - |" in md
 
 
 def test_table_spans_the_budgets_of_every_recorded_run():
@@ -104,7 +108,7 @@ def test_table_spans_the_budgets_of_every_recorded_run():
     budgets = table1.table_budgets(runs)
     assert budgets == (1500, 4500)
     md = table1.table_markdown(runs, budgets)
-    assert "| Proximal Policy Optimization (PPO) | -4 | -3 | 1.0 ± 0.0 | - | 1 | - |" in md
+    assert "| Proximal Policy Optimization (PPO) | -4 | -3 | 1.0 | - | 1 | - |" in md
 
 
 class _Track(gym.Env):
