@@ -12,7 +12,6 @@ Hidden states are passed as ``(h, c)``, each ``[B, hidden]`` (no layer axis).
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dualm.common.config import DualModelConfig
@@ -57,12 +56,6 @@ class DualModel(nn.Module):
         zeros = torch.zeros(batch, self.hidden, dtype=w.dtype, device=w.device)
         return zeros, zeros.clone()
 
-    def _cell_weights(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        lstm = self.lstm
-        w_ih, b_ih, w_hh, b_hh = (getattr(lstm, n) for n in ("weight_ih_l0", "bias_ih_l0",
-                                                            "weight_hh_l0", "bias_hh_l0"))
-        return w_ih, b_ih, w_hh, b_hh
-
     def _inputs(self, x: Tensor, a: Tensor) -> Tensor:
         return torch.cat([(x - self.x_shift) / self.x_scale, a], dim=-1)
 
@@ -85,22 +78,15 @@ class DualModel(nn.Module):
 
         The LSTM cell on ``self.lstm``'s own weights (gate order i, f, g, o, as ``nn.LSTM``
         stores them); no sequence machinery per step. Rollouts call this: the policy reads the
-        hidden state, not the prediction (Fig. 2). ``torch.lstm_cell`` is ATen's cell: the same
-        elementwise equations as written out in ``_cell`` (bit for bit, tested) in one call
-        instead of a dozen from Python.
+        hidden state, not the prediction (Fig. 2). ``torch.lstm_cell`` is ATen's cell: the LSTM
+        equations (gates = W_ih x + b_ih + W_hh h + b_hh; c' = s(f) c + s(i) tanh(g);
+        h' = s(o) tanh(c')) in one call instead of a dozen from Python, bit for bit the same as
+        writing them out (``tests/test_dual_models.py``).
         """
-        w_ih, b_ih, w_hh, b_hh = self._cell_weights()
+        lstm = self.lstm
+        w_ih, b_ih, w_hh, b_hh = (getattr(lstm, n) for n in ("weight_ih_l0", "bias_ih_l0",
+                                                            "weight_hh_l0", "bias_hh_l0"))
         h, c = torch.lstm_cell(self._inputs(x, a), hc, w_ih, w_hh, b_ih, b_hh)
-        return h, c
-
-    def _cell(self, x: Tensor, a: Tensor, hc: HiddenState) -> HiddenState:
-        """The LSTM cell's equations, written out: what :meth:`advance` computes."""
-        h, c = hc
-        w_ih, b_ih, w_hh, b_hh = self._cell_weights()
-        gates = F.linear(self._inputs(x, a), w_ih, b_ih) + F.linear(h, w_hh, b_hh)
-        i, f, g, o = gates.chunk(4, dim=1)
-        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-        h = torch.sigmoid(o) * torch.tanh(c)
         return h, c
 
 

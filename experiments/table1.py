@@ -202,6 +202,7 @@ def _sb3_resume(work: Path, state: dict, method: str, device: str):
     from dualm.common.errors import MissingFile
     from dualm.experiments import sb3_baselines as sb
 
+    # states written before legs named their model have one model.zip, the last leg's
     model = sb.load(work / state.get("model", "model.zip"), method, device)
     if hasattr(model, "load_replay_buffer"):
         replay = state.get("replay")
@@ -216,8 +217,6 @@ def _sb3_save_leg(work: Path, state: dict, model) -> None:
     """Commit a leg: its model and (off-policy) replay buffer under names of their own, then
     ``state.json`` naming them (one atomic rename), then the previous leg's buffer goes. A
     crash at any point leaves a state whose files exist and agree with its episode count."""
-    import shutil
-
     from dualm.common.atomic import write_atomic
 
     n = state["episodes"]
@@ -232,7 +231,6 @@ def _sb3_save_leg(work: Path, state: dict, model) -> None:
     write_atomic(work / "state.json", json.dumps(state).encode())
     if old_replay and old_replay != state.get("replay"):
         (work / old_replay).unlink(missing_ok=True)
-    shutil.copyfile(work / state["model"], work / "model.zip")  # the latest, for users
 
 
 def _sb3_leg(cfg: Table1Config, base, work: Path, state: dict, mark: int, model, bar):

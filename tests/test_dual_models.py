@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from dualm.common.config import DualModelConfig
 from dualm.common.dual_models import ObservationModel, StateModel, squared_error
@@ -131,6 +132,17 @@ def test_windows_cover_every_transition_once_with_targets_one_step_ahead(phase):
     assert torch.equal(a, x - episode)
 
 
+def written_out_cell(model, x, a, hc):
+    """The LSTM cell's equations on the model's own weights, one op at a time."""
+    h, c = hc
+    lstm = model.lstm
+    gates = F.linear(model._inputs(x, a), lstm.weight_ih_l0, lstm.bias_ih_l0) + \
+        F.linear(h, lstm.weight_hh_l0, lstm.bias_hh_l0)
+    i, f, g, o = gates.chunk(4, dim=1)
+    c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+    return torch.sigmoid(o) * torch.tanh(c), c
+
+
 def test_advance_is_the_written_out_cell_bit_for_bit():
     """``advance`` runs ATen's fused cell; the rollouts' bits must be those of the equations."""
     torch.manual_seed(3)
@@ -140,5 +152,5 @@ def test_advance_is_the_written_out_cell_bit_for_bit():
             a = torch.rand(batch, model.n_action) * 2 - 1
             hc = (torch.randn(batch, model.hidden).tanh(), torch.randn(batch, model.hidden))
             with torch.inference_mode():
-                got, want = model.advance(x, a, hc), model._cell(x, a, hc)
+                got, want = model.advance(x, a, hc), written_out_cell(model, x, a, hc)
             assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
