@@ -60,6 +60,8 @@ def main() -> None:
     ap.add_argument("--bundle", default="runs/pretrain-fast/bundle.pt")
     ap.add_argument("--out", required=True, help="JSON lines written here")
     add_flags(ap, STUDY_FLAGS)  # the coordinator's own flags: one declaration
+    ap.add_argument("--x0", default=None,
+                    help="initial CMA mean (.npy), e.g. a policy evolved on an earlier bundle")
     ap.add_argument("--slots", type=int, default=16)
     ap.add_argument("--budget-episodes", type=int, default=12000)
     ap.add_argument("--time-budget", type=float, default=2700.0, help="training wall seconds")
@@ -79,12 +81,14 @@ def main() -> None:
     ev = replace(load_preset(preset.name).evolution, **over.get("evolution", {}),
                  held_out_every=0)  # scored here instead, every --eval-every episodes
     shape = policy_shape(policy, preset)
-    evo = Evolution(shape.n_params, ev, fan_in_scales(shape) if ev.init_scale == "fan_in" else None)
+    x0 = None if a.x0 is None else np.load(a.x0).astype(np.float64)
+    evo = Evolution(shape.n_params, ev, fan_in_scales(shape) if ev.init_scale == "fan_in" else None,
+                    x0)
     train = RolloutEngine(bundle, policy, slots=a.slots, early_stop_steps=ev.early_stop_steps or None,
                           max_episode_steps=ev.max_episode_steps or None)
     scorer = RolloutEngine(bundle, policy, slots=a.slots)
     out = Path(a.out)
-    out.write_text(json.dumps({"type": "config", "bundle": a.bundle, "terrains": a.terrains,
+    out.write_text(json.dumps({"type": "config", "bundle": a.bundle, "terrains": a.terrains, "x0": a.x0,
                                "policy": policy.__dict__,
                                "evolution": ev.__dict__}) + "\n")
     wall = episodes = steps = 0

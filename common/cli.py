@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-models": ("dualm.pretrain.train_models", "train the state and observation LSTMs (Alg. 1 step 3)"),
     "figures": ("dualm.pretrain.figures", "draw the paper's Figs. 3-6 from a model bundle"),
     "probe": ("dualm.pretrain.probe", "linear probes: can z and h_om see the obstacle ahead?"),
+    "collect-policy": ("dualm.pretrain.policy_data", "collect episodes of an evolved policy, to retrain the models on (World Models' iteration)"),
     "pipeline": ("dualm.pretrain.pipeline", "collect, train-vae, train-models, figures in one go"),
     "coordinator": ("dualm.coordinator.command", "run CMA-ES over Zenoh: hand out episodes, collect returns (Alg. 1 step 4)"),
     "worker": ("dualm.worker.service", "evaluate episodes for whatever run a coordinator offers"),

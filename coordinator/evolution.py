@@ -87,8 +87,10 @@ class Evolution:
     the same population); ``tell(returns)`` takes the (popsize, episodes) episode returns.
     """
 
-    def __init__(self, n_params: int, cfg: EvolutionConfig, stds: np.ndarray | None = None):
-        """``stds``: per-parameter multipliers of sigma0 (pycma's ``CMA_stds``), or None."""
+    def __init__(self, n_params: int, cfg: EvolutionConfig, stds: np.ndarray | None = None,
+                 x0: np.ndarray | None = None):
+        """``stds``: per-parameter multipliers of sigma0 (pycma's ``CMA_stds``), or None.
+        ``x0``: the initial mean (default zeros), e.g. a policy evolved on an earlier bundle."""
         if n_params <= 0:
             raise ValueError(f"n_params must be positive, got {n_params}")
         self.n_params = int(n_params)
@@ -118,7 +120,11 @@ class Evolution:
             if np.shape(stds) != (self.n_params,):
                 raise ValueError(f"stds must have {self.n_params} entries, got {np.shape(stds)}")
             opts["CMA_stds"] = np.asarray(stds, np.float64)
-        self._es = cma.CMAEvolutionStrategy(np.zeros(self.n_params), cfg.sigma0, opts)
+        if x0 is None:
+            x0 = np.zeros(self.n_params)
+        elif np.shape(x0) != (self.n_params,) or not np.isfinite(x0).all():
+            raise ValueError(f"x0 must be {self.n_params} finite values, got shape {np.shape(x0)}")
+        self._es = cma.CMAEvolutionStrategy(np.asarray(x0, np.float64), cfg.sigma0, opts)
 
     # -- ask / tell ------------------------------------------------------------------------------
     def ask(self) -> np.ndarray:

@@ -9,6 +9,9 @@ Layout of a data folder DIR::
     DIR/coverage.json     frames per terrain kind in view, summed over the shards
     DIR/cache/            an uncompressed copy written once by `open_dataset`, memory-mapped
 
+A folder written by `dualm collect-policy` may name other data folders in ``dataset.json``'s
+``includes`` (paths relative to DIR): it then holds their episodes first, then its own.
+
 A shard (``np.savez_compressed``, written to a temp file and renamed, so a shard that exists is
 complete) holds its episodes back to back. Episode e with T_e actions has T_e + 1 observations:
 
@@ -194,6 +197,32 @@ def list_shards(root: Path) -> list[Path]:
     return sorted(Path(root).glob(SHARD_GLOB))
 
 
+def dataset_shards(root: Path, _seen: tuple[Path, ...] = ()) -> list[Path]:
+    """The shards of a data set: those of the folders its manifest includes, then its own."""
+    root = Path(root)
+    here = root.resolve()
+    if here in _seen:
+        raise InvalidInput(f"data folder {root} includes itself (through {MANIFEST} includes)")
+    shards: list[Path] = []
+    for rel in _manifest(root).get("includes", []):
+        other = root / rel
+        if not other.is_dir():
+            raise MissingFile(f"{root / MANIFEST} includes {rel}, which is not a folder")
+        shards += dataset_shards(other, (*_seen, here))
+    return shards + list_shards(root)
+
+
+def _manifest(root: Path) -> dict:
+    path = root / MANIFEST
+    if not path.is_file():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        raise InvalidInput(f"{path} is not valid JSON") from None
+    return data if isinstance(data, dict) else {}
+
+
 # ----------------------------------------------------------------------------- memory-mapped cache
 @dataclass(frozen=True)
 class EpisodeDataset:
@@ -253,8 +282,10 @@ class EpisodeDataset:
         return self.states[o : o + t + 1], self.images[o : o + t + 1], self.actions[a : a + t]
 
 
-def _fingerprint(shards: list[Path]) -> list[list]:
-    return [[p.name, p.stat().st_size, p.stat().st_mtime_ns] for p in shards]
+def _fingerprint(root: Path, shards: list[Path]) -> list[list]:
+    # A folder's own shards by name (so a moved folder keeps its cache), included ones by path.
+    return [[p.name if p.parent == root else os.path.relpath(p, root), p.stat().st_size,
+             p.stat().st_mtime_ns] for p in shards]
 
 
 def _build_cache(cache: Path, shards: list[Path]) -> None:
@@ -289,11 +320,11 @@ def open_dataset(root: str | Path) -> EpisodeDataset:
     root = Path(root)
     if not root.is_dir():
         raise MissingFile(f"data folder not found: {root} (run `dualm collect` first)")
-    shards = list_shards(root)
+    shards = dataset_shards(root)
     if not shards:
         raise InvalidInput(f"data folder {root} holds no shards ({SHARD_GLOB}); run `dualm collect`")
     cache, stamp = root / "cache", root / "cache" / "cache.json"
-    expected = {"format": FORMAT, "version": VERSION, "shards": _fingerprint(shards)}
+    expected = {"format": FORMAT, "version": VERSION, "shards": _fingerprint(root, shards)}
     current = json.loads(stamp.read_text()) if stamp.is_file() else None
     if current == expected:
         try:

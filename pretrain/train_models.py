@@ -52,6 +52,10 @@ class TrainModelsJob:
     """Show tqdm progress bars on stderr."""
     device: str = "cpu"
     """Torch device to train the LSTMs on (``cpu`` or ``cuda``; the CLI's ``auto`` picks)."""
+    init: Path | None = None
+    """A complete bundle whose dual models are fine-tuned instead of training fresh ones (the
+    model iteration of `dualm collect-policy`): its hidden units keep their meaning, so a
+    policy evolved on it is a fair start on the new bundle. Its input scaling is kept too."""
 
 
 class Windows(NamedTuple):
@@ -108,11 +112,12 @@ def evaluate(model: DualModel, w: Windows) -> float:
 
 
 def fit(model: DualModel, name: str, values: np.ndarray, ds: EpisodeDataset, train_eps, val_eps,
-        cfg: TrainConfig, progress: bool, stream: int, device: str = "cpu") -> dict:
+        cfg: TrainConfig, progress: bool, stream: int, device: str = "cpu",
+        fine_tune: bool = False) -> dict:
     """Train one dual model (eq. (2) or (3)); keeps the best weights by validation loss.
 
     ``stream`` gives each model its own seeded minibatch order. Trains on ``device`` and leaves
-    the model on the CPU.
+    the model on the CPU. ``fine_tune``: the model holds trained weights; keep its normalisation.
     """
     rng = np.random.default_rng([cfg.seed, stream])
     model.to(device)
@@ -124,7 +129,8 @@ def fit(model: DualModel, name: str, values: np.ndarray, ds: EpisodeDataset, tra
     val = windows(cfg.model_window, val_eps)
     full = windows(cfg.model_window, train_eps)
     m = full.mask
-    model.set_normalisation(full.x[m], full.target[m])
+    if not fine_tune:
+        model.set_normalisation(full.x[m], full.target[m])
     baseline_val = float(squared_error(val.x, val.target, val.mask))  # "next = current"
     record = {"epochs": cfg.model_epochs, "window": cfg.model_window, "lr": cfg.model_lr,
               "baseline_val_loss": baseline_val,
@@ -199,6 +205,20 @@ def load_vae_bundle(path: Path, preset: Preset) -> ModelBundle:
     return vae_bundle
 
 
+def init_models(path: Path, preset: Preset, vae_bundle: ModelBundle) -> tuple[DualModel, DualModel]:
+    """The dual models of the complete bundle ``path``, checked to fit the preset and the VAE."""
+    init = load_bundle(path)
+    if init.provenance.get("stage") != "complete":
+        raise InvalidInput(f"--init {path} is not a complete bundle (no trained dual models)")
+    if init.preset.models != preset.models or init.preset.vae != preset.vae:
+        raise InvalidInput(f"--init {path} has other [models] or [vae] sizes than preset {preset.name!r}")
+    if init.provenance.get("vae_bundle_sha256") != vae_bundle.sha256:
+        raise InvalidInput(f"--init {path} was trained on another VAE's latents than --vae; "
+                           "fine-tuning its observation model on these would mix encoders")
+    # A loaded bundle is frozen for inference; training needs its gradients back.
+    return init.state_model.requires_grad_(True), init.obs_model.requires_grad_(True)
+
+
 def main(job: TrainModelsJob) -> dict:
     """Train both dual models, write the complete bundle; returns its provenance."""
     cfg = job.preset.train
@@ -208,13 +228,15 @@ def main(job: TrainModelsJob) -> dict:
     train_eps, val_eps = split_episodes(ds.n_episodes, cfg.val_fraction, cfg.seed)
     torch.manual_seed(cfg.seed)
     _, state_model, obs_model, _ = build_networks(job.preset)  # the fresh VAE is not used
+    if job.init is not None:
+        state_model, obs_model = init_models(job.init, job.preset, vae_bundle)
     z = encode_frames(vae_bundle.vae, ds, job.progress)
     started = now_utc()
     records = {}
     jobs = (("state_model", state_model, ds.states), ("obs_model", obs_model, z))
     for stream, (name, model, values) in enumerate(jobs):
         records[name] = fit(model, name, values, ds, train_eps, val_eps, cfg, job.progress, stream,
-                            job.device)
+                            job.device, fine_tune=job.init is not None)
         r = records[name]
         r["beats_baseline"] = r["val_loss"] < r["baseline_val_loss"]
         print(f"{name}: validation loss {r['val_loss']:.5f} vs 'next = current' "
@@ -223,6 +245,8 @@ def main(job: TrainModelsJob) -> dict:
     inputs = measure_policy_inputs(state_model, obs_model, ds.states, z, ds, train_eps)
     provenance = dict(vae_bundle.provenance)
     provenance.update(stage="complete", trained=True, created=now_utc(), vae_bundle_sha256=vae_bundle.sha256)
+    if job.init is not None:
+        provenance["models_fine_tuned_from"] = load_bundle(job.init).sha256
     for name, r in records.items():
         provenance[name] = {**r, "seed": cfg.seed, "started": started, "finished": now_utc()}
     provenance["policy_inputs"] = {"steps": int(ds.episode_lengths[train_eps].sum()),
@@ -241,6 +265,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, default=None, help="override train.model_epochs")
     p.add_argument("--seed", type=int, default=None, help="override train.seed")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--init", type=Path, default=None,
+                   help="fine-tune the dual models of this complete bundle instead of fresh ones "
+                        "(model iteration; see `dualm collect-policy`)")
     add_device_argument(p)
 
 
@@ -250,6 +277,7 @@ def run(args: argparse.Namespace) -> int:
     data, run_dir = default_paths(preset)
     out = args.out or run_dir / "bundle.pt"
     main(TrainModelsJob(preset, args.data or data, args.vae or run_dir / "vae.pt", out,
-                        progress=not args.no_progress, device=resolve_device(args.device)))
+                        progress=not args.no_progress, device=resolve_device(args.device),
+                        init=args.init))
     print(f"model bundle: {out}")
     return 0

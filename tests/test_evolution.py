@@ -103,6 +103,19 @@ def test_state_bytes_leave_out_the_last_population():
     assert len(evo.state_bytes()) < population_bytes / 2
 
 
+def test_x0_starts_the_search_from_a_given_policy():
+    """A warm start (a policy evolved on an earlier bundle): the first population is centred on
+    x0, and a wrong-sized or non-finite x0 is refused."""
+    x0 = np.linspace(-1, 1, N)
+    cfg = EvolutionConfig(popsize=64, sigma0=0.01, episodes=1, seed=3)
+    evo = Evolution(N, cfg, x0=x0)
+    assert np.array_equal(evo.mean, x0)
+    assert np.abs(evo.ask().mean(0) - x0).max() < 0.01
+    for bad in (np.zeros(N + 1), np.full(N, np.nan)):
+        with pytest.raises(ValueError, match="x0"):
+            Evolution(N, cfg, x0=bad)
+
+
 def test_nan_candidates_rank_last_and_stats_ignore_them():
     cfg = EvolutionConfig(popsize=4, sigma0=0.1, episodes=1, generations=1)
     evo = Evolution(N, cfg)

@@ -1,0 +1,352 @@
+"""`dualm collect-policy`: episodes of an evolved policy, for retraining the dual models on them.
+
+Algorithm 1 trains the state and observation models once, on random-policy data (step 1). Random
+walkers fall within about 80 steps, so the models have never seen what an evolved walker sees:
+hundreds of steps at walking pace, and obstacles met on foot. World Models (Ha & Schmidhuber,
+2018) iterate instead: collect with the current controller, retrain the models, evolve again.
+This command is that iteration's first step (a deviation from the paper, off unless run):
+
+    dualm collect-policy --bundle B --params mean.npy --include data/fast --out data/fast-iter1
+    dualm train-models --data data/fast-iter1 --vae runs/pretrain-fast/vae.pt --out B2
+    python benchmarks/learning_study.py --bundle B2 --x0 mean.npy ...   (or evolve from zeros)
+
+Episode i runs the candidate ``params + sigma * N(0, I)`` (the search distribution around the
+evolved mean, seeded by ``seed + i``) on training terrain ``seed + i`` through the rollout engine,
+under the training rules (early stop, step cap), so the data show what evolution explores. The
+new folder *includes* the random data by reference (``dataset.json``'s ``includes``): opening it
+yields the included episodes first, then its own, so one ``--data`` trains on both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import multiprocessing as mp
+import os
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from dualm.common.errors import InvalidInput, MissingFile
+from dualm.common.seeds import HELD_OUT_BIT
+from dualm.pretrain.collect import frames_in_view
+from dualm.pretrain.shards import (
+    COVERAGE,
+    FORMAT,
+    MANIFEST,
+    VERSION,
+    Episode,
+    list_shards,
+    pack_shard,
+    read_shard_summary,
+    shard_name,
+    write_json,
+    write_shard,
+)
+
+EPISODE_ID_BASE = 1_000_000
+"""Policy episodes are numbered from here, so their ids never meet the random data's."""
+POLICY_KIND = "evolved"
+"""``episode_policies`` entry of a policy episode (the random ones: uniform / ou / net)."""
+
+
+@dataclass(frozen=True)
+class PolicyDataSettings:
+    """What a `dualm collect-policy` folder holds; stored in its ``dataset.json``."""
+
+    episodes: int = 256
+    """Episodes to collect."""
+    sigma: float = 0.2
+    """Std of the per-episode parameter perturbation around ``params`` (0: the policy itself)."""
+    seed: int = 500_000
+    """Episode i uses terrain and perturbation seed ``seed + i`` (a training-stream seed)."""
+    obstacle_starts: float = 0.0
+    """Share of episodes started on the grass just before an obstacle (``start="obstacle"``)."""
+    early_stop_steps: int = 100
+    """End an episode after this many steps without forward progress (0: never)."""
+    max_steps: int = 2000
+    """Step cap per episode."""
+    episodes_per_shard: int = 8
+    """Episodes per shard, all run at once in one engine (one slot each)."""
+
+    def __post_init__(self) -> None:
+        if self.episodes <= 0 or self.episodes_per_shard <= 0 or self.max_steps <= 0:
+            raise InvalidInput("collect-policy: --episodes, --per-shard and --max-steps must be positive")
+        if not (np.isfinite(self.sigma) and self.sigma >= 0):
+            raise InvalidInput(f"collect-policy: --sigma must be a finite number >= 0, got {self.sigma}")
+        if not 0.0 <= self.obstacle_starts <= 1.0:
+            raise InvalidInput(f"collect-policy: --obstacle-starts must be in [0, 1], got {self.obstacle_starts}")
+        if self.early_stop_steps < 0:
+            raise InvalidInput("collect-policy: --early-stop-steps must be >= 0")
+        if not (self.seed >= 0 and self.seed + self.episodes <= HELD_OUT_BIT):
+            raise InvalidInput("collect-policy: seeds must stay in the training stream "
+                               f"[0, {HELD_OUT_BIT}) (--seed {self.seed})")
+
+
+@dataclass(frozen=True)
+class PolicyDataJob:
+    bundle: Path
+    """The model bundle the policy was evolved with (its VAE and LSTMs drive the rollout)."""
+    params: Path
+    """``.npy`` policy parameters (a run's CMA mean, say)."""
+    out: Path
+    include: Path | None
+    """A data folder whose episodes the new one includes (the random-policy data), or None."""
+    settings: PolicyDataSettings
+    workers: int = 1
+    progress: bool = True
+
+
+def candidate(params: np.ndarray, sigma: float, seed: int) -> np.ndarray:
+    """The policy of one episode: ``params`` plus seeded Gaussian noise of std ``sigma``."""
+    noise = np.random.default_rng(seed).standard_normal(params.shape)
+    return (params + sigma * noise).astype(np.float32)
+
+
+def episode_start(settings: PolicyDataSettings, seed: int) -> str:
+    draw = np.random.default_rng([seed, 1]).random()
+    return "obstacle" if draw < settings.obstacle_starts else "pad"
+
+
+# --------------------------------------------------------------------------------- recording
+def recording_engine(bundle, slots: int, settings: PolicyDataSettings):
+    """A rollout engine that also keeps every observation, action and reward of its episodes."""
+    from dualm.worker.engine import RolloutEngine
+
+    class RecordingEngine(RolloutEngine):
+        def __init__(self) -> None:
+            super().__init__(bundle, slots=slots, early_stop_steps=settings.early_stop_steps or None,
+                             max_episode_steps=settings.max_steps)
+            self.tapes: dict[int, dict[str, list]] = {}
+
+        def _start(self, row, task):
+            row = super()._start(row, task)
+            self.tapes[row] = {"states": [self._state[row].copy()], "images": [self._image[row].copy()],
+                               "hull_x": [self.envs[row].hull_x], "actions": [], "rewards": []}
+            return row
+
+        def _env_step(self, row, action):
+            slot = self._slots[row]
+            assert slot is not None
+            before = slot.episode_return
+            result = super()._env_step(row, action)
+            tape = self.tapes[row]
+            tape["actions"].append(np.asarray(action, np.float32).copy())
+            tape["rewards"].append((result.episode_return if result else slot.episode_return) - before)
+            tape["states"].append(self._state[row].copy())
+            tape["images"].append(self._image[row].copy())
+            tape["hull_x"].append(self.envs[row].hull_x)
+            if result is not None:
+                tape["result"] = result
+            return result
+
+    return RecordingEngine()
+
+
+def run_shard(bundle, params: np.ndarray, settings: PolicyDataSettings, ids: range) -> list[Episode]:
+    """The episodes ``ids`` (0-based within the folder), all at once, one engine slot each."""
+    from dualm.worker.engine import EpisodeTask
+
+    engine = recording_engine(bundle, len(ids), settings)
+    rows = {}
+    for i in ids:
+        seed = settings.seed + i
+        task = EpisodeTask(i, candidate(params, settings.sigma, seed), seed, episode_start(settings, seed))
+        rows[i] = engine.submit(task)
+    while engine.live:
+        engine.step()
+    episodes = []
+    for i in ids:
+        tape = engine.tapes[rows[i]]
+        result = tape["result"]
+        episodes.append(Episode(
+            states=np.stack(tape["states"]), images=np.stack(tape["images"]),
+            hull_x=np.asarray(tape["hull_x"], np.float32), actions=np.stack(tape["actions"]),
+            rewards=np.asarray(tape["rewards"], np.float32), terminated=bool(result.fell),
+            episode_id=EPISODE_ID_BASE + i, seed=settings.seed + i, policy=POLICY_KIND,
+            start_x=float(tape["hull_x"][0]),
+        ))
+    return episodes
+
+
+# ------------------------------------------------------------------------------------- shards
+@dataclass(frozen=True)
+class _ShardTask:
+    index: int
+    ids: tuple[int, ...]
+    job: PolicyDataJob
+
+    @property
+    def path(self) -> Path:
+        return self.job.out / shard_name(self.index)
+
+
+def _init_worker() -> None:
+    import cv2
+    import torch
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+
+
+def _collect_shard(task: _ShardTask) -> int:
+    from dualm.common.bundle import load_bundle
+    from dualm.common.env import make_env
+
+    bundle = load_bundle(task.job.bundle)
+    params = load_params(task.job.params)
+    episodes = run_shard(bundle, params, task.job.settings, range(task.ids[0], task.ids[-1] + 1))
+    kinds = bundle.preset.env.terrain_kinds
+    env = make_env(bundle.preset.env)
+    frames = np.zeros(len(kinds), np.int64)
+    try:
+        for ep in episodes:  # the same course again, for the obstacle positions only
+            env.reset(seed=ep.seed)
+            frames += frames_in_view(env.course, ep.hull_x, kinds)
+    finally:
+        env.close()
+    write_shard(task.path, pack_shard(episodes, kinds, frames))
+    return len(episodes)
+
+
+def load_params(path: Path) -> np.ndarray:
+    if not Path(path).is_file():
+        raise MissingFile(f"policy parameters not found: {path}")
+    try:
+        params = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise InvalidInput(f"{path} is not a .npy parameter vector: {exc}") from None
+    if params.ndim != 1 or not np.isfinite(params).all():
+        raise InvalidInput(f"{path} must hold one finite parameter vector, got shape {params.shape}")
+    return params.astype(np.float32)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def manifest(job: PolicyDataJob, bundle) -> dict:
+    include = None if job.include is None else os.path.relpath(job.include.resolve(), job.out.resolve())
+    return json.loads(json.dumps({
+        "format": FORMAT, "version": VERSION, "env": bundle.preset.to_dict()["env"],
+        "collect": {"source": "policy", **asdict(job.settings),
+                    "bundle_sha256": _sha256(job.bundle), "params_sha256": _sha256(job.params)},
+        "includes": [] if include is None else [include],
+    }))
+
+
+def _check_manifest(job: PolicyDataJob, expected: dict) -> None:
+    path = job.out / MANIFEST
+    if path.is_file():
+        try:
+            current = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            raise InvalidInput(f"{path} is not valid JSON; delete it or use another --out") from None
+        if current != expected:
+            raise InvalidInput(f"{job.out} was collected with other settings, bundle or params; "
+                               "use another --out or delete the folder")
+    elif list_shards(job.out):
+        raise InvalidInput(f"{job.out} holds shards but no {MANIFEST}; use another --out")
+    else:
+        write_json(path, expected)
+
+
+def _check_include(job: PolicyDataJob, bundle) -> None:
+    if job.include is None:
+        return
+    path = job.include / MANIFEST
+    if not path.is_file():
+        raise MissingFile(f"--include {job.include}: no {MANIFEST} (not a `dualm collect` folder)")
+    env = json.loads(path.read_text()).get("env")
+    if env != json.loads(json.dumps(bundle.preset.to_dict()["env"])):
+        raise InvalidInput(f"--include {job.include} was collected with other [env] settings "
+                           "than the bundle")
+
+
+def _complete(task: _ShardTask) -> bool:
+    if not task.path.is_file():
+        return False
+    try:
+        ids = read_shard_summary(task.path)["episode_ids"]
+    except InvalidInput:
+        return False
+    return tuple(int(i) - EPISODE_ID_BASE for i in ids) == task.ids
+
+
+def _run(todo: list[_ShardTask], workers: int) -> Iterator[int]:
+    if workers == 1 or len(todo) <= 1:
+        _init_worker()
+        yield from map(_collect_shard, todo)
+        return
+    with mp.get_context("spawn").Pool(min(workers, len(todo)), initializer=_init_worker) as pool:
+        yield from pool.imap_unordered(_collect_shard, todo)
+
+
+def main(job: PolicyDataJob) -> dict:
+    """Collect (or finish collecting) the policy episodes; returns their summary."""
+    from dualm.common.bundle import load_bundle
+    from dualm.common.policy import check_params, policy_shape
+
+    if job.workers < 1:
+        raise InvalidInput(f"--workers must be at least 1, got {job.workers}")
+    bundle = load_bundle(job.bundle)
+    try:
+        check_params(load_params(job.params), policy_shape(bundle.preset.policy, bundle.preset))
+    except ValueError as exc:
+        raise InvalidInput(f"{job.params}: {exc}") from None
+    _check_include(job, bundle)
+    job.out.mkdir(parents=True, exist_ok=True)
+    _check_manifest(job, manifest(job, bundle))
+    s, per = job.settings, job.settings.episodes_per_shard
+    tasks = [_ShardTask(k, tuple(range(k * per, min((k + 1) * per, s.episodes))), job)
+             for k in range(-(-s.episodes // per))]
+    todo = [t for t in tasks if not _complete(t)]
+    with tqdm(total=s.episodes, initial=s.episodes - sum(len(t.ids) for t in todo), unit="ep",
+              desc="collect-policy", disable=None if job.progress else True) as bar:
+        for n in _run(todo, job.workers):
+            bar.update(n)
+    summary = summarise([t.path for t in tasks])
+    write_json(job.out / COVERAGE, summary)
+    return summary
+
+
+def summarise(shards: list[Path]) -> dict:
+    lengths = np.concatenate([read_shard_summary(p)["episode_lengths"] for p in shards])
+    return {"episodes": int(len(lengths)), "frames": int((lengths + 1).sum()),
+            "mean_length": round(float(lengths.mean()), 1), "max_length": int(lengths.max())}
+
+
+# -------------------------------------------------------------------------------------- the CLI
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    d = PolicyDataSettings()
+    p.add_argument("--bundle", type=Path, required=True, help="model bundle the policy runs with")
+    p.add_argument("--params", type=Path, required=True, help="policy parameters (.npy)")
+    p.add_argument("--out", type=Path, required=True, help="new data folder")
+    p.add_argument("--include", type=Path, default=None,
+                   help="data folder whose episodes the new one includes (the random-policy data)")
+    p.add_argument("--episodes", type=int, default=d.episodes)
+    p.add_argument("--sigma", type=float, default=d.sigma,
+                   help=f"parameter noise per episode (default {d.sigma})")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--obstacle-starts", type=float, default=d.obstacle_starts)
+    p.add_argument("--early-stop-steps", type=int, default=d.early_stop_steps)
+    p.add_argument("--max-steps", type=int, default=d.max_steps)
+    p.add_argument("--per-shard", type=int, default=d.episodes_per_shard)
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    settings = PolicyDataSettings(args.episodes, args.sigma, args.seed, args.obstacle_starts,
+                                  args.early_stop_steps, args.max_steps, args.per_shard)
+    job = PolicyDataJob(args.bundle, args.params, args.out, args.include, settings, args.workers,
+                        progress=not args.no_progress)
+    s = main(job)
+    print(f"collected into {args.out}: {s['episodes']} policy episodes, {s['frames']} frames "
+          f"(mean length {s['mean_length']} steps)"
+          + (f"; includes {args.include}" if args.include else ""))
+    return 0

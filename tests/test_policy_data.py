@@ -1,0 +1,159 @@
+"""`dualm collect-policy` (episodes of an evolved policy, World Models' model iteration) and
+`dualm train-models --init` (fine-tuning the dual models on them): alignment, replay, resume,
+includes, refusals."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_collect import run_collect, tiny_preset
+
+from dualm.common.bundle import load_bundle, save_bundle
+from dualm.common.env import make_env
+from dualm.common.errors import InvalidInput, MissingFile
+from dualm.common.policy import policy_param_count
+from dualm.pretrain import policy_data, train_models
+from dualm.pretrain.shards import list_shards, open_dataset, read_shard
+
+SETTINGS = policy_data.PolicyDataSettings(episodes=5, sigma=0.3, seed=1234, obstacle_starts=0.4,
+                                          early_stop_steps=25, max_steps=60, episodes_per_shard=2)
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory, tiny_bundle_path):
+    """A tiny random data folder, a parameter file, and a policy folder that includes the data."""
+    root = tmp_path_factory.mktemp("policy-data")
+    run_collect(root / "random", episodes=4)
+    bundle = load_bundle(tiny_bundle_path)
+    params = np.random.default_rng(0).normal(0, 0.3, policy_param_count(bundle.preset.policy, bundle))
+    np.save(root / "mean.npy", params.astype(np.float32))
+    job = policy_data.PolicyDataJob(tiny_bundle_path, root / "mean.npy", root / "policy",
+                                    root / "random", SETTINGS, progress=False)
+    summary = policy_data.main(job)
+    return job, summary
+
+
+def test_the_folder_holds_the_included_episodes_then_its_own(made):
+    job, summary = made
+    random, both = open_dataset(job.include), open_dataset(job.out)
+    assert summary["episodes"] == 5 and len(list_shards(job.out)) == 3  # 2 + 2 + 1
+    assert both.n_episodes == random.n_episodes + 5
+    assert both.episode_ids[: random.n_episodes].tolist() == random.episode_ids.tolist()
+    assert both.episode_ids[random.n_episodes:].tolist() == [policy_data.EPISODE_ID_BASE + i
+                                                            for i in range(5)]
+    assert set(both.episode_policies[random.n_episodes:]) == {policy_data.POLICY_KIND}
+    assert np.array_equal(both.images[: random.n_frames], random.images)
+    assert summary["frames"] == both.n_frames - random.n_frames
+    assert max(both.episode_lengths[random.n_episodes:]) <= SETTINGS.max_steps
+
+
+def test_recorded_episodes_replay_in_the_env_and_match_the_engine(made, tiny_bundle_path):
+    """The stored actions, re-applied from the same seed, give the stored states and rewards,
+    and the rewards sum to the return the rollout engine reports for that candidate."""
+    from dualm.worker.engine import EpisodeTask, RolloutEngine
+
+    job, _ = made
+    bundle = load_bundle(tiny_bundle_path)
+    params = np.load(job.params)
+    ds = open_dataset(job.out)
+    first = ds.n_episodes - 5
+    env = make_env(bundle.preset.env)
+    engine = RolloutEngine(bundle, slots=1, early_stop_steps=SETTINGS.early_stop_steps,
+                           max_episode_steps=SETTINGS.max_steps)
+    for e in range(first, ds.n_episodes):
+        seed = int(ds.episode_seeds[e])
+        start = policy_data.episode_start(SETTINGS, seed)
+        states, _, actions = ds.episode(e)
+        obs, _ = env.reset(seed=seed, options={"start": start})
+        assert np.array_equal(obs["state"], states[0])
+        rewards = []
+        for t, a in enumerate(actions):
+            obs, r, *_ = env.step(a)
+            rewards.append(r)
+            assert np.array_equal(obs["state"], states[t + 1]), (e, t)
+        obs_rows, act_rows = ds.offsets()
+        stored = ds.rewards[act_rows[e] : act_rows[e] + len(actions)]
+        assert np.allclose(stored, rewards, atol=1e-5)
+        task = EpisodeTask(0, policy_data.candidate(params, SETTINGS.sigma, seed), seed, start)
+        result, = engine.run([task])
+        assert result.steps == len(actions)
+        assert float(stored.sum()) == pytest.approx(result.episode_return, abs=1e-3)
+    env.close()
+
+
+def test_an_interrupted_collection_resumes_to_the_same_bytes(made, tmp_path):
+    job, _ = made
+    fresh = dataclasses.replace(job, out=tmp_path / "again")
+    policy_data.main(fresh)
+    shards = list_shards(fresh.out)
+    shards[0].unlink()
+    shards[1].write_bytes(b"torn")
+    policy_data.main(fresh)
+    for a, b in zip(list_shards(job.out), list_shards(fresh.out), strict=True):
+        x, y = read_shard(a), read_shard(b)
+        assert all(np.array_equal(x[k], y[k]) for k in ("states", "images", "actions", "rewards"))
+
+
+def test_bad_inputs_are_one_line_errors(made, tmp_path):
+    job, _ = made
+    short = tmp_path / "short.npy"
+    np.save(short, np.zeros(7, np.float32))
+    with pytest.raises(InvalidInput, match="length"):
+        policy_data.main(dataclasses.replace(job, params=short, out=tmp_path / "a"))
+    with pytest.raises(MissingFile, match="not found"):
+        policy_data.main(dataclasses.replace(job, params=tmp_path / "none.npy", out=tmp_path / "b"))
+    with pytest.raises(InvalidInput, match="other settings"):
+        policy_data.main(dataclasses.replace(job, settings=dataclasses.replace(SETTINGS, sigma=0.1)))
+    (tmp_path / "plain").mkdir()
+    with pytest.raises(MissingFile, match="dataset.json"):
+        policy_data.main(dataclasses.replace(job, include=tmp_path / "plain", out=tmp_path / "c"))
+    for bad in ({"sigma": -1.0}, {"obstacle_starts": 2.0}, {"episodes": 0}, {"seed": 2**30}):
+        with pytest.raises(InvalidInput):
+            dataclasses.replace(SETTINGS, **bad)
+
+
+def test_a_folder_that_includes_itself_is_refused(made, tmp_path):
+    import json
+
+    job, _ = made
+    loop = tmp_path / "loop"
+    loop.mkdir()
+    (loop / "dataset.json").write_text(json.dumps({"includes": ["."]}))
+    with pytest.raises(InvalidInput, match="includes itself"):
+        open_dataset(loop)
+
+
+def _staged(path: Path, bundle, stage: str, **extra) -> Path:
+    nets = (bundle.vae, bundle.state_model, bundle.obs_model, bundle.policy_inputs)
+    save_bundle(bundle.preset, nets, {"stage": stage, "trained": True, **extra}, path)
+    return path
+
+
+def test_train_models_init_fine_tunes_and_keeps_the_input_scaling(made, tiny_bundle_path, tmp_path):
+    job, _ = made
+    base = load_bundle(tiny_bundle_path)
+    vae = _staged(tmp_path / "vae.pt", base, "vae")
+    init = _staged(tmp_path / "init.pt", base, "complete",
+                   vae_bundle_sha256=load_bundle(vae).sha256)
+    preset = tiny_preset()
+    preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, model_epochs=1))
+    out = tmp_path / "tuned.pt"
+    train_models.main(train_models.TrainModelsJob(preset, job.out, vae, out, progress=False,
+                                                  init=init))
+    tuned, start = load_bundle(out), load_bundle(init)
+    assert tuned.provenance["models_fine_tuned_from"] == start.sha256
+    for name in ("state_model", "obs_model"):
+        a, b = getattr(tuned, name), getattr(start, name)
+        assert torch.equal(a.x_shift, b.x_shift) and torch.equal(a.delta_scale, b.delta_scale)
+        assert not torch.equal(a.lstm.weight_hh_l0, b.lstm.weight_hh_l0)  # it did train
+    other = _staged(tmp_path / "other.pt", base, "complete", vae_bundle_sha256="0" * 64)
+    with pytest.raises(InvalidInput, match="another VAE"):
+        train_models.main(train_models.TrainModelsJob(preset, job.out, vae, out, progress=False,
+                                                      init=other))
+    with pytest.raises(InvalidInput, match="not a complete bundle"):
+        train_models.main(train_models.TrainModelsJob(preset, job.out, vae, out, progress=False,
+                                                      init=vae))
