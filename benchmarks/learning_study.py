@@ -5,6 +5,7 @@ terrains as it learns.
         --sigma0 0.5 [--popsize 32 --episodes 2 --init-scale uniform --standardise-inputs off
         --obstacle-starts 0 --flat-starts 0 --train-fall-penalty -10 --early-stop-steps 100]
         [--budget-episodes 12000 --time-budget 2700 --eval-every 1500 --eval-episodes 32]
+        [--x0 MEAN.npy: start from an evolved policy, e.g. on a retrained bundle]
 
 The same computation as `dualm up` with those flags (the service's own ``Evolution``,
 ``Generation`` and ``RolloutEngine``; the distributed run equals the in-process one bit for bit,
