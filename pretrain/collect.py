@@ -30,6 +30,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 from tqdm import tqdm
@@ -52,6 +53,9 @@ from dualm.pretrain.shards import (
     write_json,
     write_shard,
 )
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 START_BEFORE = env_module.START_BEFORE
 VIEW_WIDTH = env_module.VIEW_W / env_module.bw.SCALE
@@ -247,14 +251,20 @@ def _manifest(preset: Preset) -> dict:
 
 def check_manifest(out: Path, preset: Preset) -> None:
     """Write ``dataset.json``, or check that an existing one describes the same settings."""
-    path, expected = out / MANIFEST, _manifest(preset)
+    claim_folder(out, _manifest(preset), ("format", "version", "env", "collect"))
+
+
+def claim_folder(out: Path, expected: dict, sections: tuple[str, ...]) -> None:
+    """Write ``expected`` as ``out``'s manifest, or check that the one there agrees on
+    ``sections`` (a resumed collection must add to the same data set)."""
+    path = out / MANIFEST
     if path.is_file():
         try:
             current = json.loads(path.read_text())
         except json.JSONDecodeError:
             raise InvalidInput(f"{path} is not valid JSON; delete it or use another --out") from None
-        for section in ("format", "version", "env", "collect"):
-            if current.get(section) != expected[section]:
+        for section in sections:
+            if current.get(section) != expected.get(section):
                 raise InvalidInput(
                     f"{out} was collected with different [{section}] settings; "
                     "use another --out or delete the folder"
@@ -265,14 +275,15 @@ def check_manifest(out: Path, preset: Preset) -> None:
         write_json(path, expected)
 
 
-def _run_tasks(todo: list[ShardTask], workers: int) -> Iterator[dict]:
+def run_shards(work: Callable[[T], R], todo: list[T], workers: int) -> Iterator[R]:
+    """``work(task)`` for every shard task, here or in ``workers`` processes, as they finish."""
     if workers == 1 or len(todo) <= 1:
         _init_worker()
-        yield from map(collect_shard, todo)
+        yield from map(work, todo)
         return
     # spawn: a clean interpreter per worker, safe whatever threads the parent already runs.
     with mp.get_context("spawn").Pool(min(workers, len(todo)), initializer=_init_worker) as pool:
-        yield from pool.imap_unordered(collect_shard, todo)
+        yield from pool.imap_unordered(work, todo)
 
 
 def coverage_summary(tasks: list[ShardTask]) -> dict:
@@ -310,7 +321,7 @@ def main(job: CollectJob) -> dict:
     # disable=None: tqdm draws only on a terminal, so a log file gets no carriage-return frames.
     with tqdm(total=total, initial=done, unit="ep", desc="collect",
               disable=None if job.progress else True) as bar:
-        for result in _run_tasks(todo, job.workers):
+        for result in run_shards(collect_shard, todo, job.workers):
             bar.update(result["episodes"])
     coverage = coverage_summary(tasks)
     coverage["shards_written"], coverage["shards_kept"] = len(todo), len(tasks) - len(todo)

@@ -22,9 +22,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import multiprocessing as mp
 import os
-from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -33,14 +31,13 @@ from tqdm import tqdm
 
 from dualm.common.errors import InvalidInput, MissingFile
 from dualm.common.seeds import HELD_OUT_BIT
-from dualm.pretrain.collect import frames_in_view
+from dualm.pretrain.collect import claim_folder, frames_in_view, run_shards
 from dualm.pretrain.shards import (
     COVERAGE,
     FORMAT,
     MANIFEST,
     VERSION,
     Episode,
-    list_shards,
     pack_shard,
     read_shard_summary,
     shard_name,
@@ -185,14 +182,6 @@ class _ShardTask:
         return self.job.out / shard_name(self.index)
 
 
-def _init_worker() -> None:
-    import cv2
-    import torch
-
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
-
-
 def _collect_shard(task: _ShardTask) -> int:
     from dualm.common.bundle import load_bundle
     from dualm.common.env import make_env
@@ -239,22 +228,6 @@ def manifest(job: PolicyDataJob, bundle) -> dict:
     }))
 
 
-def _check_manifest(job: PolicyDataJob, expected: dict) -> None:
-    path = job.out / MANIFEST
-    if path.is_file():
-        try:
-            current = json.loads(path.read_text())
-        except json.JSONDecodeError:
-            raise InvalidInput(f"{path} is not valid JSON; delete it or use another --out") from None
-        if current != expected:
-            raise InvalidInput(f"{job.out} was collected with other settings, bundle or params; "
-                               "use another --out or delete the folder")
-    elif list_shards(job.out):
-        raise InvalidInput(f"{job.out} holds shards but no {MANIFEST}; use another --out")
-    else:
-        write_json(path, expected)
-
-
 def _check_include(job: PolicyDataJob, bundle) -> None:
     if job.include is None:
         return
@@ -277,15 +250,6 @@ def _complete(task: _ShardTask) -> bool:
     return tuple(int(i) - EPISODE_ID_BASE for i in ids) == task.ids
 
 
-def _run(todo: list[_ShardTask], workers: int) -> Iterator[int]:
-    if workers == 1 or len(todo) <= 1:
-        _init_worker()
-        yield from map(_collect_shard, todo)
-        return
-    with mp.get_context("spawn").Pool(min(workers, len(todo)), initializer=_init_worker) as pool:
-        yield from pool.imap_unordered(_collect_shard, todo)
-
-
 def main(job: PolicyDataJob) -> dict:
     """Collect (or finish collecting) the policy episodes; returns their summary."""
     from dualm.common.bundle import load_bundle
@@ -300,14 +264,14 @@ def main(job: PolicyDataJob) -> dict:
         raise InvalidInput(f"{job.params}: {exc}") from None
     _check_include(job, bundle)
     job.out.mkdir(parents=True, exist_ok=True)
-    _check_manifest(job, manifest(job, bundle))
+    claim_folder(job.out, manifest(job, bundle), ("format", "version", "env", "collect", "includes"))
     s, per = job.settings, job.settings.episodes_per_shard
     tasks = [_ShardTask(k, tuple(range(k * per, min((k + 1) * per, s.episodes))), job)
              for k in range(-(-s.episodes // per))]
     todo = [t for t in tasks if not _complete(t)]
     with tqdm(total=s.episodes, initial=s.episodes - sum(len(t.ids) for t in todo), unit="ep",
               desc="collect-policy", disable=None if job.progress else True) as bar:
-        for n in _run(todo, job.workers):
+        for n in run_shards(_collect_shard, todo, job.workers):
             bar.update(n)
     summary = summarise([t.path for t in tasks])
     write_json(job.out / COVERAGE, summary)

@@ -106,7 +106,7 @@ def test_bad_inputs_are_one_line_errors(made, tmp_path):
         policy_data.main(dataclasses.replace(job, params=short, out=tmp_path / "a"))
     with pytest.raises(MissingFile, match="not found"):
         policy_data.main(dataclasses.replace(job, params=tmp_path / "none.npy", out=tmp_path / "b"))
-    with pytest.raises(InvalidInput, match="other settings"):
+    with pytest.raises(InvalidInput, match="different \\[collect\\] settings"):
         policy_data.main(dataclasses.replace(job, settings=dataclasses.replace(SETTINGS, sigma=0.1)))
     (tmp_path / "plain").mkdir()
     with pytest.raises(MissingFile, match="dataset.json"):
@@ -157,3 +157,13 @@ def test_train_models_init_fine_tunes_and_keeps_the_input_scaling(made, tiny_bun
     with pytest.raises(InvalidInput, match="not a complete bundle"):
         train_models.main(train_models.TrainModelsJob(preset, job.out, vae, out, progress=False,
                                                       init=vae))
+
+
+def test_cli_missing_params_is_one_line_exit_2(made, tmp_path):
+    from test_bundle import dualm
+
+    job, _ = made
+    r = dualm("collect-policy", "--bundle", str(job.bundle), "--params", str(tmp_path / "no.npy"),
+              "--out", str(tmp_path / "o"), "--include", str(job.include), "--workers", "1")
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0, r.stderr
+    assert "no.npy" in r.stderr and "Traceback" not in r.stderr
