@@ -74,6 +74,8 @@ class RunIdentity:
     held_out_every: int = 0
     held_out_episodes: int = 16
     mirrored: bool = False
+    x0_sha256: str = ""
+    """sha256 of the ``--x0`` file the search started from ("": zeros)."""
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)

@@ -32,7 +32,7 @@ RUN_FLAGS = (
               choices={"cma": ("full", "sep"), "init_scale": ("uniform", "fan_in")}),
     *flags_of(PolicyConfig, "policy", ("kind", "standardise_inputs"),
               choices={"kind": ("dualm", "so")}, rename={"kind": "policy"}),
-    *flags_of(CoordinatorConfig, "run", ("target_return", "time_budget")),
+    *flags_of(CoordinatorConfig, "run", ("target_return", "time_budget", "x0")),
 )
 """Every setting of a run that a flag can set (shared with ``dualm up``)."""
 

@@ -20,6 +20,7 @@ with an empty batch, so idle workers wait without polling.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import logging
 import math
 import os
@@ -107,6 +108,9 @@ class CoordinatorConfig:
     """Longest a task query waits for work before it is answered with an empty batch."""
     max_batch: int = 512
     """Most tasks in one reply (a worker asks for what its free slots need, up to this)."""
+    x0: str | None = None
+    """Initial CMA mean: a policy's parameters (.npy), e.g. one evolved on the bundle before a
+    model iteration (`dualm collect-policy`); default zeros. Part of the run's identity."""
 
     def __post_init__(self) -> None:
         check_run_name(self.run)
@@ -532,6 +536,27 @@ class Coordinator:
 
 
 # -- helpers ---------------------------------------------------------------------------------------
+def _initial_mean(path: str | None, n_params: int) -> np.ndarray | None:
+    """The ``--x0`` parameter vector, checked against the policy's size (None: zeros)."""
+    if path is None:
+        return None
+    from dualm.common.run_dir import load_params
+
+    x0 = load_params(path)
+    if x0.shape != (n_params,) or not np.isfinite(x0).all():
+        raise InvalidInput(f"--x0 {path}: {x0.shape[0]} values (finite: {bool(np.isfinite(x0).all())}), "
+                           f"the policy has {n_params} parameters")
+    return x0.astype(np.float64)
+
+
+def _file_sha256(path: str | None) -> str:
+    if path is None:
+        return ""
+    if not Path(path).is_file():
+        raise MissingFile(f"--x0 file not found: {path}")
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
     ev = cfg.evolution
     return RunIdentity(
@@ -543,6 +568,7 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         flat_starts=float(ev.flat_starts), flat_starts_until=ev.flat_starts_until,
         train_fall_penalty=float(ev.train_fall_penalty), held_out_every=ev.held_out_every,
         held_out_episodes=ev.held_out_episodes, mirrored=ev.mirrored,
+        x0_sha256=_file_sha256(cfg.x0),
     )
 
 
@@ -643,6 +669,8 @@ def _main_locked(cfg: CoordinatorConfig, session: zenoh.Session | None, on_ready
     if cfg.resume:
         assert good is not None  # latest_good_checkpoint raised if no checkpoint verified
         existing, resumed = good
+        if cfg.x0 is None:  # the checkpoint holds the mean; --x0 given again must be the same file
+            identity = replace(identity, x0_sha256=resumed.identity.get("x0_sha256", ""))
         check_resumable(resumed, existing, cfg.run, identity)
         evolution = restore_evolution(resumed, existing, n_params, cfg.evolution)
         np.random.set_state(resumed.numpy_rng_state)
@@ -650,9 +678,11 @@ def _main_locked(cfg: CoordinatorConfig, session: zenoh.Session | None, on_ready
         log.info("resuming %s at generation %d (%d results of it kept)", run_dir,
                  resumed.generation, len(resumed.partial))
     else:
-        evolution = Evolution(n_params, cfg.evolution, stds)
+        evolution = Evolution(n_params, cfg.evolution, stds, _initial_mean(cfg.x0, n_params))
     files.write_settings(
-        {"run": cfg.run, "bundle": str(cfg.bundle), "identity": identity.to_dict(),
+        {"run": cfg.run, "bundle": str(cfg.bundle),
+         "x0": cfg.x0 if cfg.x0 or resumed is None else (files.settings() or {}).get("x0"),
+         "identity": identity.to_dict(),
          "evolution": asdict(cfg.evolution), "policy": asdict(cfg.policy),
          "max_episode_steps": cfg.max_episode_steps, "early_stop_steps": cfg.early_stop_steps,
          "target_return": cfg.target_return,

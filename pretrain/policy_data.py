@@ -30,6 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dualm.common.errors import InvalidInput, MissingFile
+from dualm.common.run_dir import load_params
 from dualm.common.seeds import HELD_OUT_BIT
 from dualm.pretrain.collect import claim_folder, frames_in_view, run_shards
 from dualm.pretrain.shards import (
@@ -200,18 +201,6 @@ def _collect_shard(task: _ShardTask) -> int:
         env.close()
     write_shard(task.path, pack_shard(episodes, kinds, frames))
     return len(episodes)
-
-
-def load_params(path: Path) -> np.ndarray:
-    if not Path(path).is_file():
-        raise MissingFile(f"policy parameters not found: {path}")
-    try:
-        params = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise InvalidInput(f"{path} is not a .npy parameter vector: {exc}") from None
-    if params.ndim != 1 or not np.isfinite(params).all():
-        raise InvalidInput(f"{path} must hold one finite parameter vector, got shape {params.shape}")
-    return params.astype(np.float32)
 
 
 def _sha256(path: Path) -> str:

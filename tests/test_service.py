@@ -24,8 +24,9 @@ import pytest
 
 from dualm.common import wire
 from dualm.common.config import EvolutionConfig
+from dualm.common.errors import InvalidInput
 from dualm.common.zenoh_config import ZenohConfig, free_port, loopback_endpoint, open_session
-from dualm.coordinator.checkpoint import latest_checkpoint, load_checkpoint
+from dualm.coordinator.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
 from dualm.coordinator.dispatch import DispatchConfig
 from dualm.coordinator.evolution import Evolution, episode_seeds
 from dualm.coordinator.service import CoordinatorConfig
@@ -192,6 +193,29 @@ def test_two_workers_evaluate_every_candidate_once_and_match_in_process(
     assert rows[-1]["live_workers"] == 2 and all(r["evaluations"] == 6 for r in rows)
     assert [p.name for p in sorted((tmp_path / "e2e" / "checkpoints").iterdir())] == [
         "gen-000001.ckpt", "gen-000002.ckpt", "gen-000003.ckpt"]
+
+
+def test_x0_starts_the_run_from_a_given_policy_and_is_part_of_its_identity(
+        tiny_bundle_path, tmp_path, fleet, reference_means):
+    """--x0 (a policy evolved on an earlier bundle): the search starts there, run.json names
+    the file, a resume without --x0 continues, a resume with another file is refused."""
+    x0 = np.full(len(reference_means[0]), 2.0, np.float32)  # far from CMA's default zeros
+    np.save(tmp_path / "x0.npy", x0)
+    cfg = coord_cfg(tiny_bundle_path, "warm", tmp_path, fleet, generations=1,
+                    x0=str(tmp_path / "x0.npy"))
+    out = CoordinatorThread(cfg, wait_workers=2).result()
+    assert np.abs(out.mean - x0).max() < 5 * EVO.sigma0  # one step of sigma 0.1 from x0
+    settings = json.loads((tmp_path / "warm" / "run.json").read_text())
+    assert settings["x0"] == str(tmp_path / "x0.npy") and settings["identity"]["x0_sha256"]
+    more = CoordinatorThread(replace(cfg, x0=None, resume=True,
+                                     evolution=replace(cfg.evolution, generations=2))).result()
+    assert more.generation == 2
+    np.save(tmp_path / "other.npy", np.zeros_like(x0))
+    with pytest.raises(CheckpointError, match="x0_sha256"):
+        CoordinatorThread(replace(cfg, x0=str(tmp_path / "other.npy"), resume=True)).result()
+    np.save(tmp_path / "short.npy", x0[:5])
+    with pytest.raises(InvalidInput, match="--x0"):
+        CoordinatorThread(replace(cfg, run="warm2", x0=str(tmp_path / "short.npy"))).result()
 
 
 def test_one_worker_gives_the_same_final_mean(tiny_bundle_path, tmp_path, procs, reference_means):
