@@ -31,6 +31,7 @@ from dualm.common.bundle import load_bundle
 from dualm.common.config import load_preset
 from dualm.common.options import add_flags, given
 from dualm.common.policy import fan_in_scales, policy_shape
+from dualm.common.run_dir import load_params
 from dualm.common.seeds import held_out_seeds, validation_seeds
 from dualm.common.wire import Result
 from dualm.coordinator.command import RUN_FLAGS
@@ -82,7 +83,7 @@ def main() -> None:
     ev = replace(load_preset(preset.name).evolution, **over.get("evolution", {}),
                  held_out_every=0)  # scored here instead, every --eval-every episodes
     shape = policy_shape(policy, preset)
-    x0 = None if a.x0 is None else np.load(a.x0).astype(np.float64)
+    x0 = None if a.x0 is None else load_params(a.x0).astype(np.float64)
     evo = Evolution(shape.n_params, ev, fan_in_scales(shape) if ev.init_scale == "fan_in" else None,
                     x0)
     train = RolloutEngine(bundle, policy, slots=a.slots, early_stop_steps=ev.early_stop_steps or None,

@@ -16,6 +16,7 @@ directory, `dualm evaluate` (and the Table I harness) read one.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -112,3 +113,11 @@ def load_params(path: str | Path) -> np.ndarray:
         raise InvalidInput(f"{p}: a policy parameter vector is a 1-D float array, got "
                            f"{arr.dtype} of shape {arr.shape}")
     return arr
+
+
+def file_sha256(path: str | Path) -> str:
+    """sha256 of a file's bytes (a parameter file named in a run's identity or a data manifest)."""
+    p = Path(path)
+    if not p.is_file():
+        raise MissingFile(f"file not found: {p}")
+    return hashlib.sha256(p.read_bytes()).hexdigest()

@@ -27,11 +27,14 @@ EVOLUTION_FIELDS = ("popsize", "sigma0", "episodes", "generations", "seed", "cma
                     "max_episode_steps", "early_stop_steps", "init_scale", "obstacle_starts",
                     "flat_starts", "flat_starts_until", "train_fall_penalty", "held_out_every",
                     "held_out_episodes")
+POLICY_FLAGS = flags_of(PolicyConfig, "policy", ("kind", "hidden", "standardise_inputs"),
+                        choices={"kind": ("dualm", "so")},
+                        rename={"kind": "policy", "hidden": "policy_hidden"})
+"""The evolved network's flags (also `dualm collect-policy`'s: the policy a run evolved)."""
 RUN_FLAGS = (
     *flags_of(EvolutionConfig, "evolution", EVOLUTION_FIELDS,
               choices={"cma": ("full", "sep"), "init_scale": ("uniform", "fan_in")}),
-    *flags_of(PolicyConfig, "policy", ("kind", "standardise_inputs"),
-              choices={"kind": ("dualm", "so")}, rename={"kind": "policy"}),
+    *POLICY_FLAGS,
     *flags_of(CoordinatorConfig, "run", ("target_return", "time_budget", "x0")),
 )
 """Every setting of a run that a flag can set (shared with ``dualm up``)."""

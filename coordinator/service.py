@@ -20,7 +20,6 @@ with an empty batch, so idle workers wait without polling.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import logging
 import math
 import os
@@ -158,7 +157,8 @@ class Coordinator:
 
     def __init__(self, cfg: CoordinatorConfig, session: zenoh.Session, bundle_bytes: bytes,
                  bundle_sha256: str, n_params: int, evolution: Evolution,
-                 resumed: Checkpoint | None = None):
+                 resumed: Checkpoint | None = None, identity: RunIdentity | None = None):
+        """``identity``: the run's, as checked against the checkpoint (default: from ``cfg``)."""
         self.cfg = cfg
         self.session = session
         self.keys = Keys(cfg.run)
@@ -170,7 +170,7 @@ class Coordinator:
         self.inbox: queue.SimpleQueue[Event] = queue.SimpleQueue()
         self.coordinator_id = f"c{os.getpid()}-{secrets.token_hex(4)}"
         self.live_workers: set[str] = set()
-        self.identity = _identity(cfg, bundle_sha256, n_params)
+        self.identity = identity or _identity(cfg, bundle_sha256, n_params)
         self._parked: list[_Parked] = []
         self._backup_armed = True
         self._stop_reason: str | None = None
@@ -550,11 +550,11 @@ def _initial_mean(path: str | None, n_params: int) -> np.ndarray | None:
 
 
 def _file_sha256(path: str | None) -> str:
-    if path is None:
-        return ""
-    if not Path(path).is_file():
+    from dualm.common.run_dir import file_sha256
+
+    if path is not None and not Path(path).is_file():
         raise MissingFile(f"--x0 file not found: {path}")
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    return "" if path is None else file_sha256(path)
 
 
 def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
@@ -689,7 +689,7 @@ def _main_locked(cfg: CoordinatorConfig, session: zenoh.Session | None, on_ready
          "time_budget": cfg.time_budget, "started": time.time(), "resumed": resumed is not None})
     own = session is None
     session = session or open_session(cfg.zenoh)
-    coord = Coordinator(cfg, session, data, sha, n_params, evolution, resumed)
+    coord = Coordinator(cfg, session, data, sha, n_params, evolution, resumed, identity)
     restore = on_stop_signals(coord.stop)  # the loop finishes any write first
     try:
         return coord.serve(on_ready)

@@ -48,6 +48,7 @@ from dualm.pretrain.shards import (
     Episode,
     list_shards,
     pack_shard,
+    read_manifest,
     read_shard_summary,
     shard_name,
     write_json,
@@ -259,10 +260,7 @@ def claim_folder(out: Path, expected: dict, sections: tuple[str, ...]) -> None:
     ``sections`` (a resumed collection must add to the same data set)."""
     path = out / MANIFEST
     if path.is_file():
-        try:
-            current = json.loads(path.read_text())
-        except json.JSONDecodeError:
-            raise InvalidInput(f"{path} is not valid JSON; delete it or use another --out") from None
+        current = read_manifest(out)
         for section in sections:
             if current.get(section) != expected.get(section):
                 raise InvalidInput(

@@ -20,26 +20,35 @@ yields the included episodes first, then its own, so one ``--data`` trains on bo
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from dualm.common.config import PolicyConfig
 from dualm.common.errors import InvalidInput, MissingFile
-from dualm.common.run_dir import load_params
+from dualm.common.options import add_flags, given
+from dualm.common.run_dir import file_sha256, load_params
 from dualm.common.seeds import HELD_OUT_BIT
-from dualm.pretrain.collect import claim_folder, frames_in_view, run_shards
+from dualm.pretrain.collect import (
+    claim_folder,
+    coverage_summary,
+    format_coverage,
+    frames_in_view,
+    run_shards,
+)
 from dualm.pretrain.shards import (
     COVERAGE,
     FORMAT,
     MANIFEST,
     VERSION,
     Episode,
+    dataset_shards,
     pack_shard,
+    read_manifest,
     read_shard_summary,
     shard_name,
     write_json,
@@ -97,6 +106,9 @@ class PolicyDataJob:
     settings: PolicyDataSettings
     workers: int = 1
     progress: bool = True
+    policy: PolicyConfig | None = None
+    """The policy network the parameters were evolved for (kind, width, input scaling; default:
+    the bundle preset's): a run's ``run.json`` ``policy`` section."""
 
 
 def candidate(params: np.ndarray, sigma: float, seed: int) -> np.ndarray:
@@ -111,13 +123,14 @@ def episode_start(settings: PolicyDataSettings, seed: int) -> str:
 
 
 # --------------------------------------------------------------------------------- recording
-def recording_engine(bundle, slots: int, settings: PolicyDataSettings):
+def recording_engine(bundle, policy: PolicyConfig | None, slots: int, settings: PolicyDataSettings):
     """A rollout engine that also keeps every observation, action and reward of its episodes."""
     from dualm.worker.engine import RolloutEngine
 
     class RecordingEngine(RolloutEngine):
         def __init__(self) -> None:
-            super().__init__(bundle, slots=slots, early_stop_steps=settings.early_stop_steps or None,
+            super().__init__(bundle, policy, slots=slots,
+                             early_stop_steps=settings.early_stop_steps or None,
                              max_episode_steps=settings.max_steps)
             self.tapes: dict[int, dict[str, list]] = {}
 
@@ -134,7 +147,7 @@ def recording_engine(bundle, slots: int, settings: PolicyDataSettings):
             result = super()._env_step(row, action)
             tape = self.tapes[row]
             tape["actions"].append(np.asarray(action, np.float32).copy())
-            tape["rewards"].append((result.episode_return if result else slot.episode_return) - before)
+            tape["rewards"].append(slot.episode_return - before)  # the slot object outlives the episode
             tape["states"].append(self._state[row].copy())
             tape["images"].append(self._image[row].copy())
             tape["hull_x"].append(self.envs[row].hull_x)
@@ -145,11 +158,20 @@ def recording_engine(bundle, slots: int, settings: PolicyDataSettings):
     return RecordingEngine()
 
 
-def run_shard(bundle, params: np.ndarray, settings: PolicyDataSettings, ids: range) -> list[Episode]:
-    """The episodes ``ids`` (0-based within the folder), all at once, one engine slot each."""
+def episode_id(settings: PolicyDataSettings, i: int) -> int:
+    """Episode i's id: its seed offset past the random data's ids (folders of an iteration chain
+    that use other ``--seed`` ranges never share an id)."""
+    return EPISODE_ID_BASE + settings.seed + i
+
+
+def run_shard(bundle, policy: PolicyConfig | None, params: np.ndarray, settings: PolicyDataSettings,
+              ids: range) -> tuple[list[Episode], np.ndarray]:
+    """The episodes ``ids`` (0-based within the folder), all at once, one engine slot each;
+    and the frames with each terrain kind in view."""
+    from dualm.common.env import END_X
     from dualm.worker.engine import EpisodeTask
 
-    engine = recording_engine(bundle, len(ids), settings)
+    engine = recording_engine(bundle, policy, len(ids), settings)
     rows = {}
     for i in ids:
         seed = settings.seed + i
@@ -157,18 +179,22 @@ def run_shard(bundle, params: np.ndarray, settings: PolicyDataSettings, ids: ran
         rows[i] = engine.submit(task)
     while engine.live:
         engine.step()
-    episodes = []
+    kinds = bundle.preset.env.terrain_kinds
+    episodes, frames = [], np.zeros(len(kinds), np.int64)
     for i in ids:
         tape = engine.tapes[rows[i]]
         result = tape["result"]
+        hull_x = np.asarray(tape["hull_x"], np.float32)
         episodes.append(Episode(
-            states=np.stack(tape["states"]), images=np.stack(tape["images"]),
-            hull_x=np.asarray(tape["hull_x"], np.float32), actions=np.stack(tape["actions"]),
-            rewards=np.asarray(tape["rewards"], np.float32), terminated=bool(result.fell),
-            episode_id=EPISODE_ID_BASE + i, seed=settings.seed + i, policy=POLICY_KIND,
-            start_x=float(tape["hull_x"][0]),
+            states=np.stack(tape["states"]), images=np.stack(tape["images"]), hull_x=hull_x,
+            actions=np.stack(tape["actions"]), rewards=np.asarray(tape["rewards"], np.float32),
+            terminated=bool(result.fell or result.max_x > END_X),  # the env's own rule
+            episode_id=episode_id(settings, i), seed=settings.seed + i, policy=POLICY_KIND,
+            start_x=float(hull_x[0]),
         ))
-    return episodes
+        # the slot's env still holds the episode's course
+        frames += frames_in_view(engine.envs[rows[i]].course, hull_x, kinds)
+    return episodes, frames
 
 
 # ------------------------------------------------------------------------------------- shards
@@ -185,48 +211,43 @@ class _ShardTask:
 
 def _collect_shard(task: _ShardTask) -> int:
     from dualm.common.bundle import load_bundle
-    from dualm.common.env import make_env
 
     bundle = load_bundle(task.job.bundle)
     params = load_params(task.job.params)
-    episodes = run_shard(bundle, params, task.job.settings, range(task.ids[0], task.ids[-1] + 1))
-    kinds = bundle.preset.env.terrain_kinds
-    env = make_env(bundle.preset.env)
-    frames = np.zeros(len(kinds), np.int64)
-    try:
-        for ep in episodes:  # the same course again, for the obstacle positions only
-            env.reset(seed=ep.seed)
-            frames += frames_in_view(env.course, ep.hull_x, kinds)
-    finally:
-        env.close()
-    write_shard(task.path, pack_shard(episodes, kinds, frames))
+    episodes, frames = run_shard(bundle, task.job.policy, params, task.job.settings,
+                                 range(task.ids[0], task.ids[-1] + 1))
+    write_shard(task.path, pack_shard(episodes, bundle.preset.env.terrain_kinds, frames))
     return len(episodes)
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def manifest(job: PolicyDataJob, bundle) -> dict:
+def manifest(job: PolicyDataJob, bundle, policy: PolicyConfig) -> dict:
+    """``dataset.json``: what made the episodes (all but their count, so the folder can grow)."""
     include = None if job.include is None else os.path.relpath(job.include.resolve(), job.out.resolve())
+    settings = {k: v for k, v in asdict(job.settings).items() if k != "episodes"}
     return json.loads(json.dumps({
         "format": FORMAT, "version": VERSION, "env": bundle.preset.to_dict()["env"],
-        "collect": {"source": "policy", **asdict(job.settings),
-                    "bundle_sha256": _sha256(job.bundle), "params_sha256": _sha256(job.params)},
+        "collect": {"source": "policy", **settings, "policy": asdict(policy),
+                    "bundle_sha256": bundle.sha256, "params_sha256": file_sha256(job.params)},
         "includes": [] if include is None else [include],
     }))
 
 
 def _check_include(job: PolicyDataJob, bundle) -> None:
+    """The included folder is collected data of the bundle's env, whose episode ids the new
+    episodes do not repeat (a chained iteration must use another ``--seed`` range)."""
     if job.include is None:
         return
-    path = job.include / MANIFEST
-    if not path.is_file():
+    if not (job.include / MANIFEST).is_file():
         raise MissingFile(f"--include {job.include}: no {MANIFEST} (not a `dualm collect` folder)")
-    env = json.loads(path.read_text()).get("env")
-    if env != json.loads(json.dumps(bundle.preset.to_dict()["env"])):
+    if read_manifest(job.include).get("env") != json.loads(json.dumps(bundle.preset.to_dict()["env"])):
         raise InvalidInput(f"--include {job.include} was collected with other [env] settings "
                            "than the bundle")
+    s = job.settings
+    new = {episode_id(s, i) for i in range(s.episodes)}
+    for shard in dataset_shards(job.include):
+        if new.intersection(read_shard_summary(shard)["episode_ids"].tolist()):
+            raise InvalidInput(f"--include {job.include} already holds policy episodes of seeds "
+                               f"{s.seed}..{s.seed + s.episodes - 1}; use another --seed")
 
 
 def _complete(task: _ShardTask) -> bool:
@@ -236,7 +257,7 @@ def _complete(task: _ShardTask) -> bool:
         ids = read_shard_summary(task.path)["episode_ids"]
     except InvalidInput:
         return False
-    return tuple(int(i) - EPISODE_ID_BASE for i in ids) == task.ids
+    return tuple(int(i) for i in ids) == tuple(episode_id(task.job.settings, i) for i in task.ids)
 
 
 def main(job: PolicyDataJob) -> dict:
@@ -247,13 +268,15 @@ def main(job: PolicyDataJob) -> dict:
     if job.workers < 1:
         raise InvalidInput(f"--workers must be at least 1, got {job.workers}")
     bundle = load_bundle(job.bundle)
+    policy = job.policy or bundle.preset.policy
     try:
-        check_params(load_params(job.params), policy_shape(bundle.preset.policy, bundle.preset))
+        check_params(load_params(job.params), policy_shape(policy, bundle.preset))
     except ValueError as exc:
         raise InvalidInput(f"{job.params}: {exc}") from None
     _check_include(job, bundle)
     job.out.mkdir(parents=True, exist_ok=True)
-    claim_folder(job.out, manifest(job, bundle), ("format", "version", "env", "collect", "includes"))
+    claim_folder(job.out, manifest(job, bundle, policy),
+                 ("format", "version", "env", "collect", "includes"))
     s, per = job.settings, job.settings.episodes_per_shard
     tasks = [_ShardTask(k, tuple(range(k * per, min((k + 1) * per, s.episodes))), job)
              for k in range(-(-s.episodes // per))]
@@ -262,15 +285,11 @@ def main(job: PolicyDataJob) -> dict:
               desc="collect-policy", disable=None if job.progress else True) as bar:
         for n in run_shards(_collect_shard, todo, job.workers):
             bar.update(n)
-    summary = summarise([t.path for t in tasks])
+    summary = coverage_summary(tasks)
+    lengths = np.concatenate([read_shard_summary(t.path)["episode_lengths"] for t in tasks])
+    summary.update(mean_length=round(float(lengths.mean()), 1), max_length=int(lengths.max()))
     write_json(job.out / COVERAGE, summary)
     return summary
-
-
-def summarise(shards: list[Path]) -> dict:
-    lengths = np.concatenate([read_shard_summary(p)["episode_lengths"] for p in shards])
-    return {"episodes": int(len(lengths)), "frames": int((lengths + 1).sum()),
-            "mean_length": round(float(lengths.mean()), 1), "max_length": int(lengths.max())}
 
 
 # -------------------------------------------------------------------------------------- the CLI
@@ -291,15 +310,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--per-shard", type=int, default=d.episodes_per_shard)
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--no-progress", action="store_true")
+    from dualm.coordinator.command import POLICY_FLAGS
+
+    add_flags(p, POLICY_FLAGS)  # the run's own --policy, --policy-hidden, --standardise-inputs
 
 
 def run(args: argparse.Namespace) -> int:
+    from dualm.common.bundle import load_bundle
+    from dualm.coordinator.command import POLICY_FLAGS
+
     settings = PolicyDataSettings(args.episodes, args.sigma, args.seed, args.obstacle_starts,
                                   args.early_stop_steps, args.max_steps, args.per_shard)
+    over = given(args, POLICY_FLAGS).get("policy", {})
+    policy = replace(load_bundle(args.bundle).preset.policy, **over) if over else None
     job = PolicyDataJob(args.bundle, args.params, args.out, args.include, settings, args.workers,
-                        progress=not args.no_progress)
+                        progress=not args.no_progress, policy=policy)
     s = main(job)
-    print(f"collected into {args.out}: {s['episodes']} policy episodes, {s['frames']} frames "
-          f"(mean length {s['mean_length']} steps)"
+    print(f"collected into {args.out}: {s['episodes']} policy episodes, mean length "
+          f"{s['mean_length']} steps; {format_coverage(s)}"
           + (f"; includes {args.include}" if args.include else ""))
     return 0

@@ -204,7 +204,10 @@ def dataset_shards(root: Path, _seen: tuple[Path, ...] = ()) -> list[Path]:
     if here in _seen:
         raise InvalidInput(f"data folder {root} includes itself (through {MANIFEST} includes)")
     shards: list[Path] = []
-    for rel in _manifest(root).get("includes", []):
+    includes = read_manifest(root).get("includes", [])
+    if not (isinstance(includes, list) and all(isinstance(r, str) for r in includes)):
+        raise InvalidInput(f"{root / MANIFEST}: 'includes' must be a list of folder paths")
+    for rel in includes:
         other = root / rel
         if not other.is_dir():
             raise MissingFile(f"{root / MANIFEST} includes {rel}, which is not a folder")
@@ -212,15 +215,18 @@ def dataset_shards(root: Path, _seen: tuple[Path, ...] = ()) -> list[Path]:
     return shards + list_shards(root)
 
 
-def _manifest(root: Path) -> dict:
-    path = root / MANIFEST
+def read_manifest(root: Path) -> dict:
+    """A data folder's ``dataset.json`` ({} when it has none), or a one-line error."""
+    path = Path(root) / MANIFEST
     if not path.is_file():
         return {}
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError:
-        raise InvalidInput(f"{path} is not valid JSON") from None
-    return data if isinstance(data, dict) else {}
+        raise InvalidInput(f"{path} is not valid JSON; delete it or use another --out") from None
+    if not isinstance(data, dict):
+        raise InvalidInput(f"{path} is not a data set description (a JSON object)")
+    return data
 
 
 # ----------------------------------------------------------------------------- memory-mapped cache

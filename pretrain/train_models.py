@@ -205,8 +205,25 @@ def load_vae_bundle(path: Path, preset: Preset) -> ModelBundle:
     return vae_bundle
 
 
-def init_models(path: Path, preset: Preset, vae_bundle: ModelBundle) -> tuple[DualModel, DualModel]:
-    """The dual models of the complete bundle ``path``, checked to fit the preset and the VAE."""
+def split_like_the_vae(ds: EpisodeDataset, vae_provenance: dict, cfg: TrainConfig):
+    """(train, validation) episodes: the VAE's split (same seed and fraction), so that no
+    validation frame trained the encoder. A data set that grew past the VAE's (a folder of
+    `dualm collect-policy` including it) keeps the VAE's split of the episodes the VAE saw and
+    splits the new ones alike, so no episode that trained an ``--init`` bundle validates."""
+    seen = vae_provenance.get("dataset", {})
+    n_old, val_ids = int(seen.get("episodes", 0)), set(seen.get("val_episode_ids", []))
+    old_ids = set(ds.episode_ids[:n_old].tolist())
+    if not 0 < n_old < ds.n_episodes or not val_ids <= old_ids:
+        return split_episodes(ds.n_episodes, cfg.val_fraction, cfg.seed)
+    old_val = [e for e in range(n_old) if int(ds.episode_ids[e]) in val_ids]
+    n_new = ds.n_episodes - n_old
+    new_val = split_episodes(n_new, cfg.val_fraction, cfg.seed)[1] + n_old if n_new >= 2 else []
+    val = np.sort(np.concatenate([old_val, new_val]).astype(np.int64))
+    return np.setdiff1d(np.arange(ds.n_episodes), val), val
+
+
+def init_bundle(path: Path, preset: Preset, vae_bundle: ModelBundle) -> ModelBundle:
+    """The complete bundle ``path``, checked to fit the preset and the VAE."""
     init = load_bundle(path)
     if init.provenance.get("stage") != "complete":
         raise InvalidInput(f"--init {path} is not a complete bundle (no trained dual models)")
@@ -215,8 +232,7 @@ def init_models(path: Path, preset: Preset, vae_bundle: ModelBundle) -> tuple[Du
     if init.provenance.get("vae_bundle_sha256") != vae_bundle.sha256:
         raise InvalidInput(f"--init {path} was trained on another VAE's latents than --vae; "
                            "fine-tuning its observation model on these would mix encoders")
-    # A loaded bundle is frozen for inference; training needs its gradients back.
-    return init.state_model.requires_grad_(True), init.obs_model.requires_grad_(True)
+    return init
 
 
 def main(job: TrainModelsJob) -> dict:
@@ -225,11 +241,13 @@ def main(job: TrainModelsJob) -> dict:
     vae_bundle = load_vae_bundle(job.vae, job.preset)
     ds = open_dataset(job.data)
     check_dataset(ds, job.preset)
-    train_eps, val_eps = split_episodes(ds.n_episodes, cfg.val_fraction, cfg.seed)
+    train_eps, val_eps = split_like_the_vae(ds, vae_bundle.provenance, cfg)
     torch.manual_seed(cfg.seed)
-    _, state_model, obs_model, _ = build_networks(job.preset)  # the fresh VAE is not used
-    if job.init is not None:
-        state_model, obs_model = init_models(job.init, job.preset, vae_bundle)
+    init = None if job.init is None else init_bundle(job.init, job.preset, vae_bundle)
+    if init is None:
+        _, state_model, obs_model, _ = build_networks(job.preset)  # the fresh VAE is not used
+    else:  # a loaded bundle is frozen for inference; training needs its gradients back
+        state_model, obs_model = init.state_model.requires_grad_(True), init.obs_model.requires_grad_(True)
     z = encode_frames(vae_bundle.vae, ds, job.progress)
     started = now_utc()
     records = {}
@@ -242,11 +260,13 @@ def main(job: TrainModelsJob) -> dict:
         print(f"{name}: validation loss {r['val_loss']:.5f} vs 'next = current' "
               f"{r['baseline_val_loss']:.5f} (best epoch {r['best_epoch']}/{cfg.model_epochs})"
               + ("" if r["beats_baseline"] else "  WARNING: no better than the baseline"))
-    inputs = measure_policy_inputs(state_model, obs_model, ds.states, z, ds, train_eps)
+    # A fine-tuned bundle keeps its policy-input scaling, so a policy evolved on it still fits.
+    inputs = measure_policy_inputs(state_model, obs_model, ds.states, z, ds, train_eps) \
+        if init is None else init.policy_inputs
     provenance = dict(vae_bundle.provenance)
     provenance.update(stage="complete", trained=True, created=now_utc(), vae_bundle_sha256=vae_bundle.sha256)
-    if job.init is not None:
-        provenance["models_fine_tuned_from"] = load_bundle(job.init).sha256
+    if init is not None:
+        provenance["models_fine_tuned_from"] = init.sha256
     for name, r in records.items():
         provenance[name] = {**r, "seed": cfg.seed, "started": started, "finished": now_utc()}
     provenance["policy_inputs"] = {"steps": int(ds.episode_lengths[train_eps].sum()),

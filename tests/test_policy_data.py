@@ -13,11 +13,12 @@ import torch
 from test_collect import run_collect, tiny_preset
 
 from dualm.common.bundle import load_bundle, save_bundle
+from dualm.common.config import PolicyConfig
 from dualm.common.env import make_env
 from dualm.common.errors import InvalidInput, MissingFile
 from dualm.common.policy import policy_param_count
 from dualm.pretrain import policy_data, train_models
-from dualm.pretrain.shards import list_shards, open_dataset, read_shard
+from dualm.pretrain.shards import list_shards, open_dataset, read_shard, split_episodes
 
 SETTINGS = policy_data.PolicyDataSettings(episodes=5, sigma=0.3, seed=1234, obstacle_starts=0.4,
                                           early_stop_steps=25, max_steps=60, episodes_per_shard=2)
@@ -43,11 +44,13 @@ def test_the_folder_holds_the_included_episodes_then_its_own(made):
     assert summary["episodes"] == 5 and len(list_shards(job.out)) == 3  # 2 + 2 + 1
     assert both.n_episodes == random.n_episodes + 5
     assert both.episode_ids[: random.n_episodes].tolist() == random.episode_ids.tolist()
-    assert both.episode_ids[random.n_episodes:].tolist() == [policy_data.EPISODE_ID_BASE + i
+    assert both.episode_ids[random.n_episodes:].tolist() == [policy_data.episode_id(SETTINGS, i)
                                                             for i in range(5)]
     assert set(both.episode_policies[random.n_episodes:]) == {policy_data.POLICY_KIND}
     assert np.array_equal(both.images[: random.n_frames], random.images)
     assert summary["frames"] == both.n_frames - random.n_frames
+    assert sum(summary["frames_per_kind"].values()) > 0 and summary["episodes_per_policy"] == {
+        policy_data.POLICY_KIND: 5}
     assert max(both.episode_lengths[random.n_episodes:]) <= SETTINGS.max_steps
 
 
@@ -67,16 +70,22 @@ def test_recorded_episodes_replay_in_the_env_and_match_the_engine(made, tiny_bun
     for e in range(first, ds.n_episodes):
         seed = int(ds.episode_seeds[e])
         start = policy_data.episode_start(SETTINGS, seed)
-        states, _, actions = ds.episode(e)
+        states, images, actions = ds.episode(e)
+        obs_rows, act_rows = ds.offsets()
+        hull_x = ds.hull_x[obs_rows[e] : obs_rows[e] + len(states)]
         obs, _ = env.reset(seed=seed, options={"start": start})
-        assert np.array_equal(obs["state"], states[0])
-        rewards = []
+        assert np.array_equal(obs["state"], states[0]) and np.array_equal(obs["image"], images[0])
+        assert hull_x[0] == np.float32(env.hull_x)
+        rewards, terminated = [], False
         for t, a in enumerate(actions):
-            obs, r, *_ = env.step(a)
+            obs, r, terminated, *_ = env.step(a)
             rewards.append(r)
             assert np.array_equal(obs["state"], states[t + 1]), (e, t)
-        obs_rows, act_rows = ds.offsets()
+            assert np.array_equal(obs["image"], images[t + 1]), (e, t)
+            assert hull_x[t + 1] == np.float32(env.hull_x), (e, t)
         stored = ds.rewards[act_rows[e] : act_rows[e] + len(actions)]
+        # the shard's terminated flag is the env's own
+        assert bool(terminated) == read_terminated(job.out, int(ds.episode_ids[e]))
         assert np.allclose(stored, rewards, atol=1e-5)
         task = EpisodeTask(0, policy_data.candidate(params, SETTINGS.sigma, seed), seed, start)
         result, = engine.run([task])
@@ -85,17 +94,32 @@ def test_recorded_episodes_replay_in_the_env_and_match_the_engine(made, tiny_bun
     env.close()
 
 
-def test_an_interrupted_collection_resumes_to_the_same_bytes(made, tmp_path):
+def read_terminated(folder: Path, episode: int) -> bool:
+    for path in list_shards(folder):
+        arrays = read_shard(path)
+        ids, lengths = arrays["episode_ids"].tolist(), arrays["episode_lengths"]
+        if episode in ids:
+            k = ids.index(episode)
+            return bool(arrays["terminated"][int(lengths[: k + 1].sum()) - 1])
+    raise KeyError(episode)
+
+
+def test_an_interrupted_collection_resumes_to_the_same_bytes_and_a_folder_grows(made, tmp_path):
     job, _ = made
     fresh = dataclasses.replace(job, out=tmp_path / "again")
     policy_data.main(fresh)
     shards = list_shards(fresh.out)
+    kept = shards[2].stat().st_mtime_ns
     shards[0].unlink()
     shards[1].write_bytes(b"torn")
     policy_data.main(fresh)
+    assert shards[2].stat().st_mtime_ns == kept  # a complete shard is not collected again
     for a, b in zip(list_shards(job.out), list_shards(fresh.out), strict=True):
         x, y = read_shard(a), read_shard(b)
-        assert all(np.array_equal(x[k], y[k]) for k in ("states", "images", "actions", "rewards"))
+        assert all(np.array_equal(x[k], y[k]) for k in x if k != "meta")
+    grown = dataclasses.replace(fresh, settings=dataclasses.replace(SETTINGS, episodes=7))
+    assert policy_data.main(grown)["episodes"] == 7
+    assert shards[0].stat().st_mtime_ns == list_shards(fresh.out)[0].stat().st_mtime_ns
 
 
 def test_bad_inputs_are_one_line_errors(made, tmp_path):
@@ -114,6 +138,12 @@ def test_bad_inputs_are_one_line_errors(made, tmp_path):
     for bad in ({"sigma": -1.0}, {"obstacle_starts": 2.0}, {"episodes": 0}, {"seed": 2**30}):
         with pytest.raises(InvalidInput):
             dataclasses.replace(SETTINGS, **bad)
+    # A second iteration that includes the first must not repeat its episodes.
+    chained = dataclasses.replace(job, include=job.out, out=tmp_path / "iter2")
+    with pytest.raises(InvalidInput, match="use another --seed"):
+        policy_data.main(chained)
+    with pytest.raises(InvalidInput, match="length"):  # --policy-hidden 16: another shape
+        policy_data.main(dataclasses.replace(chained, policy=PolicyConfig(hidden=16)))
 
 
 def test_a_folder_that_includes_itself_is_refused(made, tmp_path):
@@ -125,6 +155,10 @@ def test_a_folder_that_includes_itself_is_refused(made, tmp_path):
     (loop / "dataset.json").write_text(json.dumps({"includes": ["."]}))
     with pytest.raises(InvalidInput, match="includes itself"):
         open_dataset(loop)
+    for bad in ('{"includes": "../x"}', "[1, 2]", "not json"):
+        (loop / "dataset.json").write_text(bad)
+        with pytest.raises(InvalidInput, match="dataset.json"):
+            open_dataset(loop)
 
 
 def _staged(path: Path, bundle, stage: str, **extra) -> Path:
@@ -150,6 +184,7 @@ def test_train_models_init_fine_tunes_and_keeps_the_input_scaling(made, tiny_bun
         a, b = getattr(tuned, name), getattr(start, name)
         assert torch.equal(a.x_shift, b.x_shift) and torch.equal(a.delta_scale, b.delta_scale)
         assert not torch.equal(a.lstm.weight_hh_l0, b.lstm.weight_hh_l0)  # it did train
+    assert torch.equal(tuned.policy_inputs.shift, start.policy_inputs.shift)
     other = _staged(tmp_path / "other.pt", base, "complete", vae_bundle_sha256="0" * 64)
     with pytest.raises(InvalidInput, match="another VAE"):
         train_models.main(train_models.TrainModelsJob(preset, job.out, vae, out, progress=False,
@@ -167,3 +202,19 @@ def test_cli_missing_params_is_one_line_exit_2(made, tmp_path):
               "--out", str(tmp_path / "o"), "--include", str(job.include), "--workers", "1")
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0, r.stderr
     assert "no.npy" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_grown_data_set_keeps_the_vae_split_and_splits_the_new_episodes_alike(made):
+    job, _ = made
+    random, both = open_dataset(job.include), open_dataset(job.out)
+    cfg = tiny_preset().train
+    train, val = split_episodes(random.n_episodes, cfg.val_fraction, cfg.seed)
+    seen = {"dataset": {"episodes": random.n_episodes,
+                        "val_episode_ids": random.episode_ids[val].tolist()}}
+    t2, v2 = train_models.split_like_the_vae(both, seen, cfg)
+    assert set(v2[v2 < random.n_episodes]) == set(val.tolist())  # the VAE's side, kept
+    assert set(t2[t2 < random.n_episodes]) == set(train.tolist())
+    assert len(v2[v2 >= random.n_episodes]) >= 1 and not set(t2) & set(v2)
+    assert sorted([*t2, *v2]) == list(range(both.n_episodes))
+    same = train_models.split_like_the_vae(random, seen, cfg)  # the VAE's own data: its split
+    assert np.array_equal(same[0], train) and np.array_equal(same[1], val)

@@ -210,6 +210,11 @@ def test_x0_starts_the_run_from_a_given_policy_and_is_part_of_its_identity(
     more = CoordinatorThread(replace(cfg, x0=None, resume=True,
                                      evolution=replace(cfg.evolution, generations=2))).result()
     assert more.generation == 2
+    sha = settings["identity"]["x0_sha256"]
+    assert load_checkpoint(latest_checkpoint(tmp_path / "warm")).identity["x0_sha256"] == sha
+    again = CoordinatorThread(replace(cfg, resume=True,  # the same file again: accepted
+                                      evolution=replace(cfg.evolution, generations=3))).result()
+    assert again.generation == 3
     np.save(tmp_path / "other.npy", np.zeros_like(x0))
     with pytest.raises(CheckpointError, match="x0_sha256"):
         CoordinatorThread(replace(cfg, x0=str(tmp_path / "other.npy"), resume=True)).result()
