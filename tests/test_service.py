@@ -43,23 +43,28 @@ SLOTS = 4
 
 
 # -- fixtures ------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def reference_means(tiny_bundle_path):
-    """CMA mean after each of EVO.generations generations, evaluated in-process (no Zenoh)."""
+def reference_run(bundle_path: Path, evo_cfg: EvolutionConfig) -> list[np.ndarray]:
+    """CMA mean after each generation of ``evo_cfg``, evaluated in-process (no Zenoh)."""
     from dualm.common.bundle import load_bundle
     from dualm.common.policy import policy_param_count
     from dualm.worker.engine import evaluate
 
-    bundle = load_bundle(tiny_bundle_path)
-    evo = Evolution(policy_param_count(bundle.preset.policy, bundle), EVO)
+    bundle = load_bundle(bundle_path)
+    evo = Evolution(policy_param_count(bundle.preset.policy, bundle), evo_cfg)
     means = []
-    for g in range(EVO.generations):
+    for g in range(evo_cfg.generations):
         pop = evo.ask()
-        ev = evaluate(bundle, pop, episode_seeds(EVO.seed, g, EVO.episodes), slots=3,
+        ev = evaluate(bundle, pop, episode_seeds(evo_cfg.seed, g, evo_cfg.episodes), slots=3,
                       policy=bundle.preset.policy, max_episode_steps=MAX_STEPS)
         evo.tell(ev.returns)
         means.append(evo.mean)
     return means
+
+
+@pytest.fixture(scope="module")
+def reference_means(tiny_bundle_path):
+    """CMA mean after each of EVO.generations generations, evaluated in-process (no Zenoh)."""
+    return reference_run(tiny_bundle_path, EVO)
 
 
 class Procs:

@@ -8,11 +8,15 @@ to the same evolution computed in-process.
 
 from __future__ import annotations
 
+import json
 import random
 import signal
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
+import pytest
 from test_service import (  # the service tests' fixtures and in-process reference
     EVO,
     MAX_STEPS,
@@ -21,7 +25,7 @@ from test_service import (  # the service tests' fixtures and in-process referen
     coord_cfg,
     history,
     procs,  # noqa: F401
-    reference_means,  # noqa: F401
+    reference_run,
 )
 
 from dualm.common.zenoh_config import free_port, loopback_endpoint
@@ -29,18 +33,63 @@ from dualm.coordinator.checkpoint import latest_checkpoint, load_checkpoint
 from dualm.coordinator.evolution import Evolution
 
 KILLS = 6
+# Each coordinator kill comes after the killed instance has recorded a new generation, so every
+# attempt makes progress and the run cannot end before the kills: KILLS kills fit in KILLS + 4
+# generations even when a kill lands after nearly two of them. The churn run is as long, so that
+# its kills (one every ~1 s) land inside it on a fast machine too.
+KILL_EVO = replace(EVO, generations=KILLS + 4)
 
 
-def test_worker_churn_loses_nothing(tiny_bundle_path, tmp_path, procs, reference_means):  # noqa: F811
+@pytest.fixture(scope="module")
+def kill_reference(tiny_bundle_path):
+    return reference_run(tiny_bundle_path, KILL_EVO)
+
+
+
+def recorded_generations(run_dir: Path) -> list[dict]:
+    """The complete lines of ``generations.jsonl`` as a live coordinator writes it."""
+    try:
+        text = (run_dir / "generations.jsonl").read_text()
+    except FileNotFoundError:
+        return []
+    return [json.loads(line) for line in text.splitlines(keepends=True) if line.endswith("\n")]
+
+
+def wait_for_new_generation(alive, run_dir: Path, after: int, timeout: float) -> list[dict]:
+    """The records once a generation past ``after`` is recorded; [] if ``alive()`` ends first."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        records = recorded_generations(run_dir)
+        if records and records[-1]["generation"] > after:
+            return records
+        if not alive():
+            return []
+        time.sleep(0.02)
+    raise AssertionError(f"no generation past {after} within {timeout} s")
+
+
+def steady_generation_seconds(records: list[dict]) -> float:
+    """The shortest generation so far: the first after a start also waits for the fleet to join
+    (1-2 s against 0.1 s), and a kill timed by it would often land after the run's end."""
+    return min(float(r["seconds"]) for r in records)
+
+
+def test_worker_churn_loses_nothing(tiny_bundle_path, tmp_path, procs, kill_reference):  # noqa: F811
     endpoint = loopback_endpoint(free_port())
     rng = random.Random(0)
     live = [procs.worker(endpoint, tmp_path / "cache", f"w{i}") for i in range(2)]
-    ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "churn", tmp_path, endpoint))
+    ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "churn", tmp_path, endpoint,
+                                     generations=KILL_EVO.generations))
     assert ct.ready.wait(60)
-    killed, started = 0, 2
-    deadline = time.monotonic() + 120
-    while ct.thread.is_alive() and killed < KILLS and time.monotonic() < deadline:
-        time.sleep(rng.uniform(0.5, 1.5))
+    killed, started, last = 0, 2, -1
+    while killed < KILLS:
+        # Each kill lands at a random instant of the generation after a recorded one, so the
+        # kills cannot all miss the run however fast the machine is.
+        records = wait_for_new_generation(ct.thread.is_alive, tmp_path / "churn", last, 120)
+        if not records:
+            break
+        last = records[-1]["generation"]
+        time.sleep(rng.uniform(0.0, steady_generation_seconds(records)))
         victim = live.pop(rng.randrange(len(live)))
         victim.send_signal(signal.SIGKILL)
         victim.wait(10)
@@ -49,40 +98,47 @@ def test_worker_churn_loses_nothing(tiny_bundle_path, tmp_path, procs, reference
         started += 1
     out = ct.result(timeout=180)
     assert killed >= 2, "the run ended before the churn started: nothing was tested"
-    assert out.generation == EVO.generations
-    assert np.array_equal(out.mean, reference_means[-1])
-    assert [r["generation"] for r in history(tmp_path / "churn")] == list(range(EVO.generations))
+    assert out.generation == KILL_EVO.generations
+    assert np.array_equal(out.mean, kill_reference[-1])
+    assert [r["generation"] for r in history(tmp_path / "churn")] == \
+        list(range(KILL_EVO.generations))
 
 
 def test_coordinator_kill_9_at_random_instants_then_resume_is_identical(
-        tiny_bundle_path, tmp_path, procs, reference_means):  # noqa: F811
+        tiny_bundle_path, tmp_path, procs, kill_reference):  # noqa: F811
     endpoint = loopback_endpoint(free_port())
     for i in range(2):
         procs.worker(endpoint, tmp_path / "cache", f"fleet-{i}")
+    run_dir = tmp_path / "kills"
     args = ["coordinator", "--bundle", str(tiny_bundle_path), "--run", "kills", "--runs-dir",
-            str(tmp_path), "--listen", endpoint, "--popsize", str(EVO.popsize), "--episodes",
-            str(EVO.episodes), "--generations", str(EVO.generations), "--seed", str(EVO.seed),
-            "--sigma0", str(EVO.sigma0), "--cma", EVO.cma, "--max-episode-steps", str(MAX_STEPS)]
+            str(tmp_path), "--listen", endpoint, "--popsize", str(KILL_EVO.popsize), "--episodes",
+            str(KILL_EVO.episodes), "--generations", str(KILL_EVO.generations), "--seed",
+            str(KILL_EVO.seed), "--sigma0", str(KILL_EVO.sigma0), "--cma", KILL_EVO.cma,
+            "--max-episode-steps", str(MAX_STEPS)]
     rng = random.Random(1)
     kills = 0
     for attempt in range(KILLS + 1):
-        resume = ["--resume"] if latest_checkpoint(tmp_path / "kills") else []
+        resume = ["--resume"] if latest_checkpoint(run_dir) else []
+        records = recorded_generations(run_dir)
         c = procs.spawn([*args, *resume], f"coordinator-{attempt}")
         if attempt < KILLS:
-            try:
-                c.wait(rng.uniform(1.0, 4.0))  # dies at a random instant of its work ...
-            except Exception:
-                c.send_signal(signal.SIGKILL)  # ... unless it finished first
+            records = wait_for_new_generation(lambda p=c: p.poll() is None, run_dir,
+                                              records[-1]["generation"] if records else -1, 120)
+            assert records, c.log_path.read_text()[-2000:]
+            # A random instant of the next generation: between two, inside one, or inside the
+            # checkpoint write.
+            time.sleep(rng.uniform(0.0, steady_generation_seconds(records)))
+            if c.poll() is None:
+                c.send_signal(signal.SIGKILL)
                 c.wait(10)
                 kills += 1
                 continue
         assert c.wait(120) == 0, c.log_path.read_text()[-2000:]
-        if c.returncode == 0 and load_checkpoint(latest_checkpoint(tmp_path / "kills")).generation \
-                == EVO.generations:
+        if load_checkpoint(latest_checkpoint(run_dir)).generation == KILL_EVO.generations:
             break
     assert kills >= 2, "the run finished before it was killed: nothing was tested"
-    ck = load_checkpoint(latest_checkpoint(tmp_path / "kills"))
-    assert ck.generation == EVO.generations
-    mean = Evolution.from_state_bytes(ck.evolution_state, ck.identity["n_params"], EVO).mean
-    assert np.array_equal(mean, reference_means[-1])
-    assert [r["generation"] for r in history(tmp_path / "kills")] == list(range(EVO.generations))
+    ck = load_checkpoint(latest_checkpoint(run_dir))
+    assert ck.generation == KILL_EVO.generations
+    mean = Evolution.from_state_bytes(ck.evolution_state, ck.identity["n_params"], KILL_EVO).mean
+    assert np.array_equal(mean, kill_reference[-1])
+    assert [r["generation"] for r in history(run_dir)] == list(range(KILL_EVO.generations))
