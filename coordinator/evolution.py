@@ -80,6 +80,19 @@ _SCRATCH: dict[str, Any] = {"ary": [], "pop_sorted": None, "_tell2_args": {}}
 models, and ``_tell2_args`` never), with the value a checkpoint stores for each."""
 
 
+def _without_archive(es: cma.CMAEvolutionStrategy) -> cma.CMAEvolutionStrategy:
+    """Drop pycma's archive of sent solutions where its genotype-phenotype map is the identity
+    (ours always is: no bounds, no variable scaling; ``CMA_stds`` scales sigma, not the map).
+
+    The archive maps each asked phenotype back to its genotype by hashing the 3,044 values of
+    every candidate in ``ask`` and again in ``tell`` (~1.3 ms of a 9 ms popsize-64 generation);
+    under the identity its lookup falls back to the phenotype itself, so the samples, means and
+    step sizes are bit for bit the same (tested). Old checkpoints load either way."""
+    if es.gp.isidentity:
+        es.sent_solutions = cma.evolution_strategy.get_CMASolutionDict(False)()
+    return es
+
+
 class Evolution:
     """CMA-ES ask/tell over ``n_params`` policy parameters; no I/O, no clocks.
 
@@ -124,7 +137,8 @@ class Evolution:
             x0 = np.zeros(self.n_params)
         elif np.shape(x0) != (self.n_params,) or not np.isfinite(x0).all():
             raise ValueError(f"x0 must be {self.n_params} finite values, got shape {np.shape(x0)}")
-        self._es = cma.CMAEvolutionStrategy(np.asarray(x0, np.float64), cfg.sigma0, opts)
+        self._es = _without_archive(
+            cma.CMAEvolutionStrategy(np.asarray(x0, np.float64), cfg.sigma0, opts))
 
     # -- ask / tell ------------------------------------------------------------------------------
     def ask(self) -> np.ndarray:
@@ -215,7 +229,7 @@ class Evolution:
         self = cls.__new__(cls)
         self.n_params = int(n_params)
         self.cfg = cfg
-        self._es = state["es"]
+        self._es = _without_archive(state["es"])
         self.generation = int(state["generation"])
         self.best_return = float(state["best_return"])
         self.best_params = state["best_params"]

@@ -103,6 +103,30 @@ def test_state_bytes_leave_out_the_last_population():
     assert len(evo.state_bytes()) < population_bytes / 2
 
 
+@pytest.mark.parametrize("cma_kind, mirrored, scaled",
+                         [("sep", False, False), ("full", False, False), ("sep", True, False),
+                          ("sep", False, True)])
+def test_without_pycmas_archive_the_search_is_bit_identical(cma_kind, mirrored, scaled):
+    """The archive of sent solutions is dropped (its hashing was ~15% of ask+tell); pycma's own
+    strategy with the archive kept samples and updates exactly as ours does."""
+    import cma
+
+    cfg = EvolutionConfig(popsize=16, sigma0=0.5, episodes=2, cma=cma_kind, mirrored=mirrored,
+                          seed=5)
+    stds = np.linspace(0.5, 2.0, N) if scaled else None
+    ours = Evolution(N, cfg, stds=stds)
+    kept = Evolution(N, cfg, stds=stds)
+    kept._es.sent_solutions = cma.evolution_strategy.get_CMASolutionDict(True)()
+    for _ in range(25):
+        pop = ours.ask()
+        assert np.array_equal(pop, kept.ask())
+        assert len(ours._es.sent_solutions) == 0 < len(kept._es.sent_solutions)
+        returns = quadratic_returns(pop, cfg.episodes)
+        ours.tell(returns)
+        kept.tell(returns)
+    assert np.array_equal(ours.mean, kept.mean) and ours.sigma == kept.sigma
+
+
 def test_x0_starts_the_search_from_a_given_policy():
     """A warm start (a policy evolved on an earlier bundle): the first population is centred on
     x0, and a wrong-sized or non-finite x0 is refused."""
