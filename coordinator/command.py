@@ -14,7 +14,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from dualm.common.config import EvolutionConfig, PolicyConfig, resolve
+from dualm.common.config import EvolutionConfig, PolicyConfig, load_preset, preset_names, resolve
 from dualm.common.errors import InvalidInput
 from dualm.common.options import add_flags, flags_of, given
 from dualm.common.run_dir import RunDir
@@ -100,12 +100,20 @@ def config_from_args(args: argparse.Namespace) -> CoordinatorConfig:
 
 
 def _preset(args: argparse.Namespace):
-    """--preset/--config, else the bundle's own preset."""
+    """--preset/--config, else the bundle's own preset with today's ``[evolution]`` defaults of
+    its name: a bundle's evolution block is what was the default when it was built (an older
+    bundle would evolve with superseded settings), while its env, models and policy are what
+    it was trained for. ``dualm experiment table1`` and the learning study read them alike."""
     if args.preset or args.config:
         return resolve(args.preset, args.config)
     from dualm.common.bundle import load_bundle
 
-    return load_bundle(args.bundle).preset if Path(args.bundle).is_file() else resolve()
+    if not Path(args.bundle).is_file():
+        return resolve()
+    bundled = load_bundle(args.bundle).preset
+    if bundled.name not in preset_names():  # built from a --config file: its own block
+        return bundled
+    return replace(bundled, evolution=load_preset(bundled.name).evolution)
 
 
 def recorded_settings(run_dir: Path) -> dict | None:

@@ -19,6 +19,7 @@ import signal
 import subprocess
 import sys
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -96,10 +97,7 @@ def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
                  cfg.runs_dir, "--listen", endpoint, *quiet, *cfg.coordinator_args]
     if cfg.preset:
         coord_cmd += ["--preset", cfg.preset]
-    worker_cmd = [*cli, "worker", "--connect", endpoint, "--run", cfg.run, "--once",
-                  "--slots", str(slots), *quiet]
-    if cfg.cache_dir:
-        worker_cmd += ["--cache-dir", cfg.cache_dir]
+    worker_cmd = [*cli, *worker_command(endpoint, cfg.run, slots, cfg.cache_dir, quiet)]
     started: list[subprocess.Popen] = []
     finished = threading.Event()
     reason: list[str] = []
@@ -149,6 +147,15 @@ def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
         print(f"dualm up: stopped by {reason[0]}; final checkpoint in {cfg.runs_dir}/{cfg.run}",
               file=sys.stderr)
     return 0 if reason and rc in (0, None) else int(rc or 0)
+
+
+def worker_command(endpoint: str, run: str, slots: int, cache_dir: str | None = None,
+                   extra: Sequence[str] = ()) -> list[str]:
+    """The ``dualm worker`` arguments of one of this machine's workers. Not ``--once``: a worker
+    that lost the coordinator for longer than Zenoh's transport lease (a suspended machine) must
+    wait for it and rejoin, not exit; ``main`` stops the workers when the coordinator ends."""
+    cmd = ["worker", "--connect", endpoint, "--run", run, "--slots", str(slots), *extra]
+    return [*cmd, "--cache-dir", cache_dir] if cache_dir else cmd
 
 
 def _set_after(wait, event: threading.Event) -> None:

@@ -77,3 +77,21 @@ def test_zero_is_off_for_the_episode_limits(tiny_bundle_path, tmp_path):
 def test_unknown_field_is_a_programming_error():
     with pytest.raises(ValueError, match="no field"):
         flags_of(EvolutionConfig, "evolution", ("popsiz",))
+
+
+def test_a_bundle_evolves_with_todays_defaults_of_its_preset(tmp_path):
+    """A bundle built when the defaults were others (popsize 16, sigma0 1.0) evolves with the
+    current [evolution] block of its preset; its policy block is its own."""
+    from dualm.common.bundle import build_untrained_bundle
+    from dualm.common.config import load_preset
+
+    fast = load_preset("fast")
+    old = dataclasses.replace(fast, evolution=dataclasses.replace(fast.evolution, popsize=16,
+                                                                  sigma0=1.0))
+    build_untrained_bundle(old, seed=0).save(tmp_path / "old.pt")
+    p = argparse.ArgumentParser()
+    command.add_arguments(p)
+    base = ["--bundle", str(tmp_path / "old.pt"), "--run", "r", "--runs-dir", str(tmp_path)]
+    assert command.config_from_args(p.parse_args(base)).evolution == fast.evolution
+    cfg = command.config_from_args(p.parse_args([*base, "--popsize", "8"]))
+    assert cfg.evolution == dataclasses.replace(fast.evolution, popsize=8)

@@ -20,6 +20,7 @@ import pytest
 from test_service import (  # the service tests' fixtures and in-process reference
     EVO,
     MAX_STEPS,
+    SLOTS,
     CoordinatorThread,
     Procs,  # noqa: F401  (used by the procs fixture)
     coord_cfg,
@@ -142,3 +143,35 @@ def test_coordinator_kill_9_at_random_instants_then_resume_is_identical(
     mean = Evolution.from_state_bytes(ck.evolution_state, ck.identity["n_params"], KILL_EVO).mean
     assert np.array_equal(mean, kill_reference[-1])
     assert [r["generation"] for r in history(run_dir)] == list(range(KILL_EVO.generations))
+
+
+def test_a_worker_suspended_past_the_transport_lease_rejoins_and_the_run_ends_identical(
+        tiny_bundle_path, tmp_path, procs, kill_reference):  # noqa: F811
+    """A laptop lid closed, a VM paused: SIGSTOP a worker started as ``dualm up`` starts them for
+    longer than Zenoh's 10 s transport lease, then SIGCONT. Both sides have declared the other
+    gone; the worker must wait for the coordinator and rejoin, or the run would wait for workers
+    forever (``dualm up`` once started them with ``--once``, which exits there)."""
+    from dualm.coordinator import up
+
+    endpoint = loopback_endpoint(free_port())
+    cmd = up.worker_command(endpoint, "suspend", SLOTS, cache_dir=str(tmp_path / "cache"))
+    worker = procs.spawn([*cmd, "--id", "sleeper"], "sleeper")
+    ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "suspend", tmp_path, endpoint,
+                                     generations=KILL_EVO.generations), wait_workers=1)
+    assert ct.ready.wait(60)
+    records = wait_for_new_generation(ct.thread.is_alive, tmp_path / "suspend", 0, 120)
+    assert records, "the run ended before the suspension: nothing was tested"
+    worker.send_signal(signal.SIGSTOP)
+    try:
+        deadline = time.monotonic() + 30
+        while ct.coord.live_workers and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not ct.coord.live_workers, "the coordinator never saw the worker go"
+    finally:
+        worker.send_signal(signal.SIGCONT)
+    out = ct.result(timeout=60)  # ~3 s of work left; a worker that exited never ends it
+    assert out.generation == KILL_EVO.generations
+    assert np.array_equal(out.mean, kill_reference[-1])
+    log = worker.log_path.read_text()
+    assert "left run suspend (coordinator gone)" in log, log[-2000:]
+    assert log.count("joined run suspend") == 2, log[-2000:]
