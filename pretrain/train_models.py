@@ -170,17 +170,45 @@ def train_epoch(model: DualModel, opt, w: Windows, batch_size: int, rng) -> floa
 
 
 def hidden_states_seen(model: DualModel, values: np.ndarray, ds: EpisodeDataset,
-                       episodes: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+                       episodes: np.ndarray, padded_steps: int = 1 << 18
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
     """(x_t [N, n_x], h_t [N, hidden]) at every step t of ``episodes``, as the policy sees them.
 
     h_0 = 0 and h_{t+1} = advance(x_t, a_t, h_t) (Fig. 2), i.e. the LSTM's output at t - 1.
+    Rows in episode order, then step order. The episodes run as whole sequences in consecutive
+    groups padded to their own longest, at most ``padded_steps`` padded steps each: padding all
+    of them to the longest of all took ~10x the memory once 2,000-step policy episodes joined
+    100-step random ones.
     """
-    longest = int(ds.episode_lengths[episodes].max())
-    w = make_windows(values, ds, episodes, longest, longest)  # one window per episode, from t = 0
-    with torch.inference_mode():
-        out, _ = model.lstm(model._inputs(w.x, w.a))
-    h = torch.cat([torch.zeros_like(out[:, :1]), out[:, :-1]], dim=1)
-    return w.x[w.mask], h[w.mask]
+    xs, hs = [], []
+    for group in _consecutive_groups(ds.episode_lengths[episodes], padded_steps):
+        eps = episodes[group]
+        longest = int(ds.episode_lengths[eps].max())
+        if longest == 0:
+            continue
+        w = make_windows(values, ds, eps, longest, longest)  # one window per episode, from t = 0
+        with torch.inference_mode():
+            out, _ = model.lstm(model._inputs(w.x, w.a))
+        h = torch.cat([torch.zeros_like(out[:, :1]), out[:, :-1]], dim=1)
+        xs.append(w.x[w.mask])
+        hs.append(h[w.mask])
+    if not xs:
+        raise InvalidInput(f"no transitions to train on in {ds.root} (episodes without steps)")
+    return torch.cat(xs), torch.cat(hs)
+
+
+def _consecutive_groups(lengths: np.ndarray, padded_steps: int) -> list[slice]:
+    """Consecutive runs of episodes whose count x longest stays within ``padded_steps`` (an
+    episode longer than that makes a group of its own)."""
+    groups, start, longest = [], 0, 0
+    for i, n in enumerate(lengths.tolist()):
+        if i > start and (i - start + 1) * max(longest, n) > padded_steps:
+            groups.append(slice(start, i))
+            start, longest = i, 0
+        longest = max(longest, n)
+    if len(lengths):
+        groups.append(slice(start, len(lengths)))
+    return groups
 
 
 def measure_policy_inputs(state_model: DualModel, obs_model: DualModel, states: np.ndarray,

@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from dualm.common.config import DualModelConfig
 from dualm.common.dual_models import ObservationModel, StateModel, squared_error
 from dualm.pretrain.shards import EpisodeDataset
-from dualm.pretrain.train_models import make_windows
+from dualm.pretrain.train_models import _consecutive_groups, hidden_states_seen, make_windows
 
 
 @pytest.fixture(autouse=True)
@@ -130,6 +130,31 @@ def test_windows_cover_every_transition_once_with_targets_one_step_ahead(phase):
     assert obs_rows == expected
     episode = torch.bucketize(x.contiguous(), torch.tensor([5.5, 15.5]))
     assert torch.equal(a, x - episode)
+
+
+def test_hidden_states_seen_in_groups_match_one_whole_batch_and_the_step_by_step_cell():
+    """Grouping the episodes (each group padded to its own longest) changes neither the rows nor
+    their order; every row is the hidden state the policy sees: h_0 = 0, h_{t+1} = advance."""
+    lengths = [3, 40, 2, 0, 7, 25, 1]
+    ds = fake_dataset(lengths)
+    states = ds.states / 100.0
+    model = models()[0]
+    eps = np.arange(len(lengths))
+    assert [g.stop - g.start for g in _consecutive_groups(ds.episode_lengths, 64)] == [1, 1, 3, 2]
+    x_all, h_all = hidden_states_seen(model, states, ds, eps, padded_steps=1 << 20)
+    x_grp, h_grp = hidden_states_seen(model, states, ds, eps, padded_steps=64)
+    assert x_all.shape == (sum(lengths), 14) and torch.equal(x_all, x_grp)
+    assert torch.allclose(h_all, h_grp, atol=1e-6)
+    obs, act = ds.offsets()
+    e = 5  # step through one episode with the cell the rollout engine uses
+    rows = slice(int(sum(lengths[:e])), int(sum(lengths[: e + 1])))
+    hc = (torch.zeros(1, 28), torch.zeros(1, 28))
+    with torch.inference_mode():
+        for t in range(lengths[e]):
+            assert torch.allclose(h_grp[rows][t], hc[0][0], atol=1e-6)
+            x = torch.from_numpy(states[obs[e] + t][None])
+            a = torch.from_numpy(ds.actions[act[e] + t][None])
+            hc = model.advance(x, a, hc)
 
 
 def written_out_cell(model, x, a, hc):
