@@ -85,9 +85,12 @@ def _without_archive(es: cma.CMAEvolutionStrategy) -> cma.CMAEvolutionStrategy:
     (ours always is: no bounds, no variable scaling; ``CMA_stds`` scales sigma, not the map).
 
     The archive maps each asked phenotype back to its genotype by hashing the 3,044 values of
-    every candidate in ``ask`` and again in ``tell`` (~1.3 ms of a 9 ms popsize-64 generation);
-    under the identity its lookup falls back to the phenotype itself, so the samples, means and
-    step sizes are bit for bit the same (tested). Old checkpoints load either way."""
+    every candidate in ``ask`` and again in ``tell`` (~1.3 ms of a 9 ms popsize-64 generation).
+    Under the identity its lookup falls back to the phenotype itself; a point it does not know
+    is also repaired (clipped to a Mahalanobis norm, about one sample in 400 at n = 3,044), so
+    ``tell`` says ``check_points=False``: all told points are asked ones, never repaired, as with
+    the archive. Samples, means and step sizes stay bit for bit the same (tested); old
+    checkpoints load either way."""
     if es.gp.isidentity:
         es.sent_solutions = cma.evolution_strategy.get_CMASolutionDict(False)()
     return es
@@ -158,7 +161,9 @@ class Evolution:
             )
         fitness = fitness_from_returns(returns)
         population = self.ask()
-        self._es.tell(self._asked, fitness.tolist())
+        # check_points=False: every told point is one we asked, so none is repaired -- what the
+        # archive's lookup gave (an unknown point would be clipped to a Mahalanobis norm).
+        self._es.tell(self._asked, fitness.tolist(), check_points=False)
         self._asked = None
         means = mean_returns(returns)
         finite = np.isfinite(means)

@@ -108,23 +108,30 @@ def test_state_bytes_leave_out_the_last_population():
                           ("sep", False, True)])
 def test_without_pycmas_archive_the_search_is_bit_identical(cma_kind, mirrored, scaled):
     """The archive of sent solutions is dropped (its hashing was ~15% of ask+tell); pycma's own
-    strategy with the archive kept samples and updates exactly as ours does."""
+    strategy with the archive kept samples and updates exactly as ours does -- at the policy's
+    size, where a sample now and then lies past the norm that pycma repairs unknown points to."""
     import cma
 
-    cfg = EvolutionConfig(popsize=16, sigma0=0.5, episodes=2, cma=cma_kind, mirrored=mirrored,
+    n = 3044 if cma_kind == "sep" else 200  # full CMA: an n x n matrix per generation
+    cfg = EvolutionConfig(popsize=64, sigma0=0.5, episodes=1, cma=cma_kind, mirrored=mirrored,
                           seed=5)
-    stds = np.linspace(0.5, 2.0, N) if scaled else None
-    ours = Evolution(N, cfg, stds=stds)
-    kept = Evolution(N, cfg, stds=stds)
+    stds = np.linspace(0.5, 2.0, n) if scaled else None
+    ours = Evolution(n, cfg, stds=stds)
+    kept = Evolution(n, cfg, stds=stds)
     kept._es.sent_solutions = cma.evolution_strategy.get_CMASolutionDict(True)()
-    for _ in range(25):
+    limit = n ** 0.5 + 2 * n / (n + 2)  # pycma's repair_genotype threshold
+    beyond = 0
+    for _ in range(30):
         pop = ours.ask()
         assert np.array_equal(pop, kept.ask())
         assert len(ours._es.sent_solutions) == 0 < len(kept._es.sent_solutions)
+        beyond += sum(kept._es.mahalanobis_norm(x - kept._es.mean) > limit for x in kept._asked)
         returns = quadratic_returns(pop, cfg.episodes)
         ours.tell(returns)
         kept.tell(returns)
     assert np.array_equal(ours.mean, kept.mean) and ours.sigma == kept.sigma
+    if cma_kind == "sep" and not mirrored:
+        assert beyond > 0, "no sample needed a repair: the test would not see one"
 
 
 def test_x0_starts_the_search_from_a_given_policy():
