@@ -100,10 +100,12 @@ def config_from_args(args: argparse.Namespace) -> CoordinatorConfig:
 
 
 def _preset(args: argparse.Namespace):
-    """--preset/--config, else the bundle's own preset with today's ``[evolution]`` defaults of
-    its name: a bundle's evolution block is what was the default when it was built (an older
-    bundle would evolve with superseded settings), while its env, models and policy are what
-    it was trained for. ``dualm experiment table1`` and the learning study read them alike."""
+    """--preset/--config, else the bundle's own preset -- with today's ``[evolution]`` defaults
+    where the bundle was built from a shipped preset (every other section equal to it): its
+    evolution block is what was the default when it was built, and an older bundle would evolve
+    with superseded settings. A bundle of a ``--config`` file keeps its own block (one that
+    differs from the shipped preset only there cannot be told apart: pass ``--config`` again).
+    ``dualm experiment table1`` and the learning study read today's defaults too."""
     if args.preset or args.config:
         return resolve(args.preset, args.config)
     from dualm.common.bundle import load_bundle
@@ -111,9 +113,12 @@ def _preset(args: argparse.Namespace):
     if not Path(args.bundle).is_file():
         return resolve()
     bundled = load_bundle(args.bundle).preset
-    if bundled.name not in preset_names():  # built from a --config file: its own block
+    if bundled.name not in preset_names():
         return bundled
-    return replace(bundled, evolution=load_preset(bundled.name).evolution)
+    shipped = load_preset(bundled.name)
+    if replace(bundled, evolution=shipped.evolution) != shipped:
+        return bundled
+    return shipped
 
 
 def recorded_settings(run_dir: Path) -> dict | None:

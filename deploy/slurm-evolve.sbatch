@@ -37,15 +37,18 @@ COORD=$!
 # The head node keeps two cores for the router and the coordinator.
 srun --overlap --nodes="$SLURM_JOB_NUM_NODES" --ntasks-per-node=1 --cpus-per-task="$SLURM_CPUS_PER_TASK" \
   bash -c 'n=$SLURM_CPUS_PER_TASK; [ "$(hostname)" = "'"$HEAD"'" ] && n=$((n - 2));
+           trap "kill -TERM \$(jobs -p) 2>/dev/null; wait" TERM
            for i in $(seq 1 "$n"); do
-             OMP_NUM_THREADS=1 "'"$DUALM"'" worker --connect "'"$ENDPOINT"'" --run "'"$RUN"'" --once --id "$(hostname)-$i" &
+             OMP_NUM_THREADS=1 "'"$DUALM"'" worker --connect "'"$ENDPOINT"'" --run "'"$RUN"'" --id "$(hostname)-$i" &
            done; wait' &
 WORKERS=$!
 
-# The run ends when the coordinator stops (generations, target return or time budget);
-# the workers (--once) leave with it. On scancel, Slurm sends SIGTERM: the coordinator writes
-# its final checkpoint and the next job resumes from it.
+# The run ends when the coordinator stops (generations, target return or time budget); then the
+# workers are stopped (srun forwards SIGTERM to its tasks). They are not --once: a worker cut off
+# from the router for longer than Zenoh's 10 s lease must wait and rejoin, not exit. On scancel,
+# Slurm sends SIGTERM: the coordinator writes its final checkpoint and the next job resumes.
 wait "$COORD"
+kill -TERM "$WORKERS" 2>/dev/null || true
 wait "$WORKERS" || true
 kill "$ROUTER" 2>/dev/null || true
 wait "$ROUTER" 2>/dev/null || true

@@ -82,15 +82,18 @@ def test_worker_churn_loses_nothing(tiny_bundle_path, tmp_path, procs, kill_refe
     ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "churn", tmp_path, endpoint,
                                      generations=KILL_EVO.generations))
     assert ct.ready.wait(60)
-    killed, started, last = 0, 2, -1
+    # Each kill lands at a random instant of the generation after a recorded one, so the kills
+    # cannot all miss the run however fast the machine is; the first waits for generation 1,
+    # since generation 0 also timed the fleet's start.
+    killed, started, last = 0, 2, 0
     while killed < KILLS:
-        # Each kill lands at a random instant of the generation after a recorded one, so the
-        # kills cannot all miss the run however fast the machine is.
         records = wait_for_new_generation(ct.thread.is_alive, tmp_path / "churn", last, 120)
-        if not records:
+        if not records or not ct.thread.is_alive():
             break
         last = records[-1]["generation"]
         time.sleep(rng.uniform(0.0, steady_generation_seconds(records)))
+        if not ct.thread.is_alive():
+            break  # a kill after the run's end would test nothing
         victim = live.pop(rng.randrange(len(live)))
         victim.send_signal(signal.SIGKILL)
         victim.wait(10)
@@ -122,14 +125,15 @@ def test_coordinator_kill_9_at_random_instants_then_resume_is_identical(
         resume = ["--resume"] if latest_checkpoint(run_dir) else []
         records = recorded_generations(run_dir)
         c = procs.spawn([*args, *resume], f"coordinator-{attempt}")
+        # The first instance waits for generation 1 (generation 0 also timed the fleet's join).
+        after = records[-1]["generation"] if records else 0
         if attempt < KILLS:
-            records = wait_for_new_generation(lambda p=c: p.poll() is None, run_dir,
-                                              records[-1]["generation"] if records else -1, 120)
-            assert records, c.log_path.read_text()[-2000:]
+            records = wait_for_new_generation(lambda p=c: p.poll() is None, run_dir, after, 120)
             # A random instant of the next generation: between two, inside one, or inside the
-            # checkpoint write.
-            time.sleep(rng.uniform(0.0, steady_generation_seconds(records)))
-            if c.poll() is None:
+            # checkpoint write. (No new record: the instance ended -- a predecessor was killed
+            # after the last line, and this one only finished the run.)
+            time.sleep(rng.uniform(0.0, steady_generation_seconds(records)) if records else 0.0)
+            if records and c.poll() is None:
                 c.send_signal(signal.SIGKILL)
                 c.wait(10)
                 kills += 1
