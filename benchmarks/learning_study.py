@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from dualm.common.bundle import load_bundle
-from dualm.common.config import load_preset
+from dualm.common.config import with_current_evolution
 from dualm.common.options import add_flags, given
 from dualm.common.policy import fan_in_scales, policy_shape
 from dualm.common.run_dir import load_params
@@ -80,7 +80,7 @@ def main() -> None:
     over = given(a, STUDY_FLAGS)
     policy = replace(preset.policy, **over.get("policy", {}))
     # The current defaults of the bundle's preset (the bundle embeds the ones it was built with).
-    ev = replace(load_preset(preset.name).evolution, **over.get("evolution", {}),
+    ev = replace(with_current_evolution(preset).evolution, **over.get("evolution", {}),
                  held_out_every=0)  # scored here instead, every --eval-every episodes
     shape = policy_shape(policy, preset)
     x0 = None if a.x0 is None else load_params(a.x0).astype(np.float64)

@@ -342,6 +342,20 @@ def load_preset(name: str) -> Preset:
     return preset_from_dict(tomllib.loads(text), name=name)
 
 
+def with_current_evolution(bundled: Preset) -> Preset:
+    """A bundle's preset with today's ``[evolution]`` defaults, where it was built from a
+    shipped preset (its env, networks and policy equal to it; ``[train]``, how it was trained,
+    may differ): the evolution block a bundle embeds is what was the default when it was built,
+    and an older bundle would evolve with superseded settings. A preset of a ``--config`` file
+    with other networks keeps its own block (one that differs from a shipped preset only there
+    cannot be told apart: pass ``--config`` again)."""
+    if bundled.name not in preset_names():
+        return bundled
+    shipped = load_preset(bundled.name)
+    same = dataclasses.replace(bundled, evolution=shipped.evolution, train=shipped.train) == shipped
+    return dataclasses.replace(bundled, evolution=shipped.evolution) if same else bundled
+
+
 def load_config(path: str | Path) -> Preset:
     """Load a preset from a TOML file; a missing or unparsable file is a ConfigError."""
     path = Path(path)

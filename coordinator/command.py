@@ -14,7 +14,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from dualm.common.config import EvolutionConfig, PolicyConfig, load_preset, preset_names, resolve
+from dualm.common.config import EvolutionConfig, PolicyConfig, resolve, with_current_evolution
 from dualm.common.errors import InvalidInput
 from dualm.common.options import add_flags, flags_of, given
 from dualm.common.run_dir import RunDir
@@ -100,25 +100,15 @@ def config_from_args(args: argparse.Namespace) -> CoordinatorConfig:
 
 
 def _preset(args: argparse.Namespace):
-    """--preset/--config, else the bundle's own preset -- with today's ``[evolution]`` defaults
-    where the bundle was built from a shipped preset (every other section equal to it): its
-    evolution block is what was the default when it was built, and an older bundle would evolve
-    with superseded settings. A bundle of a ``--config`` file keeps its own block (one that
-    differs from the shipped preset only there cannot be told apart: pass ``--config`` again).
-    ``dualm experiment table1`` and the learning study read today's defaults too."""
+    """--preset/--config, else the bundle's own preset with today's ``[evolution]`` defaults
+    (``with_current_evolution``; table1 and the learning study read them alike)."""
     if args.preset or args.config:
         return resolve(args.preset, args.config)
     from dualm.common.bundle import load_bundle
 
     if not Path(args.bundle).is_file():
         return resolve()
-    bundled = load_bundle(args.bundle).preset
-    if bundled.name not in preset_names():
-        return bundled
-    shipped = load_preset(bundled.name)
-    if replace(bundled, evolution=shipped.evolution) != shipped:
-        return bundled
-    return shipped
+    return with_current_evolution(load_bundle(args.bundle).preset)
 
 
 def recorded_settings(run_dir: Path) -> dict | None:

@@ -99,14 +99,15 @@ def evolution_settings(cfg: Table1Config, preset):
     that a training episode ends by the same rule for every method."""
     from dataclasses import replace
 
-    from dualm.common.config import load_preset
+    from dualm.common.config import with_current_evolution
     from dualm.common.options import add_flags, given
     from dualm.coordinator.command import RUN_FLAGS
 
     parser = argparse.ArgumentParser(add_help=False)
     add_flags(parser, RUN_FLAGS)
     args, _ = parser.parse_known_args(list(cfg.evolution_args))
-    return replace(load_preset(preset.name).evolution, **given(args, RUN_FLAGS).get("evolution", {}))
+    return replace(with_current_evolution(preset).evolution,
+                   **given(args, RUN_FLAGS).get("evolution", {}))
 
 
 def _provenance(cfg: Table1Config, bundle) -> dict:
@@ -140,7 +141,8 @@ def _evolution_run(cfg: Table1Config, method: str, seed: int) -> dict:
                 *cfg.evolution_args, *(["--resume"] if resume else [])]
         t0 = time.monotonic()
         rc = up.main(up.UpConfig(workers=cfg.workers, bundle=cfg.bundle, run=run, slots=cfg.slots,
-                                 preset=preset.name,  # the current [evolution] defaults
+                                 # no --preset: the bundle's own, with today's [evolution]
+                                 # defaults (with_current_evolution), as evolution_settings
                                  runs_dir=str(runs_dir), coordinator_args=tuple(args),
                                  monitor=False))
         record["wall_s"] += time.monotonic() - t0
