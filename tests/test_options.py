@@ -95,6 +95,12 @@ def test_a_bundle_evolves_with_todays_defaults_of_its_preset(tmp_path):
     assert command.config_from_args(p.parse_args(base)).evolution == fast.evolution
     cfg = command.config_from_args(p.parse_args([*base, "--popsize", "8"]))
     assert cfg.evolution == dataclasses.replace(fast.evolution, popsize=8)
+    # Trained with other [train] settings (the committed paper bundle: fewer VAE epochs): the
+    # same networks, so today's defaults.
+    trained = dataclasses.replace(old, train=dataclasses.replace(fast.train, vae_epochs=6))
+    build_untrained_bundle(trained, seed=0).save(tmp_path / "trained.pt")
+    base[1] = str(tmp_path / "trained.pt")
+    assert command.config_from_args(p.parse_args(base)).evolution == fast.evolution
     # A bundle of a config file of its own (here another policy width) keeps its own block.
     own = dataclasses.replace(old, policy=dataclasses.replace(fast.policy, hidden=16))
     build_untrained_bundle(own, seed=0).save(tmp_path / "own.pt")
