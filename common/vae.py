@@ -83,12 +83,8 @@ class VAE(nn.Module):
         # Scaled in place: one float image batch fewer to allocate and fault in (250x600 x 8
         # images: 4.8 MB; the encoder 7% faster at `paper`, the same bits). With one channel,
         # NCHW and NHWC are the same memory: the convolutions see channels-last input either way.
-        dtype = self.enc_head.weight.dtype
-        if images_uint8.dtype == dtype:  # not ours to scale in place
-            x = images_uint8.unsqueeze(1) * (1.0 / 255.0)
-        else:
-            x = images_uint8.unsqueeze(1).to(dtype)
-            x.mul_(1.0 / 255.0)
+        x = images_uint8.unsqueeze(1).to(self.enc_head.weight.dtype, copy=True)  # ours to scale
+        x.mul_(1.0 / 255.0)
         for conv in self.enc:
             # in place: the activations need no second buffer (the same bits; at 32 images of
             # 64x160 the allocations cost a quarter of the encoder's time)

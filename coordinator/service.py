@@ -37,7 +37,7 @@ from dualm.common.cli import on_stop_signals
 from dualm.common.config import EvolutionConfig, PolicyConfig
 from dualm.common.errors import InvalidInput, MissingFile, StorageError
 from dualm.common.events import Event, Results, Stop, TaskQuery, WorkerLiveliness
-from dualm.common.run_dir import RunDir
+from dualm.common.run_dir import RunDir, file_sha256
 from dualm.common.wire import (
     GenerationSummary,
     Keys,
@@ -549,14 +549,6 @@ def _initial_mean(path: str | None, n_params: int) -> np.ndarray | None:
     return x0.astype(np.float64)
 
 
-def _file_sha256(path: str | None) -> str:
-    from dualm.common.run_dir import file_sha256
-
-    if path is not None and not Path(path).is_file():
-        raise MissingFile(f"--x0 file not found: {path}")
-    return "" if path is None else file_sha256(path)
-
-
 def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
     ev = cfg.evolution
     return RunIdentity(
@@ -568,7 +560,7 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         flat_starts=float(ev.flat_starts), flat_starts_until=ev.flat_starts_until,
         train_fall_penalty=float(ev.train_fall_penalty), held_out_every=ev.held_out_every,
         held_out_episodes=ev.held_out_episodes, mirrored=ev.mirrored,
-        x0_sha256=_file_sha256(cfg.x0),
+        x0_sha256="" if cfg.x0 is None else file_sha256(cfg.x0),
     )
 
 

@@ -1,7 +1,8 @@
 """Faults over a whole run, each bounded in count and time, each ending identical (bit for bit)
 to the same evolution computed in-process.
 
-* worker churn: a random worker is killed with SIGKILL every second or so and a new one started;
+* worker churn: a random worker is killed with SIGKILL at a random instant of a generation, and
+  a new one started, up to six times;
 * coordinator kills at random instants -- between generations, inside one, inside the checkpoint
   write -- each followed by ``--resume``.
 """
@@ -36,8 +37,8 @@ from dualm.coordinator.evolution import Evolution
 KILLS = 6
 # Each coordinator kill comes after the killed instance has recorded a new generation, so every
 # attempt makes progress and the run cannot end before the kills: KILLS kills fit in KILLS + 4
-# generations even when a kill lands after nearly two of them. The churn run is as long, so that
-# its kills (one every ~1 s) land inside it on a fast machine too.
+# generations even when a kill lands after nearly two of them. The churn run is as long and its
+# kills are timed the same way.
 KILL_EVO = replace(EVO, generations=KILLS + 4)
 
 
