@@ -317,6 +317,9 @@ class TaskRequest:
     max_tasks: int
     held: int = 0
     """Tasks the worker has in hand (running or buffered); 0 = idle, eligible for backups."""
+    numerics: str = ""
+    """The worker's CPU class (``common.numerics``): its returns are bit-identical only to those
+    of workers of the same class. "" from a worker that does not say."""
     kind: str = field(default="task_request", init=False)
 
     def to_dict(self) -> dict[str, Any]:
@@ -329,6 +332,7 @@ class TaskRequest:
             worker_id=_id(d, "worker_id"),
             max_tasks=_int(d, "max_tasks", 1, MAX_TASKS_PER_MESSAGE),
             held=_int(d, "held", 0, 1 << 20),
+            numerics=_str(d, "numerics", 128) if d.get("numerics") is not None else "",
         )
 
 

@@ -72,6 +72,21 @@ from dualm.coordinator.run_lock import RunLock, refuse_if_served
 log = logging.getLogger("dualm.coordinator")
 
 
+def note_numerics(seen: dict[str, str], worker: str, cls: str) -> str | None:
+    """Record ``worker``'s CPU class in ``seen`` (class -> its first worker); the warning to log
+    when the fleet has just become mixed. A mixed fleet still evolves, but a candidate's return
+    then depends on the class that ran it, so the run is no longer a bit-for-bit function of its
+    seed (``common.numerics``)."""
+    if not cls or cls in seen:
+        return None
+    first = next(iter(seen.items()), None)
+    seen[cls] = worker
+    if first is None:
+        return None
+    return (f"worker {worker} is of CPU class {cls!r}, worker {first[1]} of {first[0]!r}: their "
+            "returns differ in the last bits, so this run will not replay bit for bit")
+
+
 @dataclass(frozen=True)
 class CoordinatorConfig:
     """One evolution run served over Zenoh."""
@@ -170,6 +185,8 @@ class Coordinator:
         self.inbox: queue.SimpleQueue[Event] = queue.SimpleQueue()
         self.coordinator_id = f"c{os.getpid()}-{secrets.token_hex(4)}"
         self.live_workers: set[str] = set()
+        self.numerics: dict[str, str] = {}
+        """CPU class -> the first worker of that class (``common.numerics``), in arrival order."""
         self.identity = identity or _identity(cfg, bundle_sha256, n_params)
         self._parked: list[_Parked] = []
         self._backup_armed = True
@@ -350,6 +367,10 @@ class Coordinator:
             self._serve_parked(now)
 
     def _on_task_request(self, req: TaskRequest, query: Any, now: float) -> None:
+        if req.numerics and req.numerics not in self.numerics:
+            warning = note_numerics(self.numerics, req.worker_id, req.numerics)
+            if warning:
+                log.warning("%s", warning)
         k = min(req.max_tasks, self.cfg.max_batch)
         idle = req.held == 0
         keys = self.dispatcher.request(req.worker_id, k, now, idle)

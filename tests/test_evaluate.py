@@ -13,6 +13,7 @@ import pytest
 
 from dualm.common.config import load_preset
 from dualm.common.env import END_X
+from dualm.common.numerics import numerics_class
 from dualm.common.seeds import held_out_seeds
 from dualm.worker import evaluate
 
@@ -57,6 +58,7 @@ def test_evaluate_report_is_complete_and_consistent(tiny_run, tmp_path):
     assert out.returncode == 0, out.stderr
     report = json.loads((tmp_path / "e.json").read_text())
     assert report["seeds"] == held_out_seeds(6) and report["seed_stream"] == "held-out"
+    assert report["numerics"] == numerics_class()  # the CPU class its digits belong to
     assert set(report["policies"]) == {"validated", "mean", "best"}
     assert report["policies"]["mean"]["generation"] == 3
     # the validated mean is one the run scored on validation terrains, not on these test ones

@@ -1,9 +1,13 @@
 """The committed results reproduce: the evolved policies under results/<preset>/ score, on the
-first held-out terrains, exactly the returns their committed `dualm evaluate --json` report holds.
+first held-out terrains, exactly the returns committed for this machine's CPU class.
 
-The returns are bit-for-bit functions of (bundle, parameters, seed) on a given CPU type (the
-engine's fixed kernel blocks, a fresh Box2D world per episode); a different CPU may pick other
-floating-point kernels, and then only the statistics, not the digits, would match.
+The returns are bit-for-bit functions of (bundle, parameters, seed) on one CPU class (the
+engine's fixed kernel blocks, a fresh Box2D world per episode); another class picks other
+floating-point kernels and, an episode being chaotic, other returns (`common/numerics.py`).
+`results/<preset>/replay.json` holds the references per class; the first is the machine that
+wrote `evaluate.json`. A machine of a new class records its own with `tests/replay_reference.py`
+(after checking that `dualm evaluate` agrees with the committed statistics), and until then the
+digit comparison is skipped with that instruction, while the replay's determinism is still checked.
 """
 
 from __future__ import annotations
@@ -11,16 +15,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
+from replay_reference import EPISODES, kept_policies, references, replay
 
-from dualm.common.bundle import load_bundle
-from dualm.common.config import PolicyConfig
-from dualm.worker.engine import EpisodeTask, RolloutEngine
+from dualm.common.numerics import numerics_class
 
 RESULTS = Path(__file__).resolve().parent.parent / "results"
 PRESETS = sorted(p.name for p in RESULTS.glob("*") if (p / "evaluate.json").is_file())
-EPISODES = 3
 
 
 def test_results_are_committed():
@@ -28,17 +29,30 @@ def test_results_are_committed():
 
 
 @pytest.mark.parametrize("preset", PRESETS)
-def test_committed_policies_reproduce_their_held_out_returns(preset):
+def test_every_replay_reference_covers_the_kept_policies(preset):
     folder = RESULTS / preset
     report = json.loads((folder / "evaluate.json").read_text())
-    bundle = load_bundle(folder / "bundle.pt")
-    policy = PolicyConfig(**report["policy"])
-    engine = RolloutEngine(bundle, policy, slots=EPISODES)
-    names = [n for n in ("validated", "mean", "best")
-             if n in report["policies"] and (folder / f"{n}_params.npy").is_file()]
+    names = kept_policies(folder, report)
     assert names, f"{folder}: no kept policy of evaluate.json has its .npy beside it"
+    refs = references(folder)
+    assert refs, f"{folder}/replay.json is missing"
+    for cls, returns in refs.items():
+        assert sorted(returns) == sorted(names), cls
+        assert all(len(r) == EPISODES for r in returns.values()), cls
+    # The class that wrote evaluate.json: its references are the report's own first returns.
+    first = next(iter(refs.values()))
     for name in names:
-        params = np.load(folder / f"{name}_params.npy")
-        seeds = report["seeds"][:EPISODES]
-        got = engine.run([EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)])
-        assert [r.episode_return for r in got] == report["policies"][name]["returns"][:EPISODES], name
+        assert first[name] == report["policies"][name]["returns"][:EPISODES], name
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_committed_policies_reproduce_their_held_out_returns(preset):
+    folder = RESULTS / preset
+    got = replay(folder)
+    expected = references(folder).get(numerics_class())
+    if expected is None:
+        assert replay(folder) == got, "the replay is not deterministic on this machine"
+        pytest.skip(f"no replay reference for CPU class {numerics_class()!r}: check "
+                    f"`dualm evaluate {folder}` against evaluate.json, then "
+                    f"`python tests/replay_reference.py {folder}`")
+    assert got == expected

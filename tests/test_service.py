@@ -25,11 +25,12 @@ import pytest
 from dualm.common import wire
 from dualm.common.config import EvolutionConfig
 from dualm.common.errors import InvalidInput
+from dualm.common.numerics import cpu_vendor, numerics_class
 from dualm.common.zenoh_config import ZenohConfig, free_port, loopback_endpoint, open_session
 from dualm.coordinator.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
 from dualm.coordinator.dispatch import DispatchConfig
 from dualm.coordinator.evolution import Evolution, episode_seeds
-from dualm.coordinator.service import CoordinatorConfig
+from dualm.coordinator.service import CoordinatorConfig, note_numerics
 from dualm.coordinator.service import main as coordinator_main
 
 # method="thread": a test blocked inside a native Zenoh call still ends (the signal method would
@@ -193,11 +194,28 @@ def test_two_workers_evaluate_every_candidate_once_and_match_in_process(
     assert st.completed == 3 * EVO.popsize * EVO.episodes == out.evaluations
     assert sum(st.per_worker_completed.values()) == st.completed
     assert np.array_equal(out.mean, reference_means[2])
+    # both workers said their CPU class: this machine's, one class, so no mixed-fleet warning
+    assert ct.coord.numerics.keys() == {numerics_class()}
     rows = history(tmp_path / "e2e")
     assert [r["generation"] for r in rows] == [0, 1, 2] and rows[-1]["final"]
     assert rows[-1]["live_workers"] == 2 and all(r["evaluations"] == 6 for r in rows)
     assert [p.name for p in sorted((tmp_path / "e2e" / "checkpoints").iterdir())] == [
         "gen-000001.ckpt", "gen-000002.ckpt", "gen-000003.ckpt"]
+
+
+def test_a_mixed_fleet_is_warned_about_once_per_new_cpu_class(tmp_path):
+    seen: dict[str, str] = {}
+    assert note_numerics(seen, "w1", "x86_64 AuthenticAMD AVX2") is None
+    assert note_numerics(seen, "w2", "x86_64 AuthenticAMD AVX2") is None  # same class
+    assert note_numerics(seen, "w3", "") is None  # a worker that does not say
+    warning = note_numerics(seen, "w4", "x86_64 GenuineIntel AVX512")
+    assert "w4" in warning and "w1" in warning and "AVX2" in warning and "bit for bit" in warning
+    assert note_numerics(seen, "w5", "x86_64 GenuineIntel AVX512") is None  # said once
+    assert seen == {"x86_64 AuthenticAMD AVX2": "w1", "x86_64 GenuineIntel AVX512": "w4"}
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nvendor_id\t: GenuineIntel\nflags\t: fpu avx2\n")
+    assert cpu_vendor(cpuinfo) == "GenuineIntel"
+    assert numerics_class().split()[2] in ("AVX2", "AVX512", "DEFAULT", "SVE256", "VSX", "ZVECTOR")
 
 
 def test_x0_starts_the_run_from_a_given_policy_and_is_part_of_its_identity(

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from dualm.common import vae as vae_module
 from dualm.common.config import VAEConfig, load_preset
 from dualm.common.vae import VAE
 
@@ -49,6 +50,26 @@ def test_encode_mean_is_mu_and_takes_raw_uint8():
         assert torch.allclose(vae.encode_mean(x), mu, atol=1e-6)
         recon, mu2, _ = vae(x, sample=False)
         assert torch.allclose(recon, vae.decode(mu), atol=1e-6)
+
+
+@pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason="no oneDNN in this torch")
+@pytest.mark.parametrize("name", ["fast", "paper"])
+def test_the_rollout_encoder_gives_one_image_the_bits_of_a_block(name):
+    """The engine's encoder calls oneDNN at every batch size; ``F.conv2d`` would send one image of
+    a small 3x3 layer down another path (other bits on some CPUs); at 8 images, where ``F.conv2d``
+    picks oneDNN itself, the two are the same kernel."""
+    preset = load_preset(name)
+    torch.manual_seed(0)
+    vae = VAE(preset.env.image_shape, preset.vae).eval().channels_last()
+    x = torch.randint(0, 256, (8, *preset.env.image_shape), dtype=torch.uint8)
+    with torch.inference_mode():
+        block = vae.conv_features(x)
+        for i in range(3):
+            assert torch.equal(vae.conv_features(x[i : i + 1]), block[i : i + 1])
+        y = x.unsqueeze(1).float().mul_(1 / 255).contiguous(memory_format=torch.channels_last)
+        for conv in vae.enc:
+            assert torch.equal(vae_module._onednn_conv(conv, y), conv(y))
+            y = torch.relu(conv(y))
 
 
 def synthetic_frames(n: int, shape=(64, 160), seed: int = 0) -> torch.Tensor:

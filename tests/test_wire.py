@@ -49,6 +49,8 @@ def test_round_trips():
     assert decode(encode(info), "run_info") == info
     req = TaskRequest("r1", "w-1", 8)
     assert decode(encode(req), "task_request", "r1") == req
+    req = TaskRequest("r1", "w-1", 8, numerics="x86_64 AuthenticAMD AVX2 torch-2.13.0+cpu")
+    assert decode(encode(req), "task_request", "r1") == req
     res = ResultBatch("r1", "w-1", (Result(0, 1, 0, 3.25, 60, True, 1.5, token=9),
                                     Result(0, 2, 1, math.nan, 7, token=3)), coordinator_id="c1")
     back = decode(encode(res), "result_batch", "r1")
@@ -143,6 +145,11 @@ def test_bad_requests_and_info_are_rejected():
     req = TaskRequest("r1", "w", 4).to_dict()
     assert _reason(msgpack.packb(dict(req, max_tasks=0)), "task_request") == "range"
     assert _reason(msgpack.packb(dict(req, worker_id="w/../x")), "task_request") == "malformed"
+    assert _reason(msgpack.packb(dict(req, numerics=3)), "task_request") == "malformed"
+    assert _reason(msgpack.packb(dict(req, numerics="x" * 129)), "task_request") == "oversized"
+    # a worker that does not say its CPU class (an older one) is served as before
+    old = {k: v for k, v in req.items() if k != "numerics"}
+    assert decode(msgpack.packb(old), "task_request", "r1").numerics == ""
     info = RunInfo("r1", "c", SHA, 10, "dualm", 32, 3044, 6, 1).to_dict()
     assert _reason(msgpack.packb(dict(info, bundle_sha256="zz")), "run_info", None) == "malformed"
     assert _reason(msgpack.packb(dict(info, policy_kind="x")), "run_info", None) == "malformed"

@@ -32,6 +32,7 @@ import numpy as np
 
 from dualm.common.config import PolicyConfig
 from dualm.common.errors import InvalidInput, MissingFile
+from dualm.common.numerics import numerics_class
 from dualm.common.run_dir import RunDir, load_params
 from dualm.common.seeds import held_out_seeds
 
@@ -198,7 +199,7 @@ def main(cfg: EvaluateConfig) -> dict[str, Any]:
     report: dict[str, Any] = {
         "bundle": cfg.bundle, "policy": asdict(cfg.policy), "seeds": list(cfg.seeds),
         "seed_stream": "held-out" if cfg.seeds == tuple(held_out_seeds(len(cfg.seeds))) else "file",
-        "policies": {},
+        "numerics": numerics_class(), "policies": {},
     }
     scored = list(cfg.policies)
     if cfg.baselines and scored:

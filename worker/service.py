@@ -41,6 +41,7 @@ from dualm.common.atomic import write_atomic
 from dualm.common.cli import on_stop_signals
 from dualm.common.errors import InvalidInput
 from dualm.common.events import CoordinatorLiveliness, Event, QueryDone, Stop, TaskReply
+from dualm.common.numerics import numerics_class
 from dualm.common.wire import (
     ALL_COORDINATORS,
     Keys,
@@ -133,6 +134,7 @@ class Worker:
         self.cfg = cfg
         self.session = session
         self.worker_id = cfg.worker_id or default_worker_id()
+        self.numerics = numerics_class()
         self.inbox: queue.SimpleQueue[Event] = queue.SimpleQueue()
         self.rejects = RejectCounter(f"worker {self.worker_id}")
         self.coordinators: set[str] = set()
@@ -425,7 +427,8 @@ class _RunLoop:
             # busy: ask once the buffer has run dry, for a whole buffer's worth at once.
             return
         held = len(self.buffer) + self.engine.live
-        req = TaskRequest(run=self.keys.run, worker_id=self.w.worker_id, max_tasks=want, held=held)
+        req = TaskRequest(run=self.keys.run, worker_id=self.w.worker_id, max_tasks=want, held=held,
+                          numerics=self.w.numerics)
         self.in_flight = True
         self.got_reply = False
         self.w.session.get(

@@ -1,0 +1,64 @@
+"""Replay references of the committed results, per CPU class (`common/numerics.py`).
+
+`tests/test_results.py` replays the first episodes of every kept policy under `results/<name>/`
+and compares the returns digit for digit with the references of this machine's CPU class in
+`results/<name>/replay.json`. The digits are CPU-class specific, so a machine of a class with no
+reference adds its own, after checking that its statistics agree with the committed report:
+
+    .venv/bin/python tests/replay_reference.py results/fast results/paper results/make-run
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from dualm.common.atomic import write_atomic
+from dualm.common.bundle import load_bundle
+from dualm.common.config import PolicyConfig
+from dualm.common.numerics import numerics_class
+from dualm.worker.engine import EpisodeTask, RolloutEngine
+
+EPISODES = 3
+"""Episodes replayed per policy: the first held-out seeds of its `evaluate.json`."""
+
+
+def kept_policies(folder: Path, report: dict) -> list[str]:
+    return [n for n in ("validated", "mean", "best")
+            if n in report["policies"] and (folder / f"{n}_params.npy").is_file()]
+
+
+def replay(folder: Path, episodes: int = EPISODES) -> dict[str, list[float]]:
+    """Policy name -> returns of its first ``episodes`` held-out episodes, on this machine."""
+    report = json.loads((folder / "evaluate.json").read_text())
+    bundle = load_bundle(folder / "bundle.pt")
+    engine = RolloutEngine(bundle, PolicyConfig(**report["policy"]), slots=episodes)
+    seeds = report["seeds"][:episodes]
+    out = {}
+    for name in kept_policies(folder, report):
+        params = np.load(folder / f"{name}_params.npy")
+        got = engine.run([EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)])
+        out[name] = [r.episode_return for r in got]
+    return out
+
+
+def references(folder: Path) -> dict[str, dict[str, list[float]]]:
+    """CPU class -> policy name -> returns, as committed."""
+    path = folder / "replay.json"
+    return json.loads(path.read_text())["classes"] if path.is_file() else {}
+
+
+def record(folder: Path) -> None:
+    path = folder / "replay.json"
+    data = json.loads(path.read_text()) if path.is_file() else {"episodes": EPISODES, "classes": {}}
+    data["classes"][numerics_class()] = replay(folder, data["episodes"])
+    write_atomic(path, (json.dumps(data, indent=2) + "\n").encode())
+    print(f"{path}: {numerics_class()}: {data['classes'][numerics_class()]}")
+
+
+if __name__ == "__main__":
+    for arg in sys.argv[1:]:
+        record(Path(arg))
