@@ -113,6 +113,9 @@ class Checkpoint:
     """(return, steps, fell, distance) of tasks of generation ``generation`` already received."""
     best_validated: float = float("-inf")
     """Best held-out (validation) score of a CMA mean so far (``validated_params.npy``)."""
+    numerics: tuple[str, ...] = ()
+    """CPU classes (``common.numerics``) of the workers that computed the run so far: a resume on
+    another class warns that it will not continue bit for bit. () in older checkpoints."""
     cma_version: str = field(default_factory=lambda: _cma_version())
     """pycma version whose strategy object ``evolution_state`` pickles."""
     format: str = FORMAT

@@ -58,6 +58,8 @@ class EvolutionRun:
         """Wall seconds of the invocations before this one."""
         self.best_validated = resumed.best_validated if resumed else -math.inf
         self._partial = dict(resumed.partial) if resumed else {}
+        self.numerics: list[str] = list(resumed.numerics) if resumed else []
+        """CPU classes of the workers so far, in arrival order (the service adds them)."""
         self._boundary_state = evolution.state_bytes()
         self._boundary_rng = np.random.get_state()
         self.current: Generation | None = None
@@ -108,6 +110,7 @@ class EvolutionRun:
             best_return=self.evo.best_return, best_params=self.evo.best_params,
             best_generation=self.evo.best_generation, elapsed_s=elapsed_s,
             evaluations=self.evaluations, partial=got, best_validated=self.best_validated,
+            numerics=tuple(self.numerics),
         )
 
     def finished(self, target_return: float | None) -> str | None:

@@ -73,18 +73,19 @@ log = logging.getLogger("dualm.coordinator")
 
 
 def note_numerics(seen: dict[str, str], worker: str, cls: str) -> str | None:
-    """Record ``worker``'s CPU class in ``seen`` (class -> its first worker); the warning to log
-    when the fleet has just become mixed. A mixed fleet still evolves, but a candidate's return
+    """Record ``worker``'s CPU class in ``seen`` (class -> who ran on it first); the warning to
+    log when the run has just become mixed. A mixed run still evolves, but a candidate's return
     then depends on the class that ran it, so the run is no longer a bit-for-bit function of its
     seed (``common.numerics``)."""
     if not cls or cls in seen:
         return None
     first = next(iter(seen.items()), None)
-    seen[cls] = worker
+    seen[cls] = f"worker {worker}"
     if first is None:
         return None
-    return (f"worker {worker} is of CPU class {cls!r}, worker {first[1]} of {first[0]!r}: their "
-            "returns differ in the last bits, so this run will not replay bit for bit")
+    return (f"worker {worker} is of CPU class {cls!r}, but {first[1]} ran on {first[0]!r}: their "
+            "returns differ in the last bits, so this run will not replay bit for bit "
+            "(common/numerics.py)")
 
 
 @dataclass(frozen=True)
@@ -194,6 +195,8 @@ class Coordinator:
         self._t_start = time.monotonic()
         self._deadline = self._t_start + cfg.time_budget if cfg.time_budget else None
         self.run = EvolutionRun(cfg.run, self.identity.to_dict(), cfg.evolution, evolution, resumed)
+        for cls in self.run.numerics:  # a resume on another class is then warned about
+            self.numerics.setdefault(cls, "the run before this resume")
         """The evolution itself (I/O-free); this class is its Zenoh, clock and file adapter."""
         self._writer = _Writer()
         self._gen_seconds: list[float] = []
@@ -369,6 +372,7 @@ class Coordinator:
     def _on_task_request(self, req: TaskRequest, query: Any, now: float) -> None:
         if req.numerics and req.numerics not in self.numerics:
             warning = note_numerics(self.numerics, req.worker_id, req.numerics)
+            self.run.numerics.append(req.numerics)
             if warning:
                 log.warning("%s", warning)
         k = min(req.max_tasks, self.cfg.max_batch)

@@ -27,7 +27,12 @@ from dualm.common.config import EvolutionConfig
 from dualm.common.errors import InvalidInput
 from dualm.common.numerics import cpu_vendor, numerics_class
 from dualm.common.zenoh_config import ZenohConfig, free_port, loopback_endpoint, open_session
-from dualm.coordinator.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
+from dualm.coordinator.checkpoint import (
+    CheckpointError,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
 from dualm.coordinator.dispatch import DispatchConfig
 from dualm.coordinator.evolution import Evolution, episode_seeds
 from dualm.coordinator.service import CoordinatorConfig, note_numerics
@@ -211,7 +216,7 @@ def test_a_mixed_fleet_is_warned_about_once_per_new_cpu_class(tmp_path):
     warning = note_numerics(seen, "w4", "x86_64 GenuineIntel AVX512")
     assert "w4" in warning and "w1" in warning and "AVX2" in warning and "bit for bit" in warning
     assert note_numerics(seen, "w5", "x86_64 GenuineIntel AVX512") is None  # said once
-    assert seen == {"x86_64 AuthenticAMD AVX2": "w1", "x86_64 GenuineIntel AVX512": "w4"}
+    assert seen == {"x86_64 AuthenticAMD AVX2": "worker w1", "x86_64 GenuineIntel AVX512": "worker w4"}
     cpuinfo = tmp_path / "cpuinfo"
     cpuinfo.write_text("processor\t: 0\nvendor_id\t: GenuineIntel\nflags\t: fpu avx2\n")
     assert cpu_vendor(cpuinfo) == "GenuineIntel"
@@ -315,12 +320,18 @@ def test_kill_9_of_the_coordinator_then_resume_is_identical(
         first.send_signal(signal.SIGKILL)
         assert first.wait(10) == -signal.SIGKILL
         sub.undeclare()
-    done_before = load_checkpoint(latest_checkpoint(tmp_path / "kill-c")).generation
-    assert 2 <= done_before < EVO.generations
+    before = load_checkpoint(latest_checkpoint(tmp_path / "kill-c"))
+    assert 2 <= before.generation < EVO.generations
+    assert before.numerics == (numerics_class(),)  # the fleet's CPU class, recorded
+    # As if the run so far had been computed on another CPU class: the resume says so.
+    other = "x86_64 OtherVendor AVX512 torch-0"
+    save_checkpoint(tmp_path / "kill-c", replace(before, numerics=(other,)))
     second = procs.spawn([*args, "--resume"], "coordinator-2")
     assert second.wait(90) == 0, second.log_path.read_text()
+    log = second.log_path.read_text()
+    assert f"but the run before this resume ran on {other!r}" in log and "bit for bit" in log
     ck = load_checkpoint(latest_checkpoint(tmp_path / "kill-c"))
-    assert ck.generation == EVO.generations
+    assert ck.generation == EVO.generations and ck.numerics == (other, numerics_class())
     mean = Evolution.from_state_bytes(ck.evolution_state, ck.identity["n_params"], EVO).mean
     assert np.array_equal(mean, reference_means[-1])
     assert [r["generation"] for r in history(tmp_path / "kill-c")] == list(range(EVO.generations))
