@@ -117,6 +117,7 @@ class Evolution:
         self.best_params: np.ndarray | None = None
         self.best_generation = -1
         self._asked: list[np.ndarray] | None = None
+        self._population = np.empty((0, self.n_params), np.float32)
         rng = np.random.RandomState(cfg.seed)
         opts: dict[str, Any] = {
             "popsize": cfg.popsize,
@@ -145,10 +146,13 @@ class Evolution:
 
     # -- ask / tell ------------------------------------------------------------------------------
     def ask(self) -> np.ndarray:
-        """(popsize, n_params) float32 candidates of generation ``self.generation``."""
+        """(popsize, n_params) float32 candidates of generation ``self.generation`` (the same
+        array until ``tell``: callers must not write to it)."""
         if self._asked is None:
             self._asked = self._es.ask()
-        return np.asarray(self._asked, dtype=np.float32)
+            self._population = np.asarray(self._asked, dtype=np.float32)
+            self._population.flags.writeable = False  # converted once, shared with the tasks
+        return self._population
 
     def tell(self, returns: np.ndarray) -> GenerationStats:
         """Update CMA with the episode returns of the asked population; returns the stats."""
@@ -240,6 +244,7 @@ class Evolution:
         self.best_params = state["best_params"]
         self.best_generation = int(state["best_generation"])
         self._asked = None
+        self._population = np.empty((0, self.n_params), np.float32)
         if int(self._es.N) != self.n_params:
             raise ValueError(f"saved CMA state has {self._es.N} parameters, expected {n_params}")
         return self
