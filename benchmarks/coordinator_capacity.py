@@ -185,7 +185,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--responder-procs", type=int, default=2)
     ap.add_argument("--sessions", type=int, default=4, help="no-op sessions per responder process")
     ap.add_argument("--k", type=int, default=512, help="tasks asked for per query")
-    ap.add_argument("--overhead-generations", type=int, default=3)
+    ap.add_argument("--overhead-generations", type=int, default=10,
+                    help="generations of the real run; the first two (workers starting, first "
+                         "calls into every code path) are not counted")
     ap.add_argument("--overhead-max-steps", type=int, default=200)
     ap.add_argument("--skip-real", action="store_true", help="skip the run with real workers")
     args = ap.parse_args(argv)
@@ -218,16 +220,20 @@ def main(argv: list[str] | None = None) -> int:
               f"{t_cma * 1000:.1f} ms, checkpoint {t_ckpt * 1000:.1f} ms, dispatch+wire "
               f"{t_disp * 1000:.1f} ms = {total * 1000:.1f} ms per generation")
         if not args.skip_real:
-            sums = real_generation(bundle, work, 64, 2, args.overhead_generations,
-                                   args.overhead_max_steps, workers=2)[1:]
+            sums = real_generation(bundle, work, 64, 2, max(args.overhead_generations, 4),
+                                   args.overhead_max_steps, workers=2)[2:]
             gen_s = float(np.mean([s.seconds for s in sums]))
-            wall = (sums[-1].time - sums[0].time) / max(1, len(sums) - 1) if len(sums) > 1 else gen_s
-            ovh = float(np.mean([s.overhead_s for s in sums]))
+            # a generation's cycle: from the previous summary to its own (its ask included)
+            cycles = np.diff([s.time for s in sums])
+            shares = 100 * np.array([s.overhead_s for s in sums[1:]]) / cycles
+            ovh = float(np.mean([s.overhead_s for s in sums[1:]]))
             print(f"  real generation (2 workers, <= {args.overhead_max_steps} steps): "
                   f"{gen_s:.2f} s; components / generation = {100 * total / gen_s:.2f}% "
                   f"(target <= 2%)")
-            print(f"  coordinator's own accounting: {ovh * 1000:.1f} ms per generation = "
-                  f"{100 * ovh / wall:.2f}% of the generation cycle")
+            print(f"  coordinator's own accounting over {len(cycles)} generations: "
+                  f"{ovh * 1000:.1f} ms per generation = {100 * ovh / float(np.mean(cycles)):.2f}% "
+                  f"of the generation cycle (per generation: median {np.median(shares):.2f}%, "
+                  f"range {shares.min():.2f}-{shares.max():.2f}%)")
     return 0
 
 
