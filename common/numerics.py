@@ -20,6 +20,8 @@ from pathlib import Path
 
 import torch
 
+from dualm.common.wire import MAX_CLASS_LEN
+
 
 def cpu_vendor(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
     """``GenuineIntel``, ``AuthenticAMD``, ... (MKL takes other code paths per vendor), or what
@@ -34,7 +36,13 @@ def cpu_vendor(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
 
 
 def numerics_class() -> str:
-    """e.g. ``x86_64 AuthenticAMD AVX2 torch-2.13.0+cpu``: machines of one class give the same
-    bits for the same rollout; machines of different classes need not."""
-    capability = torch.backends.cpu.get_cpu_capability()
-    return f"{platform.machine()} {cpu_vendor()} {capability} torch-{torch.__version__}"
+    """e.g. ``x86_64 AuthenticAMD AVX2 torch-2.13.0+cpu``.
+
+    Machines of different classes give different bits for the same rollout. One class is a
+    necessary condition for the same bits, not a proof: MKL and oneDNN also branch on the CPU
+    generation within an instruction set and obey environment variables (``MKL_CBWR``,
+    ``ONEDNN_MAX_CPU_ISA``), which the class does not capture."""
+    parts = (platform.machine(), cpu_vendor(), torch.backends.cpu.get_cpu_capability(),
+             f"torch-{torch.__version__}")
+    # one word per part ("NO AVX", Windows' processor strings), bounded for the wire
+    return " ".join(p.replace(" ", "_") for p in parts)[:MAX_CLASS_LEN]

@@ -26,10 +26,12 @@ _ONEDNN = torch.backends.mkldnn.is_available()
 
 def _onednn_conv(conv: nn.Module, x: Tensor) -> Tensor:
     """``conv(x)`` through oneDNN at every batch size. ``F.conv2d`` sends a single image of a
-    3x3 layer with fewer than 20,480 input values to ATen's own im2col + BLAS path instead, and
-    on some CPUs (AVX2 AMD EPYC: measured) that sums in another order than oneDNN at two images
-    or more, so one live row would not get the bits it gets in a full block. Where ``F.conv2d``
-    already picks oneDNN (every other call), this is the same kernel: the same bits."""
+    3x3 layer with at most 20,480 input values to ATen's own im2col + BLAS path instead, and on
+    some CPUs (AVX2 AMD EPYC: measured) that sums in another order than oneDNN at two images or
+    more, so one live row would not get the bits it gets in a full block. Where ``F.conv2d``
+    picks oneDNN itself (fp32 on the CPU, strided or wider than 1x1, more than one image: every
+    call of the presets' encoders at two images or more), this is the same kernel and the same
+    bits."""
     c = cast(nn.Conv2d, conv)  # the encoder's stages (their padding is always a tuple of ints)
     return torch.mkldnn_convolution(x, c.weight, c.bias, cast(tuple[int, int], c.padding),
                                     c.stride, c.dilation, c.groups)
@@ -100,7 +102,8 @@ class VAE(nn.Module):
         # NCHW and NHWC are the same memory: the convolutions see channels-last input either way.
         x = images_uint8.unsqueeze(1).to(self.enc_head.weight.dtype, copy=True)  # ours to scale
         x.mul_(1.0 / 255.0)
-        direct = self._nhwc and _ONEDNN and not torch.is_grad_enabled()
+        direct = (self._nhwc and _ONEDNN and torch.backends.mkldnn.enabled and x.is_cpu
+                  and x.dtype == torch.float32 and not torch.is_grad_enabled())
         for conv in self.enc:
             y = _onednn_conv(conv, x) if direct else conv(x)
             # in place: the activations need no second buffer (the same bits; at 32 images of

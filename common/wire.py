@@ -56,6 +56,8 @@ MAX_PARAMS = 1 << 20
 MAX_TASKS_PER_MESSAGE = 4096
 MAX_RESULTS_PER_MESSAGE = 4096
 MAX_ID_LEN = 128
+MAX_CLASS_LEN = 128
+"""Longest CPU class string (``TaskRequest.numerics``, ``common.numerics``)."""
 MAX_INDEX = (1 << 31) - 1
 MAX_SEED = (1 << 32) - 1
 MAX_STEPS = 1 << 31
@@ -332,7 +334,7 @@ class TaskRequest:
             worker_id=_id(d, "worker_id"),
             max_tasks=_int(d, "max_tasks", 1, MAX_TASKS_PER_MESSAGE),
             held=_int(d, "held", 0, 1 << 20),
-            numerics=_str(d, "numerics", 128) if d.get("numerics") is not None else "",
+            numerics=_str(d, "numerics", MAX_CLASS_LEN) if d.get("numerics") is not None else "",
         )
 
 

@@ -114,8 +114,9 @@ class Checkpoint:
     best_validated: float = float("-inf")
     """Best held-out (validation) score of a CMA mean so far (``validated_params.npy``)."""
     numerics: tuple[str, ...] = ()
-    """CPU classes (``common.numerics``) of the workers that computed the run so far: a resume on
-    another class warns that it will not continue bit for bit. () in older checkpoints."""
+    """CPU classes (``common.numerics``) of the workers that asked for tasks so far: a resume on
+    another class warns that it will not continue bit for bit. () in older checkpoints (a
+    coordinator older than this field refuses these checkpoints: "wrong fields")."""
     cma_version: str = field(default_factory=lambda: _cma_version())
     """pycma version whose strategy object ``evolution_state`` pickles."""
     format: str = FORMAT

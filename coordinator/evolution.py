@@ -146,12 +146,12 @@ class Evolution:
 
     # -- ask / tell ------------------------------------------------------------------------------
     def ask(self) -> np.ndarray:
-        """(popsize, n_params) float32 candidates of generation ``self.generation`` (the same
-        array until ``tell``: callers must not write to it)."""
+        """(popsize, n_params) float32 candidates of generation ``self.generation``: converted
+        once, the same array until ``tell`` (callers must not write to it; it stays writeable
+        because ``torch.from_numpy`` warns on a read-only one)."""
         if self._asked is None:
             self._asked = self._es.ask()
             self._population = np.asarray(self._asked, dtype=np.float32)
-            self._population.flags.writeable = False  # converted once, shared with the tasks
         return self._population
 
     def tell(self, returns: np.ndarray) -> GenerationStats:

@@ -59,7 +59,7 @@ class EvolutionRun:
         self.best_validated = resumed.best_validated if resumed else -math.inf
         self._partial = dict(resumed.partial) if resumed else {}
         self.numerics: list[str] = list(resumed.numerics) if resumed else []
-        """CPU classes of the workers so far, in arrival order (the service adds them)."""
+        """CPU classes of the workers that asked for tasks so far, in arrival order."""
         self._boundary_state = evolution.state_bytes()
         self._boundary_rng = np.random.get_state()
         self.current: Generation | None = None
@@ -112,6 +112,11 @@ class EvolutionRun:
             evaluations=self.evaluations, partial=got, best_validated=self.best_validated,
             numerics=tuple(self.numerics),
         )
+
+    def note_numerics(self, cls: str) -> None:
+        """A worker of CPU class ``cls`` asked for tasks (recorded in every checkpoint)."""
+        if cls not in self.numerics:
+            self.numerics.append(cls)
 
     def finished(self, target_return: float | None) -> str | None:
         """The stop rule the evolution itself has reached (the time budget is the caller's)."""

@@ -72,6 +72,10 @@ from dualm.coordinator.run_lock import RunLock, refuse_if_served
 log = logging.getLogger("dualm.coordinator")
 
 
+MAX_CLASSES = 16
+"""CPU classes a coordinator records and warns about (a peer could send any number)."""
+
+
 def note_numerics(seen: dict[str, str], worker: str, cls: str) -> str | None:
     """Record ``worker``'s CPU class in ``seen`` (class -> who ran on it first); the warning to
     log when the run has just become mixed. A mixed run still evolves, but a candidate's return
@@ -195,9 +199,9 @@ class Coordinator:
         self._t_start = time.monotonic()
         self._deadline = self._t_start + cfg.time_budget if cfg.time_budget else None
         self.run = EvolutionRun(cfg.run, self.identity.to_dict(), cfg.evolution, evolution, resumed)
+        """The evolution itself (I/O-free); this class is its Zenoh, clock and file adapter."""
         for cls in self.run.numerics:  # a resume on another class is then warned about
             self.numerics.setdefault(cls, "the run before this resume")
-        """The evolution itself (I/O-free); this class is its Zenoh, clock and file adapter."""
         self._writer = _Writer()
         self._gen_seconds: list[float] = []
         self._busy = 0.0
@@ -370,9 +374,9 @@ class Coordinator:
             self._serve_parked(now)
 
     def _on_task_request(self, req: TaskRequest, query: Any, now: float) -> None:
-        if req.numerics and req.numerics not in self.numerics:
+        if req.numerics and req.numerics not in self.numerics and len(self.numerics) < MAX_CLASSES:
             warning = note_numerics(self.numerics, req.worker_id, req.numerics)
-            self.run.numerics.append(req.numerics)
+            self.run.note_numerics(req.numerics)
             if warning:
                 log.warning("%s", warning)
         k = min(req.max_tasks, self.cfg.max_batch)

@@ -51,14 +51,20 @@ def references(folder: Path) -> dict[str, dict[str, list[float]]]:
     return json.loads(path.read_text())["classes"] if path.is_file() else {}
 
 
-def record(folder: Path) -> None:
+def record(folder: Path, force: bool = False) -> None:
     path = folder / "replay.json"
     data = json.loads(path.read_text()) if path.is_file() else {"episodes": EPISODES, "classes": {}}
+    if numerics_class() in data["classes"] and not force:
+        # Re-recording would turn a failing replay (changed numerics) into a passing one.
+        raise SystemExit(f"{path} already has CPU class {numerics_class()!r}; --force replaces it "
+                         "(only after regenerating the committed results)")
     data["classes"][numerics_class()] = replay(folder, data["episodes"])
     write_atomic(path, (json.dumps(data, indent=2) + "\n").encode())
     print(f"{path}: {numerics_class()}: {data['classes'][numerics_class()]}")
 
 
 if __name__ == "__main__":
-    for arg in sys.argv[1:]:
-        record(Path(arg))
+    args = sys.argv[1:]
+    for arg in args:
+        if arg != "--force":
+            record(Path(arg), force="--force" in args)

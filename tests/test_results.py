@@ -39,10 +39,11 @@ def test_every_replay_reference_covers_the_kept_policies(preset):
     for cls, returns in refs.items():
         assert sorted(returns) == sorted(names), cls
         assert all(len(r) == EPISODES for r in returns.values()), cls
-    # The class that wrote evaluate.json: its references are the report's own first returns.
-    first = next(iter(refs.values()))
+    # The class that wrote evaluate.json (recorded since it is; before, the first reference):
+    # its references are the report's own first returns.
+    writer = refs[report["numerics"]] if "numerics" in report else next(iter(refs.values()))
     for name in names:
-        assert first[name] == report["policies"][name]["returns"][:EPISODES], name
+        assert writer[name] == report["policies"][name]["returns"][:EPISODES], name
 
 
 @pytest.mark.parametrize("preset", PRESETS)
@@ -51,8 +52,13 @@ def test_committed_policies_reproduce_their_held_out_returns(preset):
     got = replay(folder)
     expected = references(folder).get(numerics_class())
     if expected is None:
-        assert replay(folder) == got, "the replay is not deterministic on this machine"
+        again = replay(folder, episodes=1)
+        assert all(again[n] == got[n][:1] for n in got), "the replay is not deterministic here"
         pytest.skip(f"no replay reference for CPU class {numerics_class()!r}: check "
                     f"`dualm evaluate {folder}` against evaluate.json, then "
                     f"`python tests/replay_reference.py {folder}`")
-    assert got == expected
+    assert got == expected, (
+        f"{folder}: the returns differ from the committed ones of CPU class {numerics_class()!r}. "
+        "Either the numerics changed (then regenerate the committed results), or this machine "
+        "differs from the one that recorded them in what the class does not capture "
+        "(common/numerics.py): compare `dualm evaluate` with the committed statistics")

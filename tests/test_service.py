@@ -21,6 +21,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+import torch
 
 from dualm.common import wire
 from dualm.common.config import EvolutionConfig
@@ -220,7 +221,8 @@ def test_a_mixed_fleet_is_warned_about_once_per_new_cpu_class(tmp_path):
     cpuinfo = tmp_path / "cpuinfo"
     cpuinfo.write_text("processor\t: 0\nvendor_id\t: GenuineIntel\nflags\t: fpu avx2\n")
     assert cpu_vendor(cpuinfo) == "GenuineIntel"
-    assert numerics_class().split()[2] in ("AVX2", "AVX512", "DEFAULT", "SVE256", "VSX", "ZVECTOR")
+    capability = torch.backends.cpu.get_cpu_capability().replace(" ", "_")
+    assert numerics_class().split()[2] == capability and len(numerics_class()) <= wire.MAX_CLASS_LEN
 
 
 def test_x0_starts_the_run_from_a_given_policy_and_is_part_of_its_identity(
