@@ -151,14 +151,14 @@ def component_overhead(n_params: int, popsize: int, episodes: int, work: Path, r
 
 
 def real_generation(bundle: Path, work: Path, popsize: int, episodes: int, generations: int,
-                    max_steps: int, workers: int) -> list:
+                    max_steps: int, workers: int, worker_args: tuple[str, ...] = ()) -> list:
     from dualm.common.config import EvolutionConfig
     from dualm.coordinator.service import CoordinatorConfig
     from dualm.coordinator.service import main as coordinator_main
 
     endpoint = loopback_endpoint(free_port())
     procs = [subprocess.Popen([*CLI, "worker", "--connect", endpoint, "--once", "--cache-dir",
-                               str(work / "cache"), "--log-level", "WARNING"])
+                               str(work / "cache"), "--log-level", "WARNING", *worker_args])
              for _ in range(workers)]
     holder = {}
     try:
@@ -190,6 +190,8 @@ def main(argv: list[str] | None = None) -> int:
                          "calls into every code path) are not counted")
     ap.add_argument("--overhead-max-steps", type=int, default=200)
     ap.add_argument("--skip-real", action="store_true", help="skip the run with real workers")
+    ap.add_argument("--worker-args", default="", metavar="ARGS",
+                    help='extra flags of the real run\'s workers, e.g. "--prefetch 8"')
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
@@ -221,13 +223,15 @@ def main(argv: list[str] | None = None) -> int:
               f"{t_disp * 1000:.1f} ms = {total * 1000:.1f} ms per generation")
         if not args.skip_real:
             sums = real_generation(bundle, work, 64, 2, max(args.overhead_generations, 4),
-                                   args.overhead_max_steps, workers=2)[2:]
+                                   args.overhead_max_steps, workers=2,
+                                   worker_args=tuple(args.worker_args.split()))[2:]
             gen_s = float(np.mean([s.seconds for s in sums]))
             # a generation's cycle: from the previous summary to its own (its ask included)
             cycles = np.diff([s.time for s in sums])
             shares = 100 * np.array([s.overhead_s for s in sums[1:]]) / cycles
             ovh = float(np.mean([s.overhead_s for s in sums[1:]]))
-            print(f"  real generation (2 workers, <= {args.overhead_max_steps} steps): "
+            print(f"  real generation (2 workers {args.worker_args or '(default flags)'}, <= "
+                  f"{args.overhead_max_steps} steps): "
                   f"{gen_s:.2f} s; components / generation = {100 * total / gen_s:.2f}% "
                   f"(target <= 2%)")
             print(f"  coordinator's own accounting over {len(cycles)} generations: "
