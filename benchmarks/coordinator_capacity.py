@@ -173,7 +173,10 @@ def real_generation(bundle: Path, work: Path, popsize: int, episodes: int, gener
             if p.poll() is None:
                 p.terminate()
             p.wait(timeout=20)
-    return holder["c"].summaries
+    c = holder["c"]
+    print(f"  real run: {c.replies / max(1, len(c.summaries)):.1f} task replies per generation",
+          flush=True)
+    return c.summaries
 
 
 def main(argv: list[str] | None = None) -> int:

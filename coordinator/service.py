@@ -190,6 +190,8 @@ class Coordinator:
         self.inbox: queue.SimpleQueue[Event] = queue.SimpleQueue()
         self.coordinator_id = f"c{os.getpid()}-{secrets.token_hex(4)}"
         self.live_workers: set[str] = set()
+        self.replies = 0
+        """Task queries answered (benchmarks/coordinator_capacity.py reports them per generation)."""
         self.numerics: dict[str, str] = {}
         """CPU class -> the first worker of that class (``common.numerics``), in arrival order."""
         self.identity = identity or _identity(cfg, bundle_sha256, n_params)
@@ -396,6 +398,7 @@ class Coordinator:
         batch = TaskBatch(run=self.cfg.run, generation=self.evo.generation, n_params=self.n_params,
                           tasks=tasks, cancel=tuple(cancel), finished=finished,
                           queued=self.dispatcher.queued, coordinator_id=self.coordinator_id)
+        self.replies += 1
         try:
             query.reply(self.keys.tasks, encode(batch), express=True)
         except zenoh.ZError as exc:
