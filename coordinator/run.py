@@ -58,8 +58,10 @@ class EvolutionRun:
         """Wall seconds of the invocations before this one."""
         self.best_validated = resumed.best_validated if resumed else -math.inf
         self._partial = dict(resumed.partial) if resumed else {}
-        self.numerics: list[str] = list(resumed.numerics) if resumed else []
-        """CPU classes of the workers that asked for tasks so far, in arrival order."""
+        self.numerics: dict[str, str] = \
+            dict.fromkeys(resumed.numerics, "the run before this resume") if resumed else {}
+        """CPU class -> who asked for tasks on it first, in arrival order (checkpointed as the
+        classes; the service's ``note_numerics`` adds to it)."""
         self._boundary_state = evolution.state_bytes()
         self._boundary_rng = np.random.get_state()
         self.current: Generation | None = None
@@ -112,11 +114,6 @@ class EvolutionRun:
             evaluations=self.evaluations, partial=got, best_validated=self.best_validated,
             numerics=tuple(self.numerics),
         )
-
-    def note_numerics(self, cls: str) -> None:
-        """A worker of CPU class ``cls`` asked for tasks (recorded in every checkpoint)."""
-        if cls not in self.numerics:
-            self.numerics.append(cls)
 
     def finished(self, target_return: float | None) -> str | None:
         """The stop rule the evolution itself has reached (the time budget is the caller's)."""

@@ -192,8 +192,6 @@ class Coordinator:
         self.live_workers: set[str] = set()
         self.replies = 0
         """Task queries answered (benchmarks/coordinator_capacity.py reports them per generation)."""
-        self.numerics: dict[str, str] = {}
-        """CPU class -> the first worker of that class (``common.numerics``), in arrival order."""
         self.identity = identity or _identity(cfg, bundle_sha256, n_params)
         self._parked: list[_Parked] = []
         self._backup_armed = True
@@ -202,8 +200,6 @@ class Coordinator:
         self._deadline = self._t_start + cfg.time_budget if cfg.time_budget else None
         self.run = EvolutionRun(cfg.run, self.identity.to_dict(), cfg.evolution, evolution, resumed)
         """The evolution itself (I/O-free); this class is its Zenoh, clock and file adapter."""
-        for cls in self.run.numerics:  # a resume on another class is then warned about
-            self.numerics.setdefault(cls, "the run before this resume")
         self._writer = _Writer()
         self._gen_seconds: list[float] = []
         self._busy = 0.0
@@ -353,6 +349,11 @@ class Coordinator:
         deadlines += [p.deadline for p in self._parked[:1]]
         return max(0.0, min(deadlines) - now) if deadlines else 3600.0
 
+    @property
+    def numerics(self) -> dict[str, str]:
+        """CPU class -> who asked for tasks on it first (the run's record, resumes included)."""
+        return self.run.numerics
+
     def _handle(self, event: Event, now: float) -> None:
         match event:
             case TaskQuery(request, query):
@@ -378,7 +379,6 @@ class Coordinator:
     def _on_task_request(self, req: TaskRequest, query: Any, now: float) -> None:
         if req.numerics and req.numerics not in self.numerics and len(self.numerics) < MAX_CLASSES:
             warning = note_numerics(self.numerics, req.worker_id, req.numerics)
-            self.run.note_numerics(req.numerics)
             if warning:
                 log.warning("%s", warning)
         k = min(req.max_tasks, self.cfg.max_batch)
