@@ -114,7 +114,8 @@ def main() -> None:
         tasks = [gen.task(k) for k in gen.task_keys()]
         results = train.run([EpisodeTask(t.key, t.params, t.seed, t.start, t.full) for t in tasks])
         for t, r in zip(tasks, results, strict=True):
-            gen.accept(Result(*t.key, r.episode_return, r.steps, r.fell, r.max_x - r.start_x))
+            gen.accept(Result(*t.key, r.episode_return, r.steps, r.fell, r.max_x - r.start_x,
+                              stalled=r.stalled))
         stats = evo.tell(gen.training_returns())
         wall += time.perf_counter() - t0
         episodes += gen.training_episodes
@@ -122,7 +123,10 @@ def main() -> None:
         with out.open("a") as f:
             f.write(json.dumps({"type": "gen", "generation": stats.generation, "episodes": episodes,
                                 "steps": steps, "wall": round(wall, 1), "mean": stats.mean,
-                                "best": stats.best, "sigma": stats.sigma}) + "\n")
+                                "best": stats.best, "sigma": stats.sigma,
+                                "fell": round(float(np.mean([r.fell for r in results])), 3),
+                                "stalled": round(float(np.mean([r.stalled for r in results])), 3)})
+                    + "\n")
 
 
 if __name__ == "__main__":

@@ -238,6 +238,12 @@ class EvolutionConfig:
     grass first, then the obstacles."""
     train_fall_penalty: float = -10.0
     """The fall reward CMA-ES ranks with; evaluation always uses the paper's -10."""
+    train_stall_penalty: float = 0.0
+    """Added to the training return of an episode the early-stop rule ended (the walker made no
+    forward progress for ``early_stop_steps`` steps); 0, the paper's rule, lets a stalled walker
+    keep its return. A negative value takes away the safe optimum of walking to the first
+    obstacle and standing there (a deviation: a training-only reward, like the fall penalty's
+    swap; evaluation never stalls and never uses it)."""
     held_out_every: int = 0
     """Every this many generations, also score the CMA mean on held-out terrains (0: never)."""
     held_out_episodes: int = 16
@@ -262,6 +268,9 @@ class EvolutionConfig:
             raise ConfigError("evolution: popsize >= 2, episodes >= 1 and sigma0 > 0 are required")
         if self.early_stop_steps < 0 or self.max_episode_steps < 0:
             raise ConfigError("evolution: early_stop_steps and max_episode_steps must be >= 0")
+        if self.train_stall_penalty and not self.early_stop_steps:
+            raise ConfigError("evolution.train_stall_penalty needs early_stop_steps > 0 "
+                              "(no episode stalls without the early-stop rule)")
 
 
 @dataclass(frozen=True)

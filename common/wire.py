@@ -454,6 +454,9 @@ class Result:
     """Furthest hull x reached minus the start x (world units)."""
     token: int = 0
     """The token of the lease the task came with (results without the right one are rejected)."""
+    stalled: bool = False
+    """The early-stop rule ended the episode (an optional 9th entry on the wire: results of
+    older workers have it False)."""
 
     @property
     def key(self) -> TaskKey:
@@ -480,7 +483,7 @@ class ResultBatch:
             "coordinator_id": self.coordinator_id,
             "results": [
                 [r.generation, r.candidate, r.episode, _ser_float(r.episode_return), r.steps,
-                 r.fell, _ser_float(r.distance), r.token]
+                 r.fell, _ser_float(r.distance), r.token, r.stalled]
                 for r in self.results
             ],
         }
@@ -489,16 +492,17 @@ class ResultBatch:
     def from_dict(cls, d: dict) -> ResultBatch:
         results = []
         for item in _list(d, "results", MAX_RESULTS_PER_MESSAGE):
-            if not isinstance(item, list) or len(item) != 8:
+            if not isinstance(item, list) or len(item) not in (8, 9):
                 raise WireError("malformed", "results entries must be [generation, candidate, "
-                                "episode, return, steps, fell, distance, token]")
+                                "episode, return, steps, fell, distance, token(, stalled)]")
             g, c, e = _key_tuple(item[:3], "results")
             ret = _opt_float({"episode_return": item[3]}, "episode_return")
             steps = _as_int(item[4], "steps", 0, MAX_STEPS)
             fell = _bool({"fell": item[5]}, "fell")
             distance = _float({"distance": item[6]}, "distance")
             token = _as_int(item[7], "token", 1, MAX_TOKEN)
-            results.append(Result(g, c, e, ret, steps, fell, distance, token))
+            stalled = len(item) == 9 and _bool({"stalled": item[8]}, "stalled")
+            results.append(Result(g, c, e, ret, steps, fell, distance, token, stalled))
         return cls(run=_run(d), worker_id=_id(d, "worker_id"), results=tuple(results),
                    coordinator_id=_id(d, "coordinator_id"))
 

@@ -71,6 +71,7 @@ class RunIdentity:
     flat_starts: float = 0.0
     flat_starts_until: int = 0
     train_fall_penalty: float = -10.0
+    train_stall_penalty: float = 0.0
     held_out_every: int = 0
     held_out_episodes: int = 16
     mirrored: bool = False
@@ -109,8 +110,9 @@ class Checkpoint:
     """Coordinator wall time over all invocations up to this checkpoint."""
     evaluations: int
     """Episodes accepted over all generations up to this checkpoint."""
-    partial: dict[TaskKey, tuple[float, int, bool, float]] = field(default_factory=dict)
-    """(return, steps, fell, distance) of tasks of generation ``generation`` already received."""
+    partial: dict[TaskKey, tuple] = field(default_factory=dict)
+    """(return, steps, fell, distance, stalled) of tasks of generation ``generation`` already
+    received (older checkpoints: without stalled)."""
     best_validated: float = float("-inf")
     """Best held-out (validation) score of a CMA mean so far (``validated_params.npy``)."""
     numerics: tuple[str, ...] = ()

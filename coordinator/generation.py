@@ -22,8 +22,10 @@ from dualm.common.seeds import episode_seeds, episode_starts, validation_seeds
 from dualm.common.spaces import FALL_PENALTY
 from dualm.common.wire import Result, Task, TaskKey
 
-Partial = dict[TaskKey, tuple[float, int, bool, float]]
-"""Results already received: key -> (return, steps, fell, distance)."""
+Outcome = tuple[float, int, bool, float, bool]
+"""(return, steps, fell, distance, stalled) of one task."""
+Partial = dict[TaskKey, Outcome]
+"""Results already received (checkpoints older than ``stalled`` hold 4-tuples: not stalled)."""
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,7 @@ class Generation:
         self._steps = np.zeros(shape, np.int64)
         self._fell = np.zeros(shape, bool)
         self._distance = np.zeros(shape)
+        self._stalled = np.zeros(shape, bool)
         self._got = np.zeros(shape, bool)
 
     # -- tasks ------------------------------------------------------------------------------------
@@ -88,11 +91,12 @@ class Generation:
     # -- results ----------------------------------------------------------------------------------
     def accept(self, r: Result) -> None:
         """Record the result of one of this generation's tasks (the dispatcher decided it counts)."""
-        self._put(r.key, (r.episode_return, r.steps, r.fell, r.distance))
+        self._put(r.key, (r.episode_return, r.steps, r.fell, r.distance, r.stalled))
 
-    def _put(self, key: TaskKey, value: tuple[float, int, bool, float]) -> None:
+    def _put(self, key: TaskKey, value: Outcome | tuple[float, int, bool, float]) -> None:
         _, c, e = key
-        self._returns[c, e], self._steps[c, e], self._fell[c, e], self._distance[c, e] = value
+        self._returns[c, e], self._steps[c, e], self._fell[c, e], self._distance[c, e] = value[:4]
+        self._stalled[c, e] = len(value) > 4 and bool(value[4])
         self._got[c, e] = True
 
     def restore(self, partial: Partial) -> list[TaskKey]:
@@ -105,7 +109,8 @@ class Generation:
     def partial(self) -> Partial:
         """The results received so far (what a mid-generation checkpoint keeps)."""
         return {(self.index, int(c), int(e)): (float(self._returns[c, e]), int(self._steps[c, e]),
-                                               bool(self._fell[c, e]), float(self._distance[c, e]))
+                                               bool(self._fell[c, e]), float(self._distance[c, e]),
+                                               bool(self._stalled[c, e]))
                 for c, e in zip(*np.nonzero(self._got), strict=True)}
 
     @property
@@ -114,10 +119,12 @@ class Generation:
 
     def training_returns(self) -> np.ndarray:
         """(popsize, episodes) returns CMA-ES ranks: the env's returns, with the paper's fall
-        penalty swapped for ``train_fall_penalty`` (the same by default)."""
+        penalty swapped for ``train_fall_penalty`` and ``train_stall_penalty`` added to stalled
+        episodes (both the paper's rule by default)."""
         rows, cols = self.training_slice
         swap = self.cfg.train_fall_penalty - FALL_PENALTY
-        return self._returns[rows, cols] + swap * self._fell[rows, cols]
+        return (self._returns[rows, cols] + swap * self._fell[rows, cols]
+                + self.cfg.train_stall_penalty * self._stalled[rows, cols])
 
     @property
     def training_episodes(self) -> int:

@@ -590,7 +590,8 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         early_stop_steps=cfg.early_stop_steps, policy_standardise=cfg.policy.standardise_inputs,
         init_scale=ev.init_scale, obstacle_starts=float(ev.obstacle_starts),
         flat_starts=float(ev.flat_starts), flat_starts_until=ev.flat_starts_until,
-        train_fall_penalty=float(ev.train_fall_penalty), held_out_every=ev.held_out_every,
+        train_fall_penalty=float(ev.train_fall_penalty),
+        train_stall_penalty=float(ev.train_stall_penalty), held_out_every=ev.held_out_every,
         held_out_episodes=ev.held_out_episodes, mirrored=ev.mirrored,
         x0_sha256="" if cfg.x0 is None else file_sha256(cfg.x0),
     )

@@ -153,6 +153,11 @@ def test_early_stop_ends_stalled_episodes(bundle):
     stopped = evaluate(bundle, params, [1], early_stop_steps=20, max_episode_steps=400)
     assert full.steps[0, 0] == 400
     assert 20 <= stopped.steps[0, 0] < 200
+    engine = RolloutEngine(bundle, slots=1, early_stop_steps=20, max_episode_steps=400)
+    stall = engine.run([EpisodeTask("s", params[0], 1)])[0]
+    assert stall.stalled and stall.steps == stopped.steps[0, 0]
+    short = RolloutEngine(bundle, slots=1, early_stop_steps=300, max_episode_steps=30)
+    assert not short.run([EpisodeTask("c", params[0], 1)])[0].stalled  # the cap ended it
 
 
 def test_bad_tasks_are_rejected_with_clear_errors(bundle):
@@ -193,7 +198,7 @@ def test_full_tasks_ignore_the_training_cap_and_early_stop(bundle):
     engine = RolloutEngine(bundle, slots=2, early_stop_steps=10, max_episode_steps=30)
     capped, full = engine.run([EpisodeTask("t", zero, 3), EpisodeTask("f", zero, 3, full=True)])
     assert capped.steps <= 30 and not capped.fell
-    assert full.steps > 30 and full.fell
+    assert full.steps > 30 and full.fell and not full.stalled
     assert full.max_x >= full.start_x and capped.max_x >= capped.start_x
 
 

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from dualm.common.config import EvolutionConfig
+from dualm.common.config import ConfigError, EvolutionConfig
 from dualm.common.policy import PolicyShape, fan_in_scales
 from dualm.common.seeds import is_held_out, validation_seeds
 from dualm.common.wire import Result
@@ -57,15 +57,37 @@ def test_training_returns_swap_the_fall_penalty_and_ignore_held_out():
     assert generation(1).held_out_score() is None
 
 
+def test_the_stall_penalty_lands_on_stalled_training_episodes_only():
+    cfg = EvolutionConfig(popsize=3, episodes=2, early_stop_steps=100, train_stall_penalty=-4.0)
+    g = generation(0, cfg)
+    g.accept(Result(0, 0, 0, 5.0, 160, False, 5.0, stalled=True))  # stood before an obstacle
+    g.accept(Result(0, 0, 1, 5.0, 2000, False, 5.0))  # the same return, but it never stalled
+    g.accept(Result(0, 1, 0, -5.0, 300, True, 5.0))  # fell: the fall penalty only
+    for c, e in ((1, 1), (2, 0), (2, 1)):
+        g.accept(Result(0, c, e, 1.0, 100, False, 1.0))
+    r = g.training_returns()
+    assert r[0].tolist() == [1.0, 5.0] and r[1, 0] == -5.0 and r[2].tolist() == [1.0, 1.0]
+    plain = generation(0)
+    plain.accept(Result(0, 0, 0, 5.0, 160, False, 5.0, stalled=True))
+    assert plain.training_returns()[0, 0] == 5.0  # the paper's rule: a stalled walker keeps it
+    with pytest.raises(ConfigError, match="train_stall_penalty needs early_stop_steps"):
+        EvolutionConfig(train_stall_penalty=-1.0)
+
+
 def test_partial_results_survive_a_checkpoint_round_trip():
     g = generation(3)
     g.accept(Result(3, 2, 1, 1.25, 40, True, 0.5))
     g.accept(Result(3, 4, 0, 7.0, 2000, False, 9.0))
+    g.accept(Result(3, 1, 0, 2.0, 100, False, 2.0, stalled=True))
     partial = g.partial()
-    assert partial == {(3, 2, 1): (1.25, 40, True, 0.5), (3, 4, 0): (7.0, 2000, False, 9.0)}
+    assert partial == {(3, 2, 1): (1.25, 40, True, 0.5, False), (3, 4, 0): (7.0, 2000, False, 9.0, False),
+                       (3, 1, 0): (2.0, 100, False, 2.0, True)}
     again = generation(3)
-    assert sorted(again.restore({**partial, (2, 0, 0): (0.0, 1, False, 0.0)})) == sorted(partial)
+    assert sorted(again.restore({**partial, (2, 0, 0): (0.0, 1, False, 0.0, False)})) == sorted(partial)
     assert again.partial() == partial
+    old = generation(3)  # a checkpoint written before results said whether they stalled
+    old.restore({(3, 2, 1): (1.25, 40, True, 0.5)})
+    assert old.partial() == {(3, 2, 1): (1.25, 40, True, 0.5, False)}
 
 
 def test_fan_in_scales_give_every_layer_unit_scale():

@@ -52,9 +52,11 @@ def test_round_trips():
     req = TaskRequest("r1", "w-1", 8, numerics="x86_64 AuthenticAMD AVX2 torch-2.13.0+cpu")
     assert decode(encode(req), "task_request", "r1") == req
     res = ResultBatch("r1", "w-1", (Result(0, 1, 0, 3.25, 60, True, 1.5, token=9),
-                                    Result(0, 2, 1, math.nan, 7, token=3)), coordinator_id="c1")
+                                    Result(0, 2, 1, math.nan, 7, token=3),
+                                    Result(0, 3, 0, 4.5, 100, False, 4.0, token=2, stalled=True)),
+                      coordinator_id="c1")
     back = decode(encode(res), "result_batch", "r1")
-    assert back.results[0] == res.results[0]
+    assert back.results[0] == res.results[0] and back.results[2] == res.results[2]
     assert math.isnan(back.results[1].episode_return)  # nil on the wire = non-finite engine return
     s = summary()
     back = decode(encode(s), "generation_summary")
@@ -110,6 +112,8 @@ def _results(rows, run="r1"):
     (_results([[0, 0, 0, float("inf"), 5, False, 0.0, 7]]), "nonfinite"),
     (_results([[0, 0, 0, "1.0", 5, False, 0.0, 7]]), "malformed"),
     (_results([[0, 0, 0, 1.0, 5]]), "malformed"),
+    (_results([[0, 0, 0, 1.0, 5, False, 0.0, 7, 1]]), "malformed"),  # stalled must be a bool
+    (_results([[0, 0, 0, 1.0, 5, False, 0.0, 7, False, 0]]), "malformed"),
     (_results([[0, -1, 0, 1.0, 5, False, 0.0, 7]]), "range"),
     (_results([[0, True, 0, 1.0, 5, False, 0.0, 7]]), "malformed"),
     (_results([[0, 0, 0, 1.0, 5, False, 0.0, 7]], run="other"), "run"),
@@ -119,6 +123,11 @@ def _results(rows, run="r1"):
 ])
 def test_bad_results_are_rejected_with_reason(data, reason):
     assert _reason(data) == reason
+
+
+def test_results_of_workers_older_than_the_stall_flag_are_not_stalled():
+    back = wire.decode(_results([[0, 1, 0, 1.0, 5, False, 0.5, 7]]), "result_batch", "r1")
+    assert back.results == (Result(0, 1, 0, 1.0, 5, False, 0.5, 7, stalled=False),)
 
 
 def test_bad_task_batches_are_rejected():

@@ -69,6 +69,8 @@ class EpisodeResult:
     """Hull x (world units) at the start."""
     max_x: float = 0.0
     """Furthest hull x reached."""
+    stalled: bool = False
+    """The early-stop rule ended it (no forward progress for ``early_stop_steps`` steps)."""
 
 
 class Evaluation(NamedTuple):
@@ -266,14 +268,16 @@ class RolloutEngine:
         self._state[row] = obs["state"]
         self._image[row] = obs["image"]
         stalled = self._progress(slot, info["hull_x"])
+        ended_by_stall = False
         if not (terminated or truncated or slot.task.full):
             cap = self.max_episode_steps
+            ended_by_stall = stalled
             truncated = stalled or (cap is not None and slot.steps >= cap)
         if not (terminated or truncated):
             return None
         self._slots[row] = None
         return EpisodeResult(slot.task.task_id, slot.episode_return, slot.steps, bool(info["fell"]),
-                             slot.start_x, slot.max_x)
+                             slot.start_x, slot.max_x, ended_by_stall)
 
     def _progress(self, slot: _Slot, x: float) -> bool:
         """Track the furthest x; True when the early-stop rule fires: no new forward progress
