@@ -209,6 +209,43 @@ def test_two_workers_evaluate_every_candidate_once_and_match_in_process(
         "gen-000001.ckpt", "gen-000002.ckpt", "gen-000003.ckpt"]
 
 
+def stall_reference(bundle_path: Path, evo_cfg: EvolutionConfig) -> np.ndarray:
+    """Final CMA mean of ``evo_cfg`` in-process through ``Generation`` (the learning study's
+    path), with the engine's early-stop rule on: what the fleet must compute."""
+    from dualm.common.bundle import load_bundle
+    from dualm.common.policy import policy_param_count
+    from dualm.coordinator.generation import Generation
+    from dualm.worker.engine import EpisodeTask, RolloutEngine
+
+    bundle = load_bundle(bundle_path)
+    evo = Evolution(policy_param_count(bundle.preset.policy, bundle), evo_cfg)
+    engine = RolloutEngine(bundle, bundle.preset.policy, slots=3,
+                           early_stop_steps=evo_cfg.early_stop_steps, max_episode_steps=MAX_STEPS)
+    stalled = 0
+    for g in range(evo_cfg.generations):
+        gen = Generation(g, evo_cfg, evo.ask(), evo.mean)
+        tasks = [gen.task(k) for k in gen.task_keys()]
+        results = engine.run([EpisodeTask(t.key, t.params, t.seed, t.start, t.full) for t in tasks])
+        for t, r in zip(tasks, results, strict=True):
+            gen.accept(wire.Result(*t.key, r.episode_return, r.steps, r.fell, r.max_x - r.start_x,
+                                   stalled=r.stalled))
+            stalled += r.stalled
+        evo.tell(gen.training_returns())
+    assert stalled  # the rule fired, so the penalty had something to change
+    return evo.mean
+
+
+def test_the_stall_penalty_reaches_the_fleets_returns(tiny_bundle_path, tmp_path, fleet):
+    # sigma0 0.5: some candidates fall (-10) and some stall, so a -50 stall changes the ranks
+    stall = dict(sigma0=0.5, early_stop_steps=20, train_stall_penalty=-50.0, generations=2)
+    want = stall_reference(tiny_bundle_path, replace(EVO, **stall))
+    unpenalised = stall_reference(tiny_bundle_path, replace(EVO, **dict(stall, train_stall_penalty=0.0)))
+    assert not np.array_equal(want, unpenalised)
+    cfg = coord_cfg(tiny_bundle_path, "stall", tmp_path, fleet, **stall)
+    out = CoordinatorThread(replace(cfg, early_stop_steps=20), wait_workers=2).result()
+    assert out.generation == 2 and np.array_equal(out.mean, want)
+
+
 def test_a_mixed_fleet_is_warned_about_once_per_new_cpu_class(tmp_path):
     seen: dict[str, str] = {}
     assert note_numerics(seen, "w1", "x86_64 AuthenticAMD AVX2") is None
