@@ -33,7 +33,6 @@ from dualm.common.options import add_flags, given
 from dualm.common.policy import fan_in_scales, policy_shape
 from dualm.common.run_dir import load_params
 from dualm.common.seeds import held_out_seeds, validation_seeds
-from dualm.common.wire import Result
 from dualm.coordinator.command import RUN_FLAGS
 from dualm.coordinator.evolution import Evolution
 from dualm.coordinator.generation import Generation
@@ -113,9 +112,8 @@ def main() -> None:
         gen = Generation(evo.generation, ev, evo.ask(), evo.mean)
         tasks = [gen.task(k) for k in gen.task_keys()]
         results = train.run([EpisodeTask(t.key, t.params, t.seed, t.start, t.full) for t in tasks])
-        for t, r in zip(tasks, results, strict=True):
-            gen.accept(Result(*t.key, r.episode_return, r.steps, r.fell, r.max_x - r.start_x,
-                              stalled=r.stalled))
+        for r in results:  # run() keeps each task's id: its key
+            gen.accept(r.as_result())
         stats = evo.tell(gen.training_returns())
         wall += time.perf_counter() - t0
         episodes += gen.training_episodes

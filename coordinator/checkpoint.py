@@ -39,6 +39,7 @@ import numpy as np
 from dualm.common.atomic import write_atomic
 from dualm.common.errors import InvalidInput
 from dualm.common.wire import TaskKey
+from dualm.coordinator.generation import Partial
 
 FORMAT = "dualm-checkpoint/3"
 MAGIC = b"DUALM-CKPT\n"
@@ -110,9 +111,9 @@ class Checkpoint:
     """Coordinator wall time over all invocations up to this checkpoint."""
     evaluations: int
     """Episodes accepted over all generations up to this checkpoint."""
-    partial: dict[TaskKey, tuple] = field(default_factory=dict)
+    partial: Partial = field(default_factory=dict)
     """(return, steps, fell, distance, stalled) of tasks of generation ``generation`` already
-    received (older checkpoints: without stalled)."""
+    received (:func:`current_partial` reads older checkpoints' form)."""
     best_validated: float = float("-inf")
     """Best held-out (validation) score of a CMA mean so far (``validated_params.npy``)."""
     numerics: tuple[str, ...] = ()
@@ -194,9 +195,17 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path}: not a {FORMAT} file")
     try:
-        return Checkpoint(**state)
+        ckpt = Checkpoint(**state)
     except TypeError as exc:
         raise CheckpointError(f"checkpoint {path}: wrong fields ({exc})") from None
+    ckpt.partial = current_partial(ckpt.partial)
+    return ckpt
+
+
+def current_partial(partial: dict[TaskKey, tuple]) -> Partial:
+    """A checkpoint's partial results in today's form: checkpoints written before results said
+    whether the stall rule ended them hold (return, steps, fell, distance), none stalled."""
+    return {k: (*v, False) if len(v) == 4 else v for k, v in partial.items()}
 
 
 def _verified_payload(data: bytes, path: Path) -> bytes:

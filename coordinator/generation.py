@@ -25,7 +25,7 @@ from dualm.common.wire import Result, Task, TaskKey
 Outcome = tuple[float, int, bool, float, bool]
 """(return, steps, fell, distance, stalled) of one task."""
 Partial = dict[TaskKey, Outcome]
-"""Results already received (checkpoints older than ``stalled`` hold 4-tuples: not stalled)."""
+"""Results already received."""
 
 
 @dataclass(frozen=True)
@@ -93,10 +93,10 @@ class Generation:
         """Record the result of one of this generation's tasks (the dispatcher decided it counts)."""
         self._put(r.key, (r.episode_return, r.steps, r.fell, r.distance, r.stalled))
 
-    def _put(self, key: TaskKey, value: Outcome | tuple[float, int, bool, float]) -> None:
+    def _put(self, key: TaskKey, value: Outcome) -> None:
         _, c, e = key
-        self._returns[c, e], self._steps[c, e], self._fell[c, e], self._distance[c, e] = value[:4]
-        self._stalled[c, e] = len(value) > 4 and bool(value[4])
+        (self._returns[c, e], self._steps[c, e], self._fell[c, e], self._distance[c, e],
+         self._stalled[c, e]) = value
         self._got[c, e] = True
 
     def restore(self, partial: Partial) -> list[TaskKey]:

@@ -12,6 +12,7 @@ from dualm.common.config import ConfigError, EvolutionConfig
 from dualm.common.policy import PolicyShape, fan_in_scales
 from dualm.common.seeds import is_held_out, validation_seeds
 from dualm.common.wire import Result
+from dualm.coordinator.checkpoint import current_partial
 from dualm.coordinator.evolution import Evolution
 from dualm.coordinator.generation import Generation
 
@@ -86,7 +87,7 @@ def test_partial_results_survive_a_checkpoint_round_trip():
     assert sorted(again.restore({**partial, (2, 0, 0): (0.0, 1, False, 0.0, False)})) == sorted(partial)
     assert again.partial() == partial
     old = generation(3)  # a checkpoint written before results said whether they stalled
-    old.restore({(3, 2, 1): (1.25, 40, True, 0.5)})
+    old.restore(current_partial({(3, 2, 1): (1.25, 40, True, 0.5)}))
     assert old.partial() == {(3, 2, 1): (1.25, 40, True, 0.5, False)}
 
 

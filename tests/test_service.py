@@ -226,9 +226,8 @@ def stall_reference(bundle_path: Path, evo_cfg: EvolutionConfig) -> np.ndarray:
         gen = Generation(g, evo_cfg, evo.ask(), evo.mean)
         tasks = [gen.task(k) for k in gen.task_keys()]
         results = engine.run([EpisodeTask(t.key, t.params, t.seed, t.start, t.full) for t in tasks])
-        for t, r in zip(tasks, results, strict=True):
-            gen.accept(wire.Result(*t.key, r.episode_return, r.steps, r.fell, r.max_x - r.start_x,
-                                   stalled=r.stalled))
+        for r in results:
+            gen.accept(r.as_result())
             stalled += r.stalled
         evo.tell(gen.training_returns())
     assert stalled  # the rule fired, so the penalty had something to change

@@ -26,7 +26,7 @@ import dataclasses
 from collections import deque
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 import torch
@@ -34,6 +34,7 @@ import torch
 from dualm.common.config import PolicyConfig
 from dualm.common.env import N_STATE, DualMWalker, make_env
 from dualm.common.policy import BatchedWeights, check_params, policy_shape
+from dualm.common.wire import Result, TaskKey
 
 KERNEL_BATCH = 8
 """Rows of every network call. Part of the numerics: changing it changes returns (not determinism)."""
@@ -71,6 +72,13 @@ class EpisodeResult:
     """Furthest hull x reached."""
     stalled: bool = False
     """The early-stop rule ended it (no forward progress for ``early_stop_steps`` steps)."""
+
+    def as_result(self, token: int = 0) -> Result:
+        """The wire's result of this episode (``task_id`` is its task key)."""
+        g, c, e = cast(TaskKey, self.task_id)
+        return Result(g, c, e, episode_return=self.episode_return, steps=self.steps,
+                      fell=self.fell, distance=self.max_x - self.start_x, token=token,
+                      stalled=self.stalled)
 
 
 class Evaluation(NamedTuple):

@@ -441,11 +441,7 @@ class _RunLoop:
             return
         if not self.held:
             self.held_since = time.monotonic()
-        self.held.extend(
-            Result(*r.task_id, episode_return=r.episode_return, steps=r.steps, fell=r.fell,
-                   distance=r.max_x - r.start_x, token=self.tokens.pop(r.task_id, 0),
-                   stalled=r.stalled)
-            for r in finished)
+        self.held.extend(r.as_result(self.tokens.pop(r.task_id, 0)) for r in finished)
         self.w.completed += len(finished)
         if len(self.tokens) > 4 * (self.engine.live + len(self.buffer)) + 64:
             held = set(self.engine.running) | {t.key for t in self.buffer}
