@@ -9,7 +9,9 @@ Decisions made here and nowhere else:
 * **Randomness**: pycma draws its samples through the ``randn`` option; it gets its own seeded
   ``numpy.random.RandomState`` instead of numpy's global generator, so the RNG travels inside the
   pickled strategy and a resumed run samples exactly the candidates an uninterrupted one would.
-  (The checkpoint also stores numpy's global RNG state, as a second line of defence.)
+  (The checkpoint also stores numpy's global RNG state, as a second line of defence.) The
+  generator is wrapped in :class:`PrefetchedNormals`, which draws the next generation's normals
+  on a thread while the current generation runs: the same values, off the workers' wait.
 * **x0 = zeros**: the policy's output layer then gives zero actions; CMA's first generation
   explores around it with ``sigma0``. No random init, so x0 needs no seed.
 * **Common random numbers**: all candidates of a generation run on the same episode seeds,
@@ -20,7 +22,9 @@ Decisions made here and nowhere else:
 from __future__ import annotations
 
 import math
+import os
 import pickle
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -80,6 +84,106 @@ _SCRATCH: dict[str, Any] = {"ary": [], "pop_sorted": None, "_tell2_args": {}}
 models, and ``_tell2_args`` never), with the value a checkpoint stores for each."""
 
 
+class PrefetchedNormals:
+    """pycma's ``randn``: the standard normals of one seeded ``RandomState``, in stream order,
+    with the next generation's drawn ahead on a thread while the current one runs.
+
+    ``ask`` spends most of its time drawing popsize x n normals (legacy Gaussians, ~8 ms at
+    64 x 3,044); the workers wait for it at every generation boundary. The draw does not depend on
+    ``tell``, so :meth:`prefetch` draws as many as the last ask consumed in the background (numpy
+    releases the GIL while it fills the array). Requests are served from that buffer first and the
+    stream continues from the generator, so every call returns exactly what ``rng.randn`` would
+    have returned: the legacy stream is one sequence whatever the shapes (tested). A pickle
+    stores only the generator's state at the position handed out so far, never the buffer.
+    """
+
+    def __init__(self, rng: np.random.RandomState):
+        self._rng = rng  # positioned after the buffer
+        self._buf = np.empty(0)
+        self._used = 0  # values of the buffer handed out
+        self._origin: Any = None  # the generator's state at the buffer's first value
+        self._since = 0  # values handed out since the last prefetch: the next generation's need
+        self._pending: Future[None] | None = None
+
+    def __call__(self, *shape: int) -> np.ndarray:
+        self._join()
+        n = math.prod(shape)
+        head = self._buf[self._used : self._used + n]
+        self._used += len(head)
+        self._since += n
+        if len(head) == n:
+            return head.reshape(shape)  # a view: these values are never handed out again
+        return np.concatenate([head, self._rng.randn(n - len(head))]).reshape(shape)
+
+    def prefetch(self) -> None:
+        """Draw, on a thread, as many values as were handed out since the last prefetch."""
+        self._join()
+        n, self._since = self._since, 0
+        if n:
+            self._pending = _drawer().submit(self._refill, n)
+
+    def _refill(self, n: int) -> None:
+        origin = self._position()
+        rest = self._buf[self._used :]
+        self._buf = np.concatenate([rest, self._rng.randn(n)])
+        self._used, self._origin = 0, origin
+
+    def _position(self) -> Any:
+        """The generator's state after the values handed out so far."""
+        if self._used == len(self._buf):
+            return self._rng.get_state()
+        if self._used == 0:
+            return self._origin
+        rng = np.random.RandomState()
+        rng.set_state(self._origin)
+        rng.randn(self._used)  # replay: only where a prefetch guessed the need wrong (once a run)
+        return rng.get_state()
+
+    def _join(self) -> None:
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            pending.result()
+
+    def __getstate__(self) -> dict[str, Any]:
+        self._join()
+        return {"state": self._position()}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        rng = np.random.RandomState()
+        rng.set_state(state["state"])
+        self.__init__(rng)  # type: ignore[misc]  # a fresh buffer at the stored position
+
+
+_DRAWER: ThreadPoolExecutor | None = None
+
+
+def _drawer() -> ThreadPoolExecutor:
+    """One thread for every strategy of the process: a draw is queued, not a thread started
+    (starting one waits for the scheduler, milliseconds on a busy machine)."""
+    global _DRAWER
+    if _DRAWER is None:
+        _DRAWER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cma-normals")
+    return _DRAWER
+
+
+def _forget_drawer() -> None:
+    global _DRAWER
+    _DRAWER = None  # a forked child has the executor but not its thread: it makes its own
+
+
+os.register_at_fork(after_in_child=_forget_drawer)
+
+
+def _prefetching(es: cma.CMAEvolutionStrategy) -> PrefetchedNormals:
+    """The strategy's ``randn`` as a :class:`PrefetchedNormals`; a checkpoint written before
+    there was one holds ``RandomState.randn`` itself, and is rewired at the same position."""
+    randn = es.opts["randn"]
+    if not isinstance(randn, PrefetchedNormals):
+        randn = PrefetchedNormals(randn.__self__)
+        es.opts["randn"] = es.inputargs["inopts"]["randn"] = es.sm.randn = randn
+    return randn
+
+
 def _without_archive(es: cma.CMAEvolutionStrategy) -> cma.CMAEvolutionStrategy:
     """Drop pycma's archive of sent solutions where its genotype-phenotype map is the identity
     (ours always is: no bounds, no variable scaling; ``CMA_stds`` scales sigma, not the map).
@@ -121,7 +225,7 @@ class Evolution:
         rng = np.random.RandomState(cfg.seed)
         opts: dict[str, Any] = {
             "popsize": cfg.popsize,
-            "randn": rng.randn,
+            "randn": PrefetchedNormals(rng),
             "seed": np.nan,  # pycma: no global seeding; sampling goes through ``randn`` above
             "CMA_diagonal": cfg.cma == "sep",
             "verbose": -9,
@@ -143,6 +247,7 @@ class Evolution:
             raise ValueError(f"x0 must be {self.n_params} finite values, got shape {np.shape(x0)}")
         self._es = _without_archive(
             cma.CMAEvolutionStrategy(np.asarray(x0, np.float64), cfg.sigma0, opts))
+        self._normals = _prefetching(self._es)
 
     # -- ask / tell ------------------------------------------------------------------------------
     def ask(self) -> np.ndarray:
@@ -152,6 +257,7 @@ class Evolution:
         if self._asked is None:
             self._asked = self._es.ask()
             self._population = np.asarray(self._asked, dtype=np.float32)
+            self._normals.prefetch()  # the next generation's samples, while this one runs
         return self._population
 
     def tell(self, returns: np.ndarray) -> GenerationStats:
@@ -239,6 +345,7 @@ class Evolution:
         self.n_params = int(n_params)
         self.cfg = cfg
         self._es = _without_archive(state["es"])
+        self._normals = _prefetching(self._es)
         self.generation = int(state["generation"])
         self.best_return = float(state["best_return"])
         self.best_params = state["best_params"]

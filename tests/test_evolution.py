@@ -22,6 +22,7 @@ from dualm.coordinator.checkpoint import (
 from dualm.coordinator.evolution import (
     WORST_FITNESS,
     Evolution,
+    PrefetchedNormals,
     episode_seeds,
     fitness_from_returns,
 )
@@ -132,6 +133,50 @@ def test_without_pycmas_archive_the_search_is_bit_identical(cma_kind, mirrored, 
     assert np.array_equal(ours.mean, kept.mean) and ours.sigma == kept.sigma
     if cma_kind == "sep" and not mirrored:
         assert beyond > 0, "no sample needed a repair: the test would not see one"
+
+
+def test_prefetched_normals_are_the_generators_own_stream():
+    """Whatever the shapes asked for, and however well a prefetch guessed the next need, the
+    values are those of ``RandomState.randn`` in stream order; a pickle resumes the stream at the
+    position handed out, not at the end of what was drawn ahead."""
+    import pickle
+
+    ours, plain = PrefetchedNormals(np.random.RandomState(3)), np.random.RandomState(3)
+    for shape in [(5, 7), (1, 7), (4, 7), (3,), (1, 7), (6, 7), (2, 7), (9,)]:
+        assert np.array_equal(ours(*shape), plain.randn(*shape))
+        ours.prefetch()  # the next request may be smaller, larger or the same
+    ours.prefetch()
+    ours(2, 3)  # part of a prefetched buffer handed out
+    plain.randn(2, 3)
+    resumed = pickle.loads(pickle.dumps(ours))
+    expected = plain.randn(50)
+    assert np.array_equal(resumed(50), expected)
+    assert np.array_equal(ours(50), expected)  # the pickle left the live sampler as it was
+
+
+@pytest.mark.parametrize("cma_kind, mirrored", [("sep", False), ("full", False), ("sep", True)])
+def test_prefetching_samples_what_pycma_samples_from_its_generator(cma_kind, mirrored):
+    """The next generation's normals are drawn on a thread while the current one runs; the
+    populations, the means and a resume from a checkpoint written before there was a prefetch
+    (``RandomState.randn`` itself in the pickled strategy) are bit for bit those of pycma drawing
+    from the generator directly."""
+    n = 400 if cma_kind == "sep" else 60
+    cfg = EvolutionConfig(popsize=16, sigma0=0.5, episodes=1, cma=cma_kind, mirrored=mirrored,
+                          seed=7)
+    ours, direct = Evolution(n, cfg), Evolution(n, cfg)
+    rng = np.random.RandomState(cfg.seed)  # pycma sampling from the generator itself
+    es = direct._es
+    es.opts["randn"] = es.inputargs["inopts"]["randn"] = es.sm.randn = rng.randn
+    for g in range(12):
+        if g == 6:  # an old checkpoint resumes onto the prefetching sampler
+            direct = Evolution.from_state_bytes(direct.state_bytes(), n, cfg)
+            assert isinstance(direct._es.opts["randn"], PrefetchedNormals)
+        pop = ours.ask()
+        assert np.array_equal(pop, direct.ask()), f"generation {g}"
+        returns = quadratic_returns(pop, 1)
+        ours.tell(returns)
+        direct.tell(returns)
+    assert np.array_equal(ours.mean, direct.mean) and ours.sigma == direct.sigma
 
 
 def test_x0_starts_the_search_from_a_given_policy():
