@@ -74,7 +74,9 @@ def test_roles_through_the_tls_router(tiny_bundle_path, tmp_path, tls, procs):  
     procs.started.append(anon)
     t0 = time.monotonic()
     line = anon.stderr.readline()
-    assert "no Zenoh connection to tls/127.0.0.1" in line and time.monotonic() - t0 < 10
+    # Promptly, not never: the 2 s connect wait plus the CLI's start-up (torch's import), which
+    # took 10.6 s once on two cores shared with an evolution run.
+    assert "no Zenoh connection to tls/127.0.0.1" in line and time.monotonic() - t0 < 30
 
     # The worker identity cannot serve tasks nor publish the stream.
     def session(user: str):
