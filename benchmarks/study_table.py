@@ -1,17 +1,19 @@
 """The learning study's table, from the JSON lines of `learning_study.py` runs.
 
-    python benchmarks/study_table.py results/study/*.jsonl [--plot results/study/curves.png]
+    python benchmarks/study_table.py results/study/*.jsonl [RUN_DIR ...] [--plot results/study/curves.png]
 
 One row per run: its settings (what differs from the fast preset), then the held-out return of
 the CMA mean (mean over the evaluation episodes, share that fell) after 1,500 and 6,000 training
 episodes and at the end, with the training wall-clock to each (one core each, two runs sharing
-the 2-core machine).
+the 2-core machine). A run directory of `dualm up` (or its `generations.jsonl`) counts too: its
+validation curve (the held-out episodes it scored every K generations) against the training
+episodes summed over its generations.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
-import sys
 from pathlib import Path
 
 MARKS = (1500, 6000)
@@ -29,18 +31,45 @@ def cell(e: dict | None) -> str:
     return f"{e['held_mean']:.1f} ({100 * e['fall']:.0f}% fell) @{e['episodes']}, {e['wall'] / 60:.0f} min"
 
 
-def row(path: Path) -> str:
-    lines = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-    evals = [x for x in lines if x.get("type") == "eval"]
-    config = next((x for x in lines if x.get("type") == "config"), {})
-    label = config.get("label") or path.stem
-    last = evals[-1] if evals else None
-    return f"| {label} | " + " | ".join(cell(nearest(evals, m)) for m in MARKS) + f" | {cell(last)} |"
+def _lines(path: Path) -> list[dict]:
+    if path.is_dir():
+        path = path / "generations.jsonl"
+    try:
+        return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    except (OSError, json.JSONDecodeError) as e:
+        raise SystemExit(f"study_table: cannot read {path}: {e}") from None
+
+
+def _run_evals(lines: list[dict]) -> list[dict]:
+    """A `dualm up` run's generation lines as the study's eval records."""
+    evals, episodes, wall = [], 0, 0.0
+    for g in lines:
+        episodes += g["evaluations"]
+        wall += g["seconds"]
+        if g.get("held_out_mean") is not None:
+            evals.append({"episodes": episodes, "generation": g["generation"], "wall": wall,
+                          "held_mean": g["held_out_mean"], "fall": g["held_out_fell"],
+                          "dist": g["held_out_distance"]})
+    return evals
 
 
 def evals_of(path: Path) -> list[dict]:
-    lines = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    lines = _lines(path)
+    if lines and lines[0].get("kind") == "generation_summary":
+        return _run_evals(lines)
     return [x for x in lines if x.get("type") == "eval"]
+
+
+def label_of(path: Path) -> str:
+    config = next((x for x in _lines(path) if x.get("type") == "config"), {})
+    return config.get("label") or (path.name if path.is_dir() else path.stem)
+
+
+def row(path: Path) -> str:
+    evals = evals_of(path)
+    last = evals[-1] if evals else None
+    return (f"| {label_of(path)} | " + " | ".join(cell(nearest(evals, m)) for m in MARKS)
+            + f" | {cell(last)} |")
 
 
 def plot(paths: list[Path], out: Path) -> None:
@@ -53,8 +82,9 @@ def plot(paths: list[Path], out: Path) -> None:
     for p in paths:
         ev = evals_of(p)
         eps = [e["episodes"] for e in ev]
-        ax.plot(eps, [e["held_mean"] for e in ev], "o-", markersize=3, label=p.stem)
-        ax2.plot(eps, [e["dist"] for e in ev], "o-", markersize=3, label=p.stem)
+        name = label_of(p)
+        ax.plot(eps, [e["held_mean"] for e in ev], "o-", markersize=3, label=name)
+        ax2.plot(eps, [e["dist"] for e in ev], "o-", markersize=3, label=name)
     ax.set_xlabel("training episodes")
     ax.set_ylabel("held-out return of the CMA mean")
     ax2.set_xlabel("training episodes")
@@ -62,24 +92,26 @@ def plot(paths: list[Path], out: Path) -> None:
     for a in (ax, ax2):
         a.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.suptitle("learning study: the CMA mean on held-out terrains (32 full episodes per point)")
+    fig.suptitle("learning study: the CMA mean on held-out terrains (full episodes; 32 per point "
+                 "in study runs, 16 in service runs)")
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
 
 
-def main(argv: list[str]) -> None:
-    out = None
-    if "--plot" in argv:
-        i = argv.index("--plot")
-        out, argv = Path(argv[i + 1]), argv[:i] + argv[i + 2:]
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", type=Path,
+                    help="learning_study.py JSON lines, or dualm up run directories")
+    ap.add_argument("--plot", type=Path, default=None, help="also draw the curves to this PNG")
+    args = ap.parse_args(argv)
     print("| configuration | held-out @1,500 episodes | @6,000 | final |")
     print("|---|---|---|---|")
-    for p in argv:
-        print(row(Path(p)))
-    if out is not None:
-        plot([Path(p) for p in argv], out)
+    for p in args.runs:
+        print(row(p))
+    if args.plot is not None:
+        plot(args.runs, args.plot)
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main()
