@@ -93,15 +93,18 @@ class PrefetchedNormals:
     ``tell``, so :meth:`prefetch` draws as many as the last ask consumed in the background (numpy
     releases the GIL while it fills the array). Requests are served from that buffer first and the
     stream continues from the generator, so every call returns exactly what ``rng.randn`` would
-    have returned: the legacy stream is one sequence whatever the shapes (tested). A pickle
-    stores only the generator's state at the position handed out so far, never the buffer.
+    have returned: the legacy stream is one sequence whatever the shapes (tested).
+
+    It pickles as ``RandomState.randn`` of a generator at the position handed out so far -- what
+    checkpoints held before there was a prefetch -- so the buffer is never stored, checkpoints do
+    not name this class, and :func:`_prefetching` wraps the loaded generator again.
     """
 
     def __init__(self, rng: np.random.RandomState):
         self._rng = rng  # positioned after the buffer
         self._buf = np.empty(0)
         self._used = 0  # values of the buffer handed out
-        self._origin: Any = None  # the generator's state at the buffer's first value
+        self._origin: dict[str, Any] = {}  # the generator's state at the buffer's first value
         self._since = 0  # values handed out since the last prefetch: the next generation's need
         self._pending: Future[None] | None = None
 
@@ -123,35 +126,44 @@ class PrefetchedNormals:
             self._pending = _drawer().submit(self._refill, n)
 
     def _refill(self, n: int) -> None:
-        origin = self._position()
-        rest = self._buf[self._used :]
-        self._buf = np.concatenate([rest, self._rng.randn(n)])
-        self._used, self._origin = 0, origin
+        end, origin = self._rng.get_state(legacy=False), self._position()
+        try:
+            buf = np.concatenate([self._buf[self._used :], self._rng.randn(n)])
+        except Exception:  # (out of memory): nothing drawn ahead, the next call draws itself
+            self._rng.set_state(end)
+            return
+        self._buf, self._used, self._origin = buf, 0, origin
 
-    def _position(self) -> Any:
+    def _position(self) -> dict[str, Any]:
         """The generator's state after the values handed out so far."""
         if self._used == len(self._buf):
-            return self._rng.get_state()
+            return self._rng.get_state(legacy=False)
         if self._used == 0:
             return self._origin
-        rng = np.random.RandomState()
+        rng = np.random.RandomState(0)
         rng.set_state(self._origin)
-        rng.randn(self._used)  # replay: only where a prefetch guessed the need wrong (once a run)
-        return rng.get_state()
+        rng.randn(self._used)  # replay: only where a prefetch guessed the need wrong
+        return rng.get_state(legacy=False)
 
     def _join(self) -> None:
         if self._pending is not None:
-            pending, self._pending = self._pending, None
-            pending.result()
+            self._pending.result()  # (cleared only once done: an interrupted wait waits again)
+            self._pending = None
 
-    def __getstate__(self) -> dict[str, Any]:
+    def __reduce__(self) -> tuple[Any, ...]:
         self._join()
-        return {"state": self._position()}
+        return getattr, (_GeneratorAt(self._rng, self._position()), "randn")
 
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        rng = np.random.RandomState()
-        rng.set_state(state["state"])
-        self.__init__(rng)  # type: ignore[misc]  # a fresh buffer at the stored position
+
+class _GeneratorAt:
+    """Pickles as a ``RandomState`` in ``state`` -- numpy's own constructor and state, as the
+    generator itself pickles -- without making one (a few hundred microseconds at a boundary)."""
+
+    def __init__(self, rng: np.random.RandomState, state: dict[str, Any]):
+        self._reduce = (*rng.__reduce__()[:2], state)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return self._reduce
 
 
 _DRAWER: ThreadPoolExecutor | None = None
@@ -166,12 +178,19 @@ def _drawer() -> ThreadPoolExecutor:
     return _DRAWER
 
 
+def _drain_drawer() -> None:
+    # Before a fork: no draw in flight, so the child inherits finished buffers and a free
+    # generator lock, not a future that its missing thread would never complete.
+    if _DRAWER is not None:
+        _DRAWER.submit(lambda: None).result()
+
+
 def _forget_drawer() -> None:
     global _DRAWER
     _DRAWER = None  # a forked child has the executor but not its thread: it makes its own
 
 
-os.register_at_fork(after_in_child=_forget_drawer)
+os.register_at_fork(before=_drain_drawer, after_in_child=_forget_drawer)
 
 
 def _prefetching(es: cma.CMAEvolutionStrategy) -> PrefetchedNormals:
@@ -227,6 +246,8 @@ class Evolution:
             "popsize": cfg.popsize,
             "randn": PrefetchedNormals(rng),
             "seed": np.nan,  # pycma: no global seeding; sampling goes through ``randn`` above
+            # a bool: an integer k would switch to a full sampler after k iterations, and pycma
+            # makes that one without our ``randn`` (it would draw from numpy's global generator)
             "CMA_diagonal": cfg.cma == "sep",
             "verbose": -9,
             "verb_disp": 0,
@@ -256,8 +277,8 @@ class Evolution:
         because ``torch.from_numpy`` warns on a read-only one)."""
         if self._asked is None:
             self._asked = self._es.ask()
-            self._population = np.asarray(self._asked, dtype=np.float32)
             self._normals.prefetch()  # the next generation's samples, while this one runs
+            self._population = np.asarray(self._asked, dtype=np.float32)
         return self._population
 
     def tell(self, returns: np.ndarray) -> GenerationStats:

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import math
 import os
+import pickle
+import signal
+import threading
 
 import numpy as np
 import pytest
@@ -23,6 +26,7 @@ from dualm.coordinator.evolution import (
     WORST_FITNESS,
     Evolution,
     PrefetchedNormals,
+    _drawer,
     episode_seeds,
     fitness_from_returns,
 )
@@ -137,10 +141,8 @@ def test_without_pycmas_archive_the_search_is_bit_identical(cma_kind, mirrored, 
 
 def test_prefetched_normals_are_the_generators_own_stream():
     """Whatever the shapes asked for, and however well a prefetch guessed the next need, the
-    values are those of ``RandomState.randn`` in stream order; a pickle resumes the stream at the
-    position handed out, not at the end of what was drawn ahead."""
-    import pickle
-
+    values are those of ``RandomState.randn`` in stream order; a pickle is the generator's own
+    ``randn`` at the position handed out, not at the end of what was drawn ahead."""
     ours, plain = PrefetchedNormals(np.random.RandomState(3)), np.random.RandomState(3)
     for shape in [(5, 7), (1, 7), (4, 7), (3,), (1, 7), (6, 7), (2, 7), (9,)]:
         assert np.array_equal(ours(*shape), plain.randn(*shape))
@@ -148,10 +150,64 @@ def test_prefetched_normals_are_the_generators_own_stream():
     ours.prefetch()
     ours(2, 3)  # part of a prefetched buffer handed out
     plain.randn(2, 3)
-    resumed = pickle.loads(pickle.dumps(ours))
+    data = pickle.dumps(ours)
+    assert b"PrefetchedNormals" not in data  # checkpoints look as they did before the prefetch
+    resumed = pickle.loads(data)
     expected = plain.randn(50)
     assert np.array_equal(resumed(50), expected)
     assert np.array_equal(ours(50), expected)  # the pickle left the live sampler as it was
+
+
+def _blocked_drawer():
+    """Hold the drawer thread until the returned event is set (a draw queued behind it is then
+    still pending when the test goes on)."""
+    gate = threading.Event()
+    _drawer().submit(gate.wait, 30)
+    return gate
+
+
+def test_a_pickle_or_a_fork_waits_for_the_draw_in_flight():
+    ours, plain = PrefetchedNormals(np.random.RandomState(4)), np.random.RandomState(4)
+    assert np.array_equal(ours(8, 9), plain.randn(8, 9))
+    gate = _blocked_drawer()
+    ours.prefetch()
+    threading.Timer(0.2, gate.set).start()
+    resumed = pickle.loads(pickle.dumps(ours))  # taken while the draw was queued
+    expected = plain.randn(8, 9)
+    assert np.array_equal(resumed(8, 9), expected) and np.array_equal(ours(8, 9), expected)
+
+    if not hasattr(os, "fork"):
+        return
+    gate = _blocked_drawer()
+    ours.prefetch()
+    threading.Timer(0.2, gate.set).start()
+    expected = plain.randn(8, 9)
+    pid = os.fork()  # the fork hook drains the drawer first
+    if pid == 0:
+        signal.alarm(20)  # a hang in the child ends it, and the test fails
+        os._exit(0 if np.array_equal(ours(8, 9), expected) and np.array_equal(
+            ours(3), plain.randn(3)) else 1)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
+    assert np.array_equal(ours(8, 9), expected)
+
+
+def test_a_failed_draw_ahead_leaves_the_stream_to_the_next_call():
+    class OutOfMemoryOnce(np.random.RandomState):
+        failed = False
+
+        def randn(self, *shape):
+            values = super().randn(*shape)
+            if threading.current_thread() is not threading.main_thread() and not self.failed:
+                self.failed = True  # after the draw: the generator has moved on
+                raise MemoryError("no room for the next generation's normals")
+            return values
+
+    ours, plain = PrefetchedNormals(OutOfMemoryOnce(5)), np.random.RandomState(5)
+    for _ in range(3):
+        assert np.array_equal(ours(6, 11), plain.randn(6, 11))
+        ours.prefetch()
+    assert ours._rng.failed
 
 
 @pytest.mark.parametrize("cma_kind, mirrored", [("sep", False), ("full", False), ("sep", True)])
