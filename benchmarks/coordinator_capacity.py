@@ -201,7 +201,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-real", action="store_true", help="skip the run with real workers")
     ap.add_argument("--worker-args", default="", metavar="ARGS",
                     help='extra flags of the real run\'s workers, e.g. "--prefetch 8"')
+    ap.add_argument("--no-prefetch-normals", action="store_true",
+                    help="draw CMA's normals at ask time, while the workers wait (the coordinator "
+                         "before PrefetchedNormals, for an A/B in one quiet window)")
     args = ap.parse_args(argv)
+    if args.no_prefetch_normals:
+        from dualm.coordinator.evolution import PrefetchedNormals
+
+        PrefetchedNormals.prefetch = lambda self: None  # type: ignore[method-assign]
+        print("CMA normals drawn at ask time (--no-prefetch-normals)")
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         bundle = Path(args.bundle) if args.bundle else work / "untrained-fast.pt"

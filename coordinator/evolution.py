@@ -111,9 +111,11 @@ class PrefetchedNormals:
     def __call__(self, *shape: int) -> np.ndarray:
         self._join()
         n = math.prod(shape)
+        self._since += n
+        if self._used == len(self._buf):  # nothing drawn ahead (a first ask, a resume)
+            return self._rng.randn(*shape)
         head = self._buf[self._used : self._used + n]
         self._used += len(head)
-        self._since += n
         if len(head) == n:
             return head.reshape(shape)  # a view: these values are never handed out again
         return np.concatenate([head, self._rng.randn(n - len(head))]).reshape(shape)
