@@ -19,13 +19,12 @@ import time
 import numpy as np
 
 from dualm.common.config import EvolutionConfig
-from dualm.coordinator.evolution import Evolution
+from dualm.coordinator.evolution import Evolution, set_randn
 
 
 def direct(evo: Evolution, seed: int) -> Evolution:
     """``evo`` with pycma drawing from a fresh generator of ``seed`` itself (no prefetch)."""
-    rng, es = np.random.RandomState(seed), evo._es
-    es.opts["randn"] = es.inputargs["inopts"]["randn"] = es.sm.randn = rng.randn
+    set_randn(evo._es, np.random.RandomState(seed).randn)
     return evo
 
 

@@ -195,13 +195,19 @@ def _forget_drawer() -> None:
 os.register_at_fork(before=_drain_drawer, after_in_child=_forget_drawer)
 
 
+def set_randn(es: cma.CMAEvolutionStrategy, randn: Any) -> None:
+    """Make ``randn`` the strategy's sampler of standard normals, everywhere pycma keeps one: its
+    options, the options it was given and its sampler."""
+    es.opts["randn"] = es.inputargs["inopts"]["randn"] = es.sm.randn = randn
+
+
 def _prefetching(es: cma.CMAEvolutionStrategy) -> PrefetchedNormals:
     """The strategy's ``randn`` as a :class:`PrefetchedNormals`; a checkpoint written before
     there was one holds ``RandomState.randn`` itself, and is rewired at the same position."""
     randn = es.opts["randn"]
     if not isinstance(randn, PrefetchedNormals):
         randn = PrefetchedNormals(randn.__self__)
-        es.opts["randn"] = es.inputargs["inopts"]["randn"] = es.sm.randn = randn
+        set_randn(es, randn)
     return randn
 
 

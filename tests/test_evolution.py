@@ -29,6 +29,7 @@ from dualm.coordinator.evolution import (
     _drawer,
     episode_seeds,
     fitness_from_returns,
+    set_randn,
 )
 
 N = 40
@@ -220,9 +221,7 @@ def test_prefetching_samples_what_pycma_samples_from_its_generator(cma_kind, mir
     cfg = EvolutionConfig(popsize=16, sigma0=0.5, episodes=1, cma=cma_kind, mirrored=mirrored,
                           seed=7)
     ours, direct = Evolution(n, cfg), Evolution(n, cfg)
-    rng = np.random.RandomState(cfg.seed)  # pycma sampling from the generator itself
-    es = direct._es
-    es.opts["randn"] = es.inputargs["inopts"]["randn"] = es.sm.randn = rng.randn
+    set_randn(direct._es, np.random.RandomState(cfg.seed).randn)  # pycma drawing itself
     for g in range(12):
         if g == 6:  # an old checkpoint resumes onto the prefetching sampler
             direct = Evolution.from_state_bytes(direct.state_bytes(), n, cfg)
