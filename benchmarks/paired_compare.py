@@ -7,7 +7,7 @@ bare `--params` run wrote). Both must have scored the same terrain seeds on the 
 class. Held-out returns spread widely from terrain to terrain (std 10 over 64 episodes), so two
 independent 95% intervals of +-2.6 overlap even where one policy is better on most terrains; the
 difference per terrain cancels the terrain's own difficulty. Prints both means, the mean
-difference B - A with its paired 95% interval (Student t), and on how many terrains B scored
+difference B - A with its paired 95% interval, and on how many terrains B scored
 higher.
 """
 
@@ -19,17 +19,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-
-# two-sided 95% Student t quantiles for small samples; the normal 1.96 beyond 120 degrees
-_T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 7: 2.36, 10: 2.23, 15: 2.13, 20: 2.09,
-        30: 2.04, 40: 2.02, 60: 2.00, 120: 1.98}
-
-
-def t95(dof: int) -> float:
-    """The 95% quantile for ``dof`` degrees of freedom (the nearest tabulated one below)."""
-    if dof > 120:
-        return 1.96
-    return _T95[max(k for k in _T95 if k <= dof)]
 
 
 def load(spec: str) -> tuple[dict, dict]:
@@ -49,10 +38,11 @@ def load(spec: str) -> tuple[dict, dict]:
 
 
 def paired(a: list[float], b: list[float]) -> dict[str, float]:
-    """Mean of b - a, its 95% interval half-width, and the share of terrains where b > a."""
+    """Mean of b - a, its 95% interval half-width (the normal interval `dualm evaluate` reports
+    for a single policy), and on how many terrains each scored higher."""
     d = np.asarray(b, np.float64) - np.asarray(a, np.float64)
     n = len(d)
-    half = t95(n - 1) * float(d.std(ddof=1)) / math.sqrt(n) if n > 1 else float("nan")
+    half = 1.96 * float(d.std(ddof=1)) / math.sqrt(n) if n > 1 else float("nan")
     return {"n": n, "diff": float(d.mean()), "ci95": half,
             "b_higher": int((d > 0).sum()), "a_higher": int((d < 0).sum())}
 
