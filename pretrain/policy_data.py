@@ -8,6 +8,7 @@ This command is that iteration's first step (a deviation from the paper, off unl
 
     dualm collect-policy --bundle B --params mean.npy --include data/fast --out data/fast-iter1
     dualm train-models --data data/fast-iter1 --vae runs/pretrain-fast/vae.pt --out B2
+    dualm train-models --data data/fast-iter1 --init B --out B2   (fine-tune; B's own VAE)
     python benchmarks/learning_study.py --bundle B2 --x0 mean.npy ...   (or evolve from zeros)
 
 Episode i runs the candidate ``params + sigma * N(0, I)`` (the search distribution around the

@@ -44,8 +44,9 @@ class TrainModelsJob:
     """Model sizes ([models]) and the budget ([train]); [env] and [vae] must match the VAE's."""
     data: Path
     """Data folder written by `dualm collect`."""
-    vae: Path
-    """Bundle written by `dualm train-vae` (its VAE is used frozen)."""
+    vae: Path | None
+    """Bundle written by `dualm train-vae` (its VAE is used frozen); None with ``init``: the
+    VAE of the ``init`` bundle itself, so a model iteration needs no copy of the VAE stage."""
     out: Path
     """The complete model bundle to write."""
     progress: bool = True
@@ -222,12 +223,16 @@ def measure_policy_inputs(state_model: DualModel, obs_model: DualModel, states: 
     return inputs
 
 
-def load_vae_bundle(path: Path, preset: Preset) -> ModelBundle:
-    vae_bundle = load_bundle(path)
+def check_vae_sections(vae_bundle: ModelBundle, path: Path, preset: Preset) -> None:
     for section in ("env", "vae"):
         if getattr(vae_bundle.preset, section) != getattr(preset, section):
             raise InvalidInput(f"the VAE in {path} was trained with different [{section}] settings "
                              f"than preset {preset.name!r}; run train-vae with the same preset")
+
+
+def load_vae_bundle(path: Path, preset: Preset) -> ModelBundle:
+    vae_bundle = load_bundle(path)
+    check_vae_sections(vae_bundle, path, preset)
     if vae_bundle.provenance.get("stage") not in ("vae", "complete"):
         raise InvalidInput(f"{path} holds no trained VAE (stage {vae_bundle.provenance.get('stage')!r})")
     return vae_bundle
@@ -250,28 +255,42 @@ def split_like_the_vae(ds: EpisodeDataset, vae_provenance: dict, cfg: TrainConfi
     return np.setdiff1d(np.arange(ds.n_episodes), val), val
 
 
-def init_bundle(path: Path, preset: Preset, vae_bundle: ModelBundle) -> ModelBundle:
-    """The complete bundle ``path``, checked to fit the preset and the VAE."""
+def init_bundle(path: Path, preset: Preset, vae_bundle: ModelBundle | None) -> ModelBundle:
+    """The complete bundle ``path``, checked to fit the preset and the VAE (None: its own)."""
     init = load_bundle(path)
     if init.provenance.get("stage") != "complete":
         raise InvalidInput(f"--init {path} is not a complete bundle (no trained dual models)")
     if init.preset.models != preset.models or init.preset.vae != preset.vae:
         raise InvalidInput(f"--init {path} has other [models] or [vae] sizes than preset {preset.name!r}")
-    if init.provenance.get("vae_bundle_sha256") != vae_bundle.sha256:
+    if vae_bundle is not None and init.provenance.get("vae_bundle_sha256") != vae_bundle.sha256:
         raise InvalidInput(f"--init {path} was trained on another VAE's latents than --vae; "
                            "fine-tuning its observation model on these would mix encoders")
     return init
 
 
+def vae_and_init(job: TrainModelsJob) -> tuple[ModelBundle, str, ModelBundle | None]:
+    """(bundle holding the frozen VAE, that VAE stage's sha256, the ``--init`` bundle or None).
+    Without ``--vae`` a fine-tune takes the init bundle's own VAE, and the new bundle names the
+    VAE stage the init bundle names, so its lineage stays one VAE."""
+    if job.vae is None:
+        if job.init is None:
+            raise InvalidInput("train-models needs --vae (a train-vae bundle) or --init")
+        init = init_bundle(job.init, job.preset, None)
+        check_vae_sections(init, job.init, job.preset)
+        return init, str(init.provenance.get("vae_bundle_sha256", init.sha256)), init
+    vae_bundle = load_vae_bundle(job.vae, job.preset)
+    init = None if job.init is None else init_bundle(job.init, job.preset, vae_bundle)
+    return vae_bundle, vae_bundle.sha256, init
+
+
 def main(job: TrainModelsJob) -> dict:
     """Train both dual models, write the complete bundle; returns its provenance."""
     cfg = job.preset.train
-    vae_bundle = load_vae_bundle(job.vae, job.preset)
+    vae_bundle, vae_sha256, init = vae_and_init(job)
     ds = open_dataset(job.data)
     check_dataset(ds, job.preset)
     train_eps, val_eps = split_like_the_vae(ds, vae_bundle.provenance, cfg)
     torch.manual_seed(cfg.seed)
-    init = None if job.init is None else init_bundle(job.init, job.preset, vae_bundle)
     if init is None:
         _, state_model, obs_model, _ = build_networks(job.preset)  # the fresh VAE is not used
     else:  # a loaded bundle is frozen for inference; training needs its gradients back
@@ -292,7 +311,7 @@ def main(job: TrainModelsJob) -> dict:
     inputs = measure_policy_inputs(state_model, obs_model, ds.states, z, ds, train_eps) \
         if init is None else init.policy_inputs
     provenance = dict(vae_bundle.provenance)
-    provenance.update(stage="complete", trained=True, created=now_utc(), vae_bundle_sha256=vae_bundle.sha256)
+    provenance.update(stage="complete", trained=True, created=now_utc(), vae_bundle_sha256=vae_sha256)
     if init is not None:
         provenance["models_fine_tuned_from"] = init.sha256
     for name, r in records.items():
@@ -307,7 +326,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
     p.add_argument("--data", type=Path, default=None, help="data folder (default data/<preset>)")
     p.add_argument("--vae", type=Path, default=None,
-                   help="bundle from train-vae (default runs/pretrain-<preset>/vae.pt)")
+                   help="bundle from train-vae (default runs/pretrain-<preset>/vae.pt; with "
+                        "--init, the init bundle's own VAE)")
     p.add_argument("--out", type=Path, default=None,
                    help="bundle to write (default runs/pretrain-<preset>/bundle.pt)")
     p.add_argument("--epochs", type=int, default=None, help="override train.model_epochs")
@@ -324,7 +344,8 @@ def run(args: argparse.Namespace) -> int:
                       seed=args.seed)
     data, run_dir = default_paths(preset)
     out = args.out or run_dir / "bundle.pt"
-    main(TrainModelsJob(preset, args.data or data, args.vae or run_dir / "vae.pt", out,
+    vae = args.vae or (None if args.init else run_dir / "vae.pt")
+    main(TrainModelsJob(preset, args.data or data, vae, out,
                         progress=not args.no_progress, device=resolve_device(args.device),
                         init=args.init))
     print(f"model bundle: {out}")

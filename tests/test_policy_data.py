@@ -194,6 +194,29 @@ def test_train_models_init_fine_tunes_and_keeps_the_input_scaling(made, tiny_bun
                                                       init=vae))
 
 
+def test_train_models_init_without_vae_uses_the_init_bundles_own_vae(made, tiny_bundle_path, tmp_path):
+    """A model iteration on a committed bundle (no VAE stage on disk) trains the same models as
+    one given the VAE stage, and the new bundle still names that VAE stage."""
+    job, _ = made
+    base = load_bundle(tiny_bundle_path)
+    vae = _staged(tmp_path / "vae.pt", base, "vae")
+    vae_sha = load_bundle(vae).sha256
+    init = _staged(tmp_path / "init.pt", base, "complete", vae_bundle_sha256=vae_sha)
+    preset = tiny_preset()
+    preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, model_epochs=1))
+    given, own = tmp_path / "given.pt", tmp_path / "own.pt"
+    for vae_path, out in ((vae, given), (None, own)):
+        train_models.main(train_models.TrainModelsJob(preset, job.out, vae_path, out,
+                                                      progress=False, init=init))
+    a, b = load_bundle(given), load_bundle(own)
+    assert b.provenance["vae_bundle_sha256"] == vae_sha == a.provenance["vae_bundle_sha256"]
+    for name in ("vae", "state_model", "obs_model"):
+        sa, sb = getattr(a, name).state_dict(), getattr(b, name).state_dict()
+        assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    with pytest.raises(InvalidInput, match="--vae .* or --init"):
+        train_models.main(train_models.TrainModelsJob(preset, job.out, None, own, progress=False))
+
+
 def test_cli_missing_params_is_one_line_exit_2(made, tmp_path):
     from test_bundle import dualm
 
