@@ -236,6 +236,11 @@ class EvolutionConfig:
     flat_starts_until: int = 0
     """Training episodes after which flat starts stop (0: they never stop): learn a gait on
     grass first, then the obstacles."""
+    pit_starts: float = 0.0
+    """Share of training episodes on the same seed's course with every obstacle a pit (needs
+    pits in the env's terrain): the walkers fall mostly at pits, and a pit course meets them
+    three times as often as one whose obstacles are drawn from three kinds (a deviation;
+    held-out episodes keep the env's own terrain)."""
     train_fall_penalty: float = -10.0
     """The fall reward CMA-ES ranks with; evaluation always uses the paper's -10."""
     train_stall_penalty: float = 0.0
@@ -254,10 +259,10 @@ class EvolutionConfig:
             raise ConfigError(f"evolution.cma must be 'full' or 'sep', got {self.cma!r}")
         if self.init_scale not in ("uniform", "fan_in"):
             raise ConfigError(f"evolution.init_scale must be 'uniform' or 'fan_in', got {self.init_scale!r}")
-        if not (self.obstacle_starts >= 0.0 and self.flat_starts >= 0.0
-                and self.obstacle_starts + self.flat_starts <= 1.0):
-            raise ConfigError("evolution.obstacle_starts and flat_starts must be >= 0 and sum to "
-                              f"at most 1, got {self.obstacle_starts} and {self.flat_starts}")
+        shares = (self.obstacle_starts, self.flat_starts, self.pit_starts)
+        if not (min(shares) >= 0.0 and sum(shares) <= 1.0):
+            raise ConfigError("evolution.obstacle_starts, flat_starts and pit_starts must be >= 0 "
+                              f"and sum to at most 1, got {', '.join(map(str, shares))}")
         if self.flat_starts_until < 0:
             raise ConfigError(f"evolution.flat_starts_until must be >= 0, got {self.flat_starts_until}")
         if self.held_out_every < 0 or self.held_out_episodes < 1:

@@ -194,10 +194,15 @@ class _CourseWalker(bw.BipedalWalker):
         self.course_ends: list[float] = []
         self._key: tuple | None = None
         self._cached: _Course | None = None
+        self._drawn_from = obstacles
+        """The obstacles this episode's course draws from (``obstacles``, or ``only``'s)."""
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None, flat: bool = False):
-        """``flat``: this course has no obstacles (grass only), whatever ``obstacles`` says."""
+    def reset(self, *, seed: int | None = None, options: dict | None = None, flat: bool = False,
+              only: tuple[str, ...] | None = None):
+        """``flat``: this course has no obstacles (grass only), whatever ``obstacles`` says;
+        ``only``: its obstacles are drawn from these kinds instead (the seed's own spacing)."""
         self.hardcore = self.with_obstacles and not flat
+        self._drawn_from = only or self.obstacles
         # A fresh Box2D world per episode: a reused world keeps broad-phase state from the bodies
         # of earlier episodes, so the same seed would not replay bit for bit on a reused env.
         self._destroy()
@@ -205,7 +210,7 @@ class _CourseWalker(bw.BipedalWalker):
         # The paper replaces the lidar with the camera image, so gymnasium's ten lidar ray casts
         # per step are skipped (a quarter of its step time); those values are not observed.
         self.world.RayCast = _no_ray_cast
-        self._key = None if seed is None else (self.obstacles, self.hardcore, int(seed))
+        self._key = None if seed is None else (self._drawn_from, self.hardcore, int(seed))
         self._cached = _COURSES.get(self._key) if self._key is not None else None
         return super().reset(seed=seed, options=options)
 
@@ -256,7 +261,7 @@ class _CourseWalker(bw.BipedalWalker):
             self._rebuild(self._cached)
             return
         real = self.np_random
-        steer = _CourseRandom(real, self.obstacles, self)
+        steer = _CourseRandom(real, self._drawn_from, self)
         self._np_random = steer  # type: ignore[assignment]  # duck-types the two draws it steers
         try:
             super()._generate_terrain(hardcore)
@@ -353,7 +358,8 @@ class DualMWalker(gym.Env):
     (used for data collection coverage); ``reset(options={"start": "obstacle"})`` starts it on
     the grass just before an obstacle of the course, both drawn from the episode seed;
     ``reset(options={"start": "flat"})`` starts it on the pad of an obstacle-free (grass only)
-    course.
+    course, ``reset(options={"start": "pits"})`` on the pad of the seed's course with every
+    obstacle a pit.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": bw.FPS}
@@ -406,15 +412,19 @@ class DualMWalker(gym.Env):
         # episode seed, so the same seed gives the same course and the same first image.
         walker_seed = self._walker_seed(seed)
         options = options or {}
-        flat = options.get("start") == "flat"
-        full, _ = self.walker.reset(seed=walker_seed, flat=flat)
+        start = options.get("start")
+        flat = start == "flat"
+        if start == "pits" and "pit" not in self.walker.obstacles:
+            raise ValueError(f"a 'pits' start needs pits in the terrain, which is {self.config.terrain}")
+        only = ("pit",) if start == "pits" else None
+        full, _ = self.walker.reset(seed=walker_seed, flat=flat, only=only)
         start_x = self._start_x(options)
         if start_x is not None:
             full = self._move_to(start_x)
         self._x = self.hull_x
         self._steps = 0
         self._sprite = _WalkerSprite(self.walker)
-        key = (self.config, walker_seed, flat)
+        key = (self.config, walker_seed, flat, only)
         self._grey_strip = _STRIPS.get(key)
         if self._grey_strip is None:
             self._grey_strip = self._draw_terrain(self._grey_cam, grey=True)
@@ -484,7 +494,7 @@ class DualMWalker(gym.Env):
         if "start_x" in options:
             return float(options["start_x"])
         start = options.get("start", "pad")
-        if start in ("pad", "flat"):
+        if start in ("pad", "flat", "pits"):
             return None
         if start != "obstacle":
             raise ValueError(f"reset option 'start' must be one of {START_KINDS}, got {start!r}")

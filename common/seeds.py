@@ -26,9 +26,10 @@ HELD_OUT_ENTROPY = 0x4845_4C44  # "HELD": the held-out stream's root
 VALIDATION_ENTROPY = 0x5641_4C49  # "VALI"
 TEST_RESERVE = 4096
 """The first this-many held-out seeds are test seeds; validation seeds never equal one."""
-START_KINDS = ("pad", "obstacle", "flat")
+START_KINDS = ("pad", "obstacle", "flat", "pits")
 """Where a training episode starts: the course's start pad, the grass just before one of its
-obstacles, or the pad of the same seed's obstacle-free course (``DualMWalker.reset``)."""
+obstacles, the pad of the same seed's obstacle-free course, or the pad of the same seed's
+course with every obstacle a pit (``DualMWalker.reset``)."""
 
 
 def _draw(entropy: int, key: tuple[int, ...]) -> int:
@@ -63,21 +64,28 @@ def is_held_out(seed: int) -> bool:
 
 
 def episode_starts(generation: int, episodes: int, obstacle_fraction: float,
-                   flat_fraction: float = 0.0) -> list[str]:
+                   flat_fraction: float = 0.0, pit_fraction: float = 0.0) -> list[str]:
     """Start kind of each training episode of ``generation`` (see ``START_KINDS``).
 
     Episode k of the run (k = generation * episodes + i) gets u_k = frac(k / golden ratio), a
-    low-discrepancy sequence: ``obstacle`` when u_k < obstacle_fraction, ``flat`` when it is
-    below obstacle_fraction + flat_fraction, else ``pad``. Any stretch of the run hits the
-    shares within a few episodes, and the choice depends only on (generation, i).
+    low-discrepancy sequence, cut into consecutive shares: ``obstacle`` below obstacle_fraction,
+    then ``flat`` for the next flat_fraction, ``pits`` for the next pit_fraction, else ``pad``.
+    Any stretch of the run hits the shares within a few episodes, and the choice depends only
+    on (generation, i).
     """
-    if obstacle_fraction < 0 or flat_fraction < 0 or obstacle_fraction + flat_fraction > 1:
+    shares = (("obstacle", obstacle_fraction), ("flat", flat_fraction), ("pits", pit_fraction))
+    if min(f for _, f in shares) < 0 or sum(f for _, f in shares) > 1:
         raise ValueError("start fractions must be >= 0 and sum to at most 1")
     kinds = []
     for k in range(generation * episodes, (generation + 1) * episodes):
         u = (k * _INV_GOLDEN) % 1.0
-        kinds.append("obstacle" if u < obstacle_fraction
-                     else "flat" if u < obstacle_fraction + flat_fraction else "pad")
+        kind, edge = "pad", 0.0
+        for name, share in shares:
+            edge += share
+            if u < edge:
+                kind = name
+                break
+        kinds.append(kind)
     return kinds
 
 

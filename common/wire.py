@@ -71,7 +71,7 @@ SIZE_LIMITS = {
 }
 """Largest encoded payload accepted per message kind (bytes), checked before unpacking."""
 
-START_CODES = ("pad", "obstacle", "flat")
+START_CODES = ("pad", "obstacle", "flat", "pits")
 """A task's start kind travels as its index here."""
 
 TaskKey = tuple[int, int, int]

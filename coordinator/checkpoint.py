@@ -71,6 +71,7 @@ class RunIdentity:
     obstacle_starts: float = 0.0
     flat_starts: float = 0.0
     flat_starts_until: int = 0
+    pit_starts: float = 0.0
     train_fall_penalty: float = -10.0
     train_stall_penalty: float = 0.0
     held_out_every: int = 0

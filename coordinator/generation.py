@@ -54,7 +54,7 @@ class Generation:
         flat = cfg.flat_starts
         if cfg.flat_starts_until and index * cfg.popsize * cfg.episodes >= cfg.flat_starts_until:
             flat = 0.0  # the gait curriculum is over: the course's own terrain from here on
-        self.starts = episode_starts(index, cfg.episodes, cfg.obstacle_starts, flat)
+        self.starts = episode_starts(index, cfg.episodes, cfg.obstacle_starts, flat, cfg.pit_starts)
         every = cfg.held_out_every
         # The run's learning curve: validation terrains (held out from training and from the
         # test terrains `dualm evaluate` reports on, common/seeds.py).

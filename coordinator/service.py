@@ -34,7 +34,7 @@ import numpy as np
 import zenoh
 
 from dualm.common.cli import on_stop_signals
-from dualm.common.config import EvolutionConfig, PolicyConfig
+from dualm.common.config import ConfigError, EvolutionConfig, PolicyConfig
 from dualm.common.errors import InvalidInput, MissingFile, StorageError
 from dualm.common.events import Event, Results, Stop, TaskQuery, WorkerLiveliness
 from dualm.common.run_dir import RunDir, file_sha256
@@ -590,7 +590,7 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         early_stop_steps=cfg.early_stop_steps, policy_standardise=cfg.policy.standardise_inputs,
         init_scale=ev.init_scale, obstacle_starts=float(ev.obstacle_starts),
         flat_starts=float(ev.flat_starts), flat_starts_until=ev.flat_starts_until,
-        train_fall_penalty=float(ev.train_fall_penalty),
+        pit_starts=float(ev.pit_starts), train_fall_penalty=float(ev.train_fall_penalty),
         train_stall_penalty=float(ev.train_stall_penalty), held_out_every=ev.held_out_every,
         held_out_episodes=ev.held_out_episodes, mirrored=ev.mirrored,
         x0_sha256="" if cfg.x0 is None else file_sha256(cfg.x0),
@@ -685,6 +685,9 @@ def _main_locked(cfg: CoordinatorConfig, session: zenoh.Session | None, on_ready
             f"{run_dir} already has checkpoints: pass --resume to continue it, or choose another --run"
         )
     data, sha, bundle = load_bundle_bytes(cfg.bundle)
+    if cfg.evolution.pit_starts and "pit" not in bundle.preset.env.terrain:
+        raise ConfigError(f"--pit-starts {cfg.evolution.pit_starts}: the bundle's terrain "
+                          f"{list(bundle.preset.env.terrain)} has no pits")
     n_params = policy_param_count(cfg.policy, bundle)
     stds = fan_in_scales(policy_shape(cfg.policy, bundle.preset)) \
         if cfg.evolution.init_scale == "fan_in" else None

@@ -272,3 +272,24 @@ def test_flat_start_is_the_same_seed_without_obstacles():
     assert np.array_equal(obs["image"], again["image"])
     env.reset(seed=9)
     assert env.obstacles  # the next ordinary reset has its obstacles back
+
+
+def test_pits_start_is_the_same_seed_with_every_obstacle_a_pit():
+    env = DualMWalker(image_shape=(64, 160))
+    env.reset(seed=9)
+    own = env.obstacles
+    obs, _ = env.reset(seed=9, options={"start": "pits"})
+    pits = env.obstacles
+    assert {o.kind for o in pits} == {"pit"} and len(pits) >= 5
+    assert {o.kind for o in own} != {"pit"}  # the seed's own course has other obstacles
+    again, _ = env.reset(seed=9, options={"start": "pits"})
+    assert np.array_equal(obs["image"], again["image"]) and env.obstacles == pits
+    env.reset(seed=9)
+    assert env.obstacles == own  # an ordinary reset is the seed's own course again
+    # the same courses as an env whose terrain has no other obstacle
+    only = DualMWalker(image_shape=(64, 160), terrain=("grass", "pit"))
+    only.reset(seed=9)
+    assert only.obstacles == pits
+    with pytest.raises(ValueError, match="needs pits"):
+        DualMWalker(image_shape=(64, 160), terrain=("grass", "stairs_up")).reset(
+            seed=0, options={"start": "pits"})

@@ -110,3 +110,12 @@ def test_flat_starts_stop_after_their_episode_budget():
     early = [k for g in range(20) for k in generation(g, cfg).starts]
     late = [k for g in range(20, 40) for k in generation(g, cfg).starts]
     assert 15 <= early.count("flat") <= 25 and late.count("flat") == 0
+
+
+def test_pit_starts_reach_the_tasks():
+    cfg = EvolutionConfig(popsize=4, episodes=4, pit_starts=0.5)
+    gens = [generation(g, cfg) for g in range(10)]
+    starts = [k for g in gens for k in g.starts]
+    assert 16 <= starts.count("pits") <= 24 and set(starts) == {"pad", "pits"}
+    tasks = [gens[0].task(key) for key in gens[0].task_keys()]
+    assert [t.start for t in tasks[:4]] == gens[0].starts  # every candidate, the same starts

@@ -3,6 +3,8 @@ spread of obstacle starts."""
 
 from __future__ import annotations
 
+import pytest
+
 from dualm.common.seeds import (
     HELD_OUT_BIT,
     TEST_RESERVE,
@@ -41,6 +43,18 @@ def test_start_kinds_hit_their_shares_evenly():
         window = starts[:20]  # any short stretch is close to the shares too
         assert abs(window.count("obstacle") - obstacle * 20) <= 2
     assert episode_starts(4, 2, 0.5, 0.2) == episode_starts(4, 2, 0.5, 0.2)
+
+
+def test_pit_starts_take_their_share_and_leave_the_others_as_they_were():
+    for obstacle, flat, pits in ((0.0, 0.0, 0.5), (0.3, 0.2, 0.25), (0.0, 0.0, 1.0)):
+        starts = [k for g in range(100) for k in episode_starts(g, 4, obstacle, flat, pits)]
+        for kind, share in (("obstacle", obstacle), ("flat", flat), ("pits", pits)):
+            assert abs(starts.count(kind) - share * len(starts)) <= 3, (kind, share)
+    # a run without pit starts draws exactly the starts it drew before they existed
+    assert [episode_starts(g, 4, 0.3, 0.2, 0.0) for g in range(50)] == \
+        [episode_starts(g, 4, 0.3, 0.2) for g in range(50)]
+    with pytest.raises(ValueError, match="sum to at most 1"):
+        episode_starts(0, 2, 0.5, 0.3, 0.3)
 
 
 def test_validation_seeds_are_held_out_but_never_test_seeds():

@@ -24,7 +24,8 @@ import pytest
 import torch
 
 from dualm.common import wire
-from dualm.common.config import EvolutionConfig
+from dualm.common.bundle import load_bundle, save_bundle
+from dualm.common.config import ConfigError, EvolutionConfig
 from dualm.common.errors import InvalidInput
 from dualm.common.numerics import cpu_vendor, numerics_class
 from dualm.common.zenoh_config import ZenohConfig, free_port, loopback_endpoint, open_session
@@ -287,6 +288,17 @@ def test_x0_starts_the_run_from_a_given_policy_and_is_part_of_its_identity(
     np.save(tmp_path / "short.npy", x0[:5])
     with pytest.raises(InvalidInput, match="--x0"):
         CoordinatorThread(replace(cfg, run="warm2", x0=str(tmp_path / "short.npy"))).result()
+
+
+def test_pit_starts_need_pits_in_the_bundles_terrain(tiny_bundle_path, tmp_path):
+    b = load_bundle(tiny_bundle_path)
+    env = replace(b.preset.env, terrain=("grass", "stairs_up"))
+    pitless = tmp_path / "pitless.pt"
+    save_bundle(replace(b.preset, env=env), b.networks, b.provenance, pitless)
+    cfg = coord_cfg(pitless, "pits", tmp_path, loopback_endpoint(free_port()), generations=1)
+    with pytest.raises(ConfigError, match="--pit-starts 0.5: the bundle's terrain .* has no pits"):
+        CoordinatorThread(replace(cfg, evolution=replace(cfg.evolution, pit_starts=0.5))).result()
+    assert not (tmp_path / "pits" / "checkpoints").exists()  # refused before anything is written
 
 
 def test_one_worker_gives_the_same_final_mean(tiny_bundle_path, tmp_path, procs, reference_means):

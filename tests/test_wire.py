@@ -39,7 +39,8 @@ def task_batch(n: int = 5, params=None) -> TaskBatch:
     rng = np.random.default_rng(0)
     p = [rng.normal(size=n).astype(np.float32) for _ in range(2)] if params is None else params
     tasks = (Task(4, 0, 0, 11, p[0], token=5), Task(4, 0, 1, 12, p[0], "obstacle", token=6),
-             Task(4, 1, 0, 11, p[1], full=True, token=wire.MAX_TOKEN))
+             Task(4, 1, 0, 11, p[1], full=True, token=wire.MAX_TOKEN),
+             Task(4, 1, 1, 12, p[1], "pits", token=7))
     return TaskBatch(run="r1", generation=4, n_params=n, tasks=tasks, cancel=((3, 2, 1),),
                      coordinator_id="c1")
 
@@ -67,7 +68,7 @@ def test_task_batch_round_trip_sends_each_candidate_once():
     batch = task_batch()
     data = encode(batch)
     raw = msgpack.unpackb(data)
-    assert len(raw["params"]) == 2 and len(raw["tasks"]) == 3
+    assert len(raw["params"]) == 2 and len(raw["tasks"]) == 4
     assert all(len(p[2]) == 4 * 5 for p in raw["params"])  # raw float32 bytes
     back = decode(data, "task_batch", "r1")
     assert back.tasks == batch.tasks  # keys, seeds, starts and full flags (params compared below)
