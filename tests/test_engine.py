@@ -86,6 +86,22 @@ def test_all_slots_convolved_in_one_call_give_the_blocks_bits(bundle):
         [r.episode_return for r in per_block.run(tasks)]
 
 
+def test_large_images_are_convolved_block_by_block():
+    """One call over every slot's image only while they are small together (AT_ONCE_PIXELS):
+    32 `fast` images are, 16 `paper` ones (250x600) are not."""
+    from dualm.common.bundle import build_untrained_bundle
+    from dualm.common.config import load_preset
+    from dualm.worker.engine import AT_ONCE_PIXELS
+
+    paper = build_untrained_bundle(load_preset("paper"), seed=0)
+    assert 16 * 250 * 600 > AT_ONCE_PIXELS >= 32 * 64 * 160
+    assert not RolloutEngine(paper, slots=16)._convs_at_once
+    fast = build_untrained_bundle(load_preset("fast"), seed=0)
+    engine = RolloutEngine(fast, slots=32)
+    if engine._gather and fast.vae.convs_batch_invariant((64, 160), 32):  # the backend allows it
+        assert engine._convs_at_once
+
+
 def test_evaluate_is_independent_of_slot_count_and_order(bundle):
     params = candidates(bundle, 5, seed=2)
     seeds = [11, 12]

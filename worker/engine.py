@@ -38,6 +38,11 @@ from dualm.common.wire import Result, TaskKey
 
 KERNEL_BATCH = 8
 """Rows of every network call. Part of the numerics: changing it changes returns (not determinism)."""
+AT_ONCE_PIXELS = 1 << 19
+"""Most pixels (all slots' images together) that the convolutions take in one call; above it
+they run block by block. One call over 32 `fast` images (328k pixels) is 1.1-1.2x faster than
+four; at 250x600 one call over 32 images is 0.89x (its feature maps outgrow the caches), so a
+`paper` engine convolves per block. Speed only: the convolutions give the same bits either way."""
 PROGRESS_EPS = 0.01
 """Forward progress (world units, 1 cm) that counts as progress for the early-stop rule; the SB3
 baselines' training episodes end by the same rule (``experiments/sb3_baselines.StallStop``)."""
@@ -156,9 +161,10 @@ class RolloutEngine:
         self._gather = bundle.vae.convs_batch_invariant(env_cfg.image_shape, KERNEL_BATCH)
         # Where the convolutions give every image the same bits at any batch size up to the slot
         # count, all live images of a step go through them in one call (a quarter less time per
-        # image at 32 than at 8); the head, policy and LSTMs keep their fixed blocks.
-        self._convs_at_once = slots > KERNEL_BATCH and self._gather and \
-            bundle.vae.convs_batch_invariant(env_cfg.image_shape, slots)
+        # image at 32 than at 8, for small images); the head, policy and LSTMs keep their fixed
+        # blocks.
+        self._convs_at_once = slots > KERNEL_BATCH and slots * h * w <= AT_ONCE_PIXELS \
+            and self._gather and bundle.vae.convs_batch_invariant(env_cfg.image_shape, slots)
 
     # --------------------------------------------------------------------------------- queries
     @property
