@@ -68,7 +68,6 @@ class VAE(nn.Module):
         self.kl_weight = cfg.kl_weight
         self._nhwc = False
         self._invariant: dict[tuple, bool] = {}  # convs_batch_invariant, per shape and layout
-        self._buffers_in: dict[tuple, Tensor] = {}  # _input_buffer's, per image size
         stages = cfg.encoder
         sizes = stage_sizes(self.image_shape, stages)
         channels = [c for c, _, _ in stages]
@@ -101,7 +100,7 @@ class VAE(nn.Module):
         # Scaled in place: one float image batch fewer to allocate and fault in (250x600 x 8
         # images: 4.8 MB; the encoder 7% faster at `paper`, the same bits). With one channel,
         # NCHW and NHWC are the same memory: the convolutions see channels-last input either way.
-        x = self._input_buffer(images_uint8)
+        x = images_uint8.unsqueeze(1).to(self.enc_head.weight.dtype, copy=True)  # ours to scale
         x.mul_(1.0 / 255.0)
         direct = (self._nhwc and _ONEDNN and torch.backends.mkldnn.enabled and x.is_cpu
                   and x.dtype == torch.float32 and not torch.is_grad_enabled())
@@ -111,30 +110,6 @@ class VAE(nn.Module):
             # 64x160 the allocations cost a quarter of the encoder's time)
             x = F.relu(y, inplace=True)
         return x.flatten(1)
-
-    def _input_buffer(self, images_uint8: Tensor) -> Tensor:
-        """[B, H, W] uint8 -> [B, 1, H, W] float copy of the values, not yet scaled.
-
-        Without autograd (rollouts) the copy goes into a buffer kept across calls: a fresh 4.8 MB
-        image batch per step (`paper`, 8 images) is a fresh mapping from the allocator that the
-        kernel must fault in and zero on every call. The buffer is only the convolutions'
-        input, never returned; with autograd on, the first convolution keeps its input for
-        the backward pass, so training gets a fresh tensor every call. Not thread-safe (nor is
-        the engine that calls it)."""
-        dtype = self.enc_head.weight.dtype
-        images = images_uint8.unsqueeze(1)
-        if torch.is_grad_enabled():
-            return images.to(dtype, copy=True)
-        # One buffer per image size, as many rows as the largest batch yet (a smaller batch gets
-        # its first rows: the same start address, contiguous). An inference-mode tensor cannot
-        # be written outside inference mode: one buffer per mode.
-        n = images.shape[0]
-        key = (tuple(images.shape[1:]), dtype, images.device, torch.is_inference_mode_enabled())
-        buffer = self._buffers_in.get(key)
-        if buffer is None or buffer.shape[0] < n:
-            buffer = self._buffers_in[key] = torch.empty(images.shape, dtype=dtype,
-                                                         device=images.device)
-        return buffer[:n].copy_(images)
 
     def encode(self, images_uint8: Tensor) -> tuple[Tensor, Tensor]:
         """[B, H, W] uint8 -> (mu [B, N_z], log sigma^2 [B, N_z])."""

@@ -72,37 +72,6 @@ def test_the_rollout_encoder_gives_one_image_the_bits_of_a_block(name):
             y = torch.relu(conv(y))
 
 
-
-
-def test_the_reused_input_buffer_changes_no_result():
-    """Rollouts convert each batch into one kept buffer (its first rows for a smaller batch): the
-    features are those of a fresh conversion, a later call does not change an earlier result,
-    and training (autograd on) still gets a fresh input that its backward pass can keep."""
-    torch.manual_seed(0)
-    vae = VAE((64, 160), VAEConfig()).eval().channels_last()
-    g = torch.Generator().manual_seed(1)
-    batches = [torch.randint(0, 256, (n, 64, 160), dtype=torch.uint8, generator=g) for n in (8, 3, 8, 1)]
-    with torch.no_grad():  # fresh conversion, the reference
-        fresh = [vae.enc_head(fresh_features(vae, b)) for b in batches]
-    with torch.inference_mode():
-        kept = [vae.encode(b)[0].clone() for b in batches]
-        first = vae.conv_features(batches[0])
-        vae.conv_features(batches[1])
-        assert torch.equal(first, vae.conv_features(batches[0]))
-    for f, k in zip(fresh, kept, strict=True):
-        assert torch.equal(f.chunk(2, dim=1)[0], k)
-    assert len(vae._buffers_in) == 1  # one image size, one mode: one buffer of 8 rows
-    mu, _ = vae.encode(batches[0])
-    mu.sum().backward()  # the first convolution kept its own input
-    assert vae.enc[0].weight.grad is not None
-
-
-def fresh_features(vae: VAE, images: torch.Tensor) -> torch.Tensor:
-    """The encoder's convolutions on a freshly converted batch (no kept buffer)."""
-    x = images.unsqueeze(1).to(torch.float32).mul(1.0 / 255.0)
-    for conv in vae.enc:
-        x = torch.relu(vae_module._onednn_conv(conv, x))
-    return x.flatten(1)
 def synthetic_frames(n: int, shape=(64, 160), seed: int = 0) -> torch.Tensor:
     """Sky over ground at a random height with a white box: the walker's images, simplified."""
     rng = np.random.default_rng(seed)
