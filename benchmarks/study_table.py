@@ -16,6 +16,8 @@ import argparse
 import json
 from pathlib import Path
 
+from dualm.coordinator.plot import save_plot
+
 MARKS = (1500, 6000)
 
 
@@ -95,7 +97,7 @@ def plot(paths: list[Path], out: Path) -> None:
     fig.suptitle("learning study: the CMA mean on held-out terrains (full episodes; 32 per point "
                  "in study runs, 16 in service runs)")
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
+    save_plot(fig, out)
     plt.close(fig)
 
 

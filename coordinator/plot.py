@@ -9,12 +9,29 @@ return (+- 95% CI) against training episodes, with wall-clock minutes on the top
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 from dualm.common.errors import InvalidInput, MissingFile
+
+PLOT_COLOURS = 64
+"""Palette size of a saved plot: line plots need few colours, and a 64-colour PNG is a third of
+matplotlib's RGBA one (runs' curves are committed results)."""
+
+
+def save_plot(fig, out: str | Path, dpi: int = 110) -> None:
+    """``fig`` as a palette PNG at ``out`` (what every curve plot of the project is saved with)."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=dpi, format="png")
+    buf.seek(0)
+    with Image.open(buf) as im:
+        im.convert("RGB").quantize(PLOT_COLOURS, method=Image.Quantize.MEDIANCUT).save(
+            out, format="PNG", optimize=True)
 
 
 @dataclass(frozen=True)
@@ -89,7 +106,7 @@ def main(cfg: PlotConfig) -> Path:
     fig.tight_layout()
     out = cfg.out_path
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    save_plot(fig, out)
     plt.close(fig)
     return out
 

@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 from dualm.common.errors import InvalidInput, MissingFile
 from dualm.common.seeds import held_out_seeds
+from dualm.coordinator.plot import save_plot
 
 METHODS = ("dualm", "so", "ppo", "td3")
 PAPER = {"ppo": (-4, -3), "td3": (-3, -3), "so": (35, 39), "dualm": (25, 48)}
@@ -319,7 +320,7 @@ def plot(runs: list[dict], path: Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_plot(fig, path)
     plt.close(fig)
     return path
 

@@ -594,6 +594,10 @@ def test_cli_up_runs_and_resume_refuses_other_settings_then_plot(tiny_bundle_pat
     assert [r["generation"] for r in history(tmp_path / "upr")] == [0, 1, 2]
     plot = cli("plot", str(tmp_path / "upr"))
     assert plot.returncode == 0 and (tmp_path / "upr" / "evolution.png").stat().st_size > 1000
+    from PIL import Image
+
+    with Image.open(tmp_path / "upr" / "evolution.png") as im:  # a palette PNG, a third the size
+        assert im.mode == "P" and len(im.getcolors()) <= 64
 
 
 def test_cli_router_stops_on_sigterm(tmp_path, procs):
