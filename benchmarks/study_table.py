@@ -16,7 +16,8 @@ import argparse
 import json
 from pathlib import Path
 
-from dualm.coordinator.plot import save_plot
+from dualm.common.errors import UserError
+from dualm.coordinator.plot import read_history, save_plot
 
 MARKS = (1500, 6000)
 
@@ -34,8 +35,11 @@ def cell(e: dict | None) -> str:
 
 
 def _lines(path: Path) -> list[dict]:
-    if path.is_dir():
-        path = path / "generations.jsonl"
+    if path.is_dir():  # a run directory, or a committed run folder with its history gzipped
+        try:
+            return read_history(path)
+        except UserError as e:
+            raise SystemExit(f"study_table: {e}") from None
     try:
         return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
     except (OSError, json.JSONDecodeError) as e:

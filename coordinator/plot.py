@@ -9,6 +9,7 @@ return (+- 95% CI) against training episodes, with wall-clock minutes on the top
 from __future__ import annotations
 
 import argparse
+import gzip
 import io
 import json
 import math
@@ -49,12 +50,23 @@ class PlotConfig:
 
 
 def read_history(run_dir: str | Path) -> list[dict]:
-    """The run's generation summaries, in generation order (a torn last line is skipped)."""
+    """The run's generation summaries, in generation order (a torn last line is skipped).
+
+    A committed run folder may hold its history gzipped (``generations.jsonl.gz``, a fifth of
+    the size); a live run directory's plain file comes first."""
     path = Path(run_dir) / "generations.jsonl"
-    if not path.is_file():
+    packed = path.with_name(path.name + ".gz")
+    if path.is_file():
+        text = path.read_text()
+    elif packed.is_file():
+        try:
+            text = gzip.decompress(packed.read_bytes()).decode()
+        except (OSError, EOFError, UnicodeDecodeError) as exc:
+            raise InvalidInput(f"{packed}: not a readable gzip of JSON lines ({exc})") from None
+    else:
         raise MissingFile(f"no generations.jsonl in {run_dir}")
     rows = {}
-    for line in path.read_text().splitlines():
+    for line in text.splitlines():
         try:
             row = json.loads(line)
         except json.JSONDecodeError:

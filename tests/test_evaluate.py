@@ -52,6 +52,23 @@ def test_run_records_a_held_out_curve(tiny_run):
     assert wall == sorted(wall)
 
 
+def test_a_gzipped_history_reads_as_the_plain_one(tiny_run, tmp_path):
+    """Committed run folders keep generations.jsonl gzipped; plots and the study table read it."""
+    import gzip
+
+    from dualm.common.errors import InvalidInput
+    from dualm.coordinator.plot import read_history
+
+    packed = tmp_path / "packed"
+    packed.mkdir()
+    plain = (tiny_run / "generations.jsonl").read_bytes()
+    (packed / "generations.jsonl.gz").write_bytes(gzip.compress(plain))
+    assert read_history(packed) == read_history(tiny_run)
+    (packed / "generations.jsonl.gz").write_bytes(plain[:50])  # not gzip at all
+    with pytest.raises(InvalidInput, match="not a readable gzip"):
+        read_history(packed)
+
+
 def test_evaluate_report_is_complete_and_consistent(tiny_run, tmp_path):
     out = cli("evaluate", str(tiny_run), "--episodes", "6", "--workers", "2", "--json",
               str(tmp_path / "e.json"))

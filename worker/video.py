@@ -84,11 +84,21 @@ def _write_mp4(frames, out: Path, fps: int) -> None:
 
 
 def _write_gif(frames, out: Path, fps: int) -> None:
+    """Every GIF_EVERY-th frame at 300x200 on one 64-colour palette, undithered: a pixel that does
+    not change keeps its index, so Pillow stores each frame as its change from the one before
+    (the text line and the walker; the whole frame only while the view scrolls). With a palette
+    per frame, every frame was stored whole: 3.6 MB for two 2,000-step episodes."""
     from PIL import Image
 
-    kept = [Image.fromarray(f).resize((300, 200)).quantize(colors=64)
-            for i, f in enumerate(frames) if i % GIF_EVERY == 0]
+    kept = [Image.fromarray(f).resize((300, 200)) for i, f in enumerate(frames) if i % GIF_EVERY == 0]
     if not kept:
         raise InvalidInput("no frames to write")
-    kept[0].save(out, save_all=True, append_images=kept[1:], loop=0,
-                 duration=int(1000 * GIF_EVERY / fps), optimize=True)
+    # The palette comes from frames across the whole video: obstacles come into view later on.
+    sample = kept[:: max(1, len(kept) // 16)]
+    mosaic = Image.new("RGB", (300, 200 * len(sample)))
+    for i, im in enumerate(sample):
+        mosaic.paste(im, (0, 200 * i))
+    palette = mosaic.quantize(colors=64)
+    paletted = [im.quantize(palette=palette, dither=Image.Dither.NONE) for im in kept]
+    paletted[0].save(out, save_all=True, append_images=paletted[1:], loop=0,
+                     duration=int(1000 * GIF_EVERY / fps), optimize=True)
