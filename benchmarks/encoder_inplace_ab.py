@@ -25,7 +25,7 @@ print("ceiling", [round(c) for c in ceil])
 c = sum(ceil) / 2
 for preset, slots, steps in (("fast", 1, 3000), ("fast", 8, 8000), ("fast", 32, 12000), ("paper", 8, 4000)):
     # the same files as runs/pretrain-fast and runs/pretrain-paper of the measurement
-    b = load_bundle({"fast": "results/table1/bundle.pt", "paper": "results/paper/bundle.pt"}[preset])
+    b = load_bundle({"fast": "results/make-run/bundle.pt", "paper": "results/paper/bundle.pt"}[preset])
     res = {"old": [], "new": []}
     for rep in range(2):
         for k, f in ((("old", old), ("new", new)) if rep == 0 else (("new", new), ("old", old))):
