@@ -189,20 +189,19 @@ class _CourseWalker(bw.BipedalWalker):
     def __init__(self, obstacles: tuple[str, ...]):
         super().__init__(render_mode=None, hardcore=bool(obstacles))
         self.obstacles = obstacles
-        self.with_obstacles = bool(obstacles)
         self.course: list[tuple[str, float]] = []
         self.course_ends: list[float] = []
         self._key: tuple | None = None
         self._cached: _Course | None = None
-        self._drawn_from = obstacles
-        """The obstacles this episode's course draws from (``obstacles``, or ``only``'s)."""
+        self.drawn_from = obstacles
+        """The obstacle kinds this episode's course draws from."""
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None, flat: bool = False,
-              only: tuple[str, ...] | None = None):
-        """``flat``: this course has no obstacles (grass only), whatever ``obstacles`` says;
-        ``only``: its obstacles are drawn from these kinds instead (the seed's own spacing)."""
-        self.hardcore = self.with_obstacles and not flat
-        self._drawn_from = only or self.obstacles
+    def reset(self, *, seed: int | None = None, options: dict | None = None,
+              drawn_from: tuple[str, ...] | None = None):
+        """``drawn_from``: the obstacle kinds of this course instead of ``obstacles`` (the seed's
+        own spacing); ``()`` is a course of grass only."""
+        self.drawn_from = self.obstacles if drawn_from is None else drawn_from
+        self.hardcore = bool(self.drawn_from)
         # A fresh Box2D world per episode: a reused world keeps broad-phase state from the bodies
         # of earlier episodes, so the same seed would not replay bit for bit on a reused env.
         self._destroy()
@@ -210,7 +209,7 @@ class _CourseWalker(bw.BipedalWalker):
         # The paper replaces the lidar with the camera image, so gymnasium's ten lidar ray casts
         # per step are skipped (a quarter of its step time); those values are not observed.
         self.world.RayCast = _no_ray_cast
-        self._key = None if seed is None else (self._drawn_from, self.hardcore, int(seed))
+        self._key = None if seed is None else (self.drawn_from, int(seed))
         self._cached = _COURSES.get(self._key) if self._key is not None else None
         return super().reset(seed=seed, options=options)
 
@@ -261,7 +260,7 @@ class _CourseWalker(bw.BipedalWalker):
             self._rebuild(self._cached)
             return
         real = self.np_random
-        steer = _CourseRandom(real, self._drawn_from, self)
+        steer = _CourseRandom(real, self.drawn_from, self)
         self._np_random = steer  # type: ignore[assignment]  # duck-types the two draws it steers
         try:
             super()._generate_terrain(hardcore)
@@ -412,19 +411,18 @@ class DualMWalker(gym.Env):
         # episode seed, so the same seed gives the same course and the same first image.
         walker_seed = self._walker_seed(seed)
         options = options or {}
-        start = options.get("start")
-        flat = start == "flat"
+        start = options.get("start", "pad")
         if start == "pits" and "pit" not in self.walker.obstacles:
             raise ValueError(f"a 'pits' start needs pits in the terrain, which is {self.config.terrain}")
-        only = ("pit",) if start == "pits" else None
-        full, _ = self.walker.reset(seed=walker_seed, flat=flat, only=only)
+        drawn_from = {"flat": (), "pits": ("pit",)}.get(start)  # None: the terrain's own kinds
+        full, _ = self.walker.reset(seed=walker_seed, drawn_from=drawn_from)
         start_x = self._start_x(options)
         if start_x is not None:
             full = self._move_to(start_x)
         self._x = self.hull_x
         self._steps = 0
         self._sprite = _WalkerSprite(self.walker)
-        key = (self.config, walker_seed, flat, only)
+        key = (self.config, walker_seed, self.walker.drawn_from)
         self._grey_strip = _STRIPS.get(key)
         if self._grey_strip is None:
             self._grey_strip = self._draw_terrain(self._grey_cam, grey=True)
