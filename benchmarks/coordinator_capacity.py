@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import multiprocessing as mp
 import queue
 import subprocess
@@ -156,8 +157,67 @@ def component_overhead(n_params: int, popsize: int, episodes: int, work: Path, r
     return t_cma / reps, t_ckpt / reps, t_disp / reps
 
 
+class ThreadCPU:
+    """CPU seconds this process spent in each of its threads between two snapshots, grouped by
+    role: the coordinator's loop (the main thread), its Zenoh callbacks (pyo3 threads: decode,
+    enqueue), the CMA normals thread, the run-directory writer, and everything else -- Zenoh's
+    own runtime (Rust threads with no Python identity: the process total minus the rest).
+
+    Python threads are read from their own CPU clocks (``pthread_getcpuclockid``, nanoseconds);
+    the snapshots are taken by a polling thread, whose own CPU is left out of every group."""
+
+    GROUPS = ("loop", "zenoh callbacks", "cma normals", "writer", "zenoh runtime")
+
+    def __init__(self) -> None:
+        self.marks: list[tuple[float, float, dict[int, tuple[str, float]]]] = []
+
+    def snapshot(self) -> None:
+        threads = {}
+        for t in threading.enumerate():
+            if t.ident is None or t is threading.current_thread():
+                continue
+            with contextlib.suppress(OSError, ProcessLookupError):  # it ended meanwhile
+                threads[t.ident] = (self._group(t), time.clock_gettime(
+                    time.pthread_getcpuclockid(t.ident)))
+        own = time.thread_time()
+        self.marks.append((time.perf_counter(), time.process_time() - own, threads))
+
+    @staticmethod
+    def _group(t: threading.Thread) -> str:
+        if t is threading.main_thread():
+            return "loop"
+        if "pyo3" in t.name:
+            return "zenoh callbacks"
+        if t.name.startswith("cma-normals"):
+            return "cma normals"
+        return "writer" if t.name.startswith("run-writer") else "other python"
+
+    def split(self) -> tuple[float, float, dict[str, float]]:
+        """(wall seconds, process CPU seconds, CPU seconds per group) between the first and the
+        last snapshot."""
+        (w0, p0, a), (w1, p1, b) = self.marks[0], self.marks[-1]
+        groups = dict.fromkeys(self.GROUPS, 0.0)
+        for ident, (group, cpu) in b.items():
+            groups[group] = groups.get(group, 0.0) + cpu - a.get(ident, (group, 0.0))[1]
+        groups["zenoh runtime"] = (p1 - p0) - sum(v for k, v in groups.items() if k != "zenoh runtime")
+        return w1 - w0, p1 - p0, groups
+
+
+def _sample_cpu(holder: dict, cpu: ThreadCPU, first: int, stop: threading.Event) -> None:
+    """Snapshot the process's CPU once ``first`` generations have closed, then after every later
+    one (the last snapshot ends the window)."""
+    seen = -1
+    while not stop.wait(0.002):
+        c = holder.get("c")
+        n = len(c.summaries) if c is not None else 0
+        if n >= first and n != seen:
+            seen = n
+            cpu.snapshot()
+
+
 def real_generation(bundle: Path, work: Path, popsize: int, episodes: int, generations: int,
-                    max_steps: int, workers: int, worker_args: tuple[str, ...] = ()) -> list:
+                    max_steps: int, workers: int, worker_args: tuple[str, ...] = (),
+                    cpu: ThreadCPU | None = None, cpu_from: int = 2) -> list:
     from dualm.common.config import EvolutionConfig
     from dualm.coordinator.service import CoordinatorConfig
     from dualm.coordinator.service import main as coordinator_main
@@ -166,7 +226,11 @@ def real_generation(bundle: Path, work: Path, popsize: int, episodes: int, gener
     procs = [subprocess.Popen([*CLI, "worker", "--connect", endpoint, "--once", "--cache-dir",
                                str(work / "cache"), "--log-level", "WARNING", *worker_args])
              for _ in range(workers)]
-    holder = {}
+    holder: dict = {}
+    stop = threading.Event()
+    if cpu is not None:
+        threading.Thread(target=_sample_cpu, args=(holder, cpu, cpu_from, stop), daemon=True,
+                         name="cpu-sampler").start()
     try:
         cfg = CoordinatorConfig(
             bundle=str(bundle), run="overhead", runs_dir=str(work / "runs"),
@@ -175,6 +239,7 @@ def real_generation(bundle: Path, work: Path, popsize: int, episodes: int, gener
             max_episode_steps=max_steps, zenoh=ZenohConfig(mode="peer", listen=(endpoint,)))
         coordinator_main(cfg, on_ready=lambda c: holder.setdefault("c", c))
     finally:
+        stop.set()
         for p in procs:
             if p.poll() is None:
                 p.terminate()
@@ -239,9 +304,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{t_cma * 1000:.1f} ms, checkpoint {t_ckpt * 1000:.1f} ms, dispatch+wire "
               f"{t_disp * 1000:.1f} ms = {total * 1000:.1f} ms per generation")
         if not args.skip_real:
+            cpu = ThreadCPU()
             sums = real_generation(bundle, work, 64, 2, max(args.overhead_generations, 4),
                                    args.overhead_max_steps, workers=2,
-                                   worker_args=tuple(args.worker_args.split()))[2:]
+                                   worker_args=tuple(args.worker_args.split()), cpu=cpu)[2:]
             gen_s = float(np.mean([s.seconds for s in sums]))
             # a generation's cycle: from the previous summary to its own (its ask included)
             cycles = np.diff([s.time for s in sums])
@@ -255,6 +321,13 @@ def main(argv: list[str] | None = None) -> int:
                   f"{ovh * 1000:.1f} ms per generation = {100 * ovh / float(np.mean(cycles)):.2f}% "
                   f"of the generation cycle (per generation: median {np.median(shares):.2f}%, "
                   f"range {shares.min():.2f}-{shares.max():.2f}%)")
+            if len(cpu.marks) >= 2:
+                wall, total, groups = cpu.split()
+                n = len(cpu.marks) - 1
+                parts = ", ".join(f"{k} {1000 * v / n:.1f}" for k, v in groups.items() if v > 0)
+                print(f"  the coordinator process's CPU over {n} generations: "
+                      f"{1000 * total / n:.1f} ms per generation = {100 * total / wall:.2f}% of a "
+                      f"core ({parts} ms)")
     return 0
 
 

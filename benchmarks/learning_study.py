@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dualm.common.atomic import write_atomic
 from dualm.common.bundle import load_bundle
 from dualm.common.config import with_current_evolution
 from dualm.common.options import add_flags, given
@@ -68,6 +69,9 @@ def main() -> None:
     ap.add_argument("--time-budget", type=float, default=2700.0, help="training wall seconds")
     ap.add_argument("--eval-every", type=int, default=1500)
     ap.add_argument("--eval-episodes", type=int, default=32)
+    ap.add_argument("--save-means", default=None, metavar="FILE.npy",
+                    help="also keep the CMA mean after every generation, stacked (float32 rows; "
+                         "rewritten every 10 generations): for averaging the mean's trajectory")
     ap.add_argument("--terrains", choices=("test", "validation"), default="validation",
                     help="score on the validation stream (default: choosing a setting then does "
                          "not look at the terrains results are reported on) or on the test "
@@ -93,6 +97,7 @@ def main() -> None:
                                "policy": policy.__dict__,
                                "evolution": ev.__dict__}) + "\n")
     wall = episodes = steps = 0
+    means: list[np.ndarray] = []
     next_eval, scored = 0, -1
     while True:
         stop = episodes >= a.budget_episodes or wall >= a.time_budget
@@ -107,6 +112,8 @@ def main() -> None:
                 next_eval += a.eval_every
             scored = episodes
         if stop:
+            if a.save_means and means:
+                write_atomic(a.save_means, lambda f: np.save(f, np.stack(means)))
             break
         t0 = time.perf_counter()
         gen = Generation(evo.generation, ev, evo.ask(), evo.mean)
@@ -115,6 +122,10 @@ def main() -> None:
         for r in results:  # run() keeps each task's id: its key
             gen.accept(r.as_result())
         stats = evo.tell(gen.training_returns())
+        if a.save_means:
+            means.append(evo.mean.astype(np.float32))
+            if len(means) % 10 == 0:
+                write_atomic(a.save_means, lambda f: np.save(f, np.stack(means)))
         wall += time.perf_counter() - t0
         episodes += gen.training_episodes
         steps += gen.training_steps()
