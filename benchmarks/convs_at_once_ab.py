@@ -14,7 +14,7 @@ import argparse
 
 import numpy as np
 import torch
-from rollout_throughput import closed_loop  # the sibling script (benchmarks/ is on sys.path)
+from rollout_throughput import interleaved_ab  # the sibling script (benchmarks/ is on sys.path)
 
 from dualm.common.bundle import build_untrained_bundle
 from dualm.common.config import load_preset
@@ -44,11 +44,10 @@ def main() -> None:
     for case in args.cases:
         name, slots = case.split(":")
         bundle = build_untrained_bundle(load_preset(name), seed=0)
-        rates: dict[bool, list[float]] = {True: [], False: []}
-        for r in range(args.rounds):
-            for at_once in ((True, False) if r % 2 == 0 else (False, True)):
-                engine_module.RolloutEngine.__init__ = forcing(at_once)  # type: ignore[method-assign]
-                rates[at_once].append(closed_loop(bundle, int(slots), args.steps)[0])
+        def use(at_once: bool) -> None:
+            engine_module.RolloutEngine.__init__ = forcing(at_once)  # type: ignore[method-assign]
+
+        rates = interleaved_ab(bundle, int(slots), args.steps, args.rounds, use)
         engine_module.RolloutEngine.__init__ = _INIT  # type: ignore[method-assign]
         ratio = np.mean(rates[True]) / np.mean(rates[False])
         print(f"{name:5s} B={slots:>2s}: at once {[round(v) for v in rates[True]]}, per block "

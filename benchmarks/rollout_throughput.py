@@ -67,6 +67,18 @@ def closed_loop(bundle, slots: int, steps: int, long: bool = False) -> tuple[flo
 STAND = np.array([3.0, 0.0, -3.0, 0.0], np.float32)
 """Output bias of a policy that holds the walker up (actions near [1, 0, -1, 0])."""
 
+def interleaved_ab(bundle, slots: int, steps: int, rounds: int, use) -> dict[bool, list[float]]:
+    """Env-steps/s of the closed loop under two variants of the code, ``use(True)`` and
+    ``use(False)`` switching between them, alternating which runs first in each round (one
+    process, so both see the same machine); the rates of each variant, round by round."""
+    rates: dict[bool, list[float]] = {True: [], False: []}
+    for r in range(rounds):
+        for variant in ((True, False) if r % 2 == 0 else (False, True)):
+            use(variant)
+            rates[variant].append(closed_loop(bundle, slots, steps)[0])
+    return rates
+
+
 def _groups() -> dict[str, list[tuple[str, int | None, str]]]:
     """Label -> [(file, first line or None, function)]: non-nested functions whose cumulative
     times sum to one component of the closed loop. The walker's own step (physics) and the env's step share
