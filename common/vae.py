@@ -22,10 +22,6 @@ from dualm.common.config import VAEConfig
 from dualm.common.errors import InvalidInput
 
 _ONEDNN = torch.backends.mkldnn.is_available()
-_POINTWISE = _ONEDNN and hasattr(torch.ops.mkldnn, "_convolution_pointwise") and hasattr(
-    torch.ops.mkldnn, "_reorder_convolution_weight")
-"""oneDNN's convolution with a fused post-op and a weight packed ahead for one input shape (the
-ops torch.compile's CPU backend emits); private to PyTorch, so looked up, never assumed."""
 
 
 def _onednn_conv(conv: nn.Module, x: Tensor) -> Tensor:
@@ -39,26 +35,6 @@ def _onednn_conv(conv: nn.Module, x: Tensor) -> Tensor:
     c = cast(nn.Conv2d, conv)  # the encoder's stages (their padding is always a tuple of ints)
     return torch.mkldnn_convolution(x, c.weight, c.bias, cast(tuple[int, int], c.padding),
                                     c.stride, c.dilation, c.groups)
-
-
-def _conv_relu_packed(conv: nn.Module, x: Tensor, packed: dict[tuple, Tensor]) -> Tensor:
-    """``relu(conv(x))`` as one oneDNN call whose weight was reordered once, for this input shape,
-    into the layout the kernel reads (``packed`` caches it): the plain call reorders the weight
-    on every call and writes the map before a second pass clamps it. The same kernel sums in
-    the same order, and ReLU is exact, so the bits are those of :func:`_onednn_conv` + ReLU
-    (``tests/test_vae.py``); the engine's start-up check still runs on this path."""
-    c = cast(nn.Conv2d, conv)
-    pad, stride, dil = list(cast(tuple[int, int], c.padding)), list(c.stride), list(c.dilation)
-    # the weight's version: a packed copy must never outlive a change of the weights
-    key = (id(c), c.weight._version, c.weight.data_ptr(), tuple(x.shape))
-    w = packed.get(key)
-    if w is None:
-        if len(packed) > 64:  # shapes seen by one model: a few per block size
-            packed.clear()
-        w = packed[key] = torch.ops.mkldnn._reorder_convolution_weight(
-            c.weight, pad, stride, dil, c.groups, list(x.shape))
-    return torch.ops.mkldnn._convolution_pointwise(x, w, c.bias, pad, stride, dil, c.groups,
-                                                   "relu", [], "")
 
 
 def _padding(kernel: int, stride: int) -> int:
@@ -92,7 +68,6 @@ class VAE(nn.Module):
         self.kl_weight = cfg.kl_weight
         self._nhwc = False
         self._invariant: dict[tuple, bool] = {}  # convs_batch_invariant, per shape and layout
-        self._packed: dict[tuple, Tensor] = {}  # _conv_relu_packed's weights, per layer and shape
         stages = cfg.encoder
         sizes = stage_sizes(self.image_shape, stages)
         channels = [c for c, _, _ in stages]
@@ -130,9 +105,6 @@ class VAE(nn.Module):
         direct = (self._nhwc and _ONEDNN and torch.backends.mkldnn.enabled and x.is_cpu
                   and x.dtype == torch.float32 and not torch.is_grad_enabled())
         for conv in self.enc:
-            if direct and _POINTWISE:
-                x = _conv_relu_packed(conv, x, self._packed)
-                continue
             y = _onednn_conv(conv, x) if direct else conv(x)
             # in place: the activations need no second buffer (the same bits; at 32 images of
             # 64x160 the allocations cost a quarter of the encoder's time)

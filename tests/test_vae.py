@@ -72,31 +72,6 @@ def test_the_rollout_encoder_gives_one_image_the_bits_of_a_block(name):
             y = torch.relu(conv(y))
 
 
-@pytest.mark.skipif(not vae_module._POINTWISE, reason="no fused oneDNN convolution in this torch")
-@pytest.mark.parametrize("name", ["fast", "paper"])
-def test_packed_fused_convolutions_give_the_bits_of_conv_then_relu(name):
-    """The rollout encoder's layers run as one oneDNN call each (ReLU fused, the weight packed
-    once per input shape); every batch size must get exactly what conv + ReLU gives, and a
-    change of the weights must never be served from a stale packed copy."""
-    preset = load_preset(name)
-    torch.manual_seed(1)
-    vae = VAE(preset.env.image_shape, preset.vae).eval().channels_last()
-    x = torch.randint(0, 256, (8, *preset.env.image_shape), dtype=torch.uint8)
-
-    def plain(images):
-        y = images.unsqueeze(1).float().mul_(1 / 255)
-        for conv in vae.enc:
-            y = torch.relu(vae_module._onednn_conv(conv, y))
-        return y.flatten(1)
-
-    with torch.inference_mode():
-        for n in (1, 2, 5, 8):
-            assert torch.equal(vae.conv_features(x[:n]), plain(x[:n]))
-        assert vae._packed  # the fused path ran
-        vae.enc[0].weight.mul_(0.5)  # a trained or loaded encoder: new weights, same module
-        assert torch.equal(vae.conv_features(x), plain(x))
-
-
 def synthetic_frames(n: int, shape=(64, 160), seed: int = 0) -> torch.Tensor:
     """Sky over ground at a random height with a white box: the walker's images, simplified."""
     rng = np.random.default_rng(seed)
