@@ -7,7 +7,9 @@
    end to end (including tell, ask, checkpoint at every boundary). Target >= 10,000 tasks/s.
 2. Overhead at popsize 64: ask + tell + checkpoint + dispatch/encode/decode of one generation,
    timed in-process, as a share of a real generation (2 real worker processes, the engine);
-   also the coordinator's own accounting (``overhead_s`` of each generation summary). Target <= 2%.
+   also the coordinator's own accounting (``overhead_s`` of each generation summary) and the
+   whole process's CPU split by thread. The real run's workers run the slot count `dualm up`
+   would pick on this machine (``--slots measured``; ``--slots default`` for the worker's 8).
 
     .venv/bin/python benchmarks/coordinator_capacity.py
 """
@@ -250,6 +252,21 @@ def real_generation(bundle: Path, work: Path, popsize: int, episodes: int, gener
     return c.summaries
 
 
+def _slot_flags(slots: str, bundle: Path) -> tuple[str, ...]:
+    """``--slots N`` for the real run's workers: ``measured`` picks what `dualm up` would (the
+    fastest slot count on this machine, ``worker/calibrate.py``), ``default`` adds nothing."""
+    if slots == "default":
+        return ()
+    if slots == "measured":
+        from dualm.worker.calibrate import fastest_slots
+
+        best, rates = fastest_slots(str(bundle))
+        print(f"  real run: {best} slots per worker, as `dualm up` picks here (env-steps/s by slot "
+              f"count: {', '.join(f'{k}: {v:,.0f}' for k, v in rates.items())})", flush=True)
+        return ("--slots", str(best))
+    return ("--slots", str(int(slots)))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--bundle", default=None, help="model bundle (default: untrained fast)")
@@ -264,6 +281,9 @@ def main(argv: list[str] | None = None) -> int:
                          "calls into every code path) are not counted")
     ap.add_argument("--overhead-max-steps", type=int, default=200)
     ap.add_argument("--skip-real", action="store_true", help="skip the run with real workers")
+    ap.add_argument("--slots", default="measured", metavar="N|measured|default",
+                    help="slots of the real run's workers: the count `dualm up` would pick here "
+                         "(measured, the default), the worker's own default (8), or N")
     ap.add_argument("--worker-args", default="", metavar="ARGS",
                     help='extra flags of the real run\'s workers, e.g. "--prefetch 8"')
     ap.add_argument("--no-prefetch-normals", action="store_true",
@@ -304,16 +324,17 @@ def main(argv: list[str] | None = None) -> int:
               f"{t_cma * 1000:.1f} ms, checkpoint {t_ckpt * 1000:.1f} ms, dispatch+wire "
               f"{t_disp * 1000:.1f} ms = {total * 1000:.1f} ms per generation")
         if not args.skip_real:
+            worker_args = (*_slot_flags(args.slots, bundle), *args.worker_args.split())
             cpu = ThreadCPU()
             sums = real_generation(bundle, work, 64, 2, max(args.overhead_generations, 4),
                                    args.overhead_max_steps, workers=2,
-                                   worker_args=tuple(args.worker_args.split()), cpu=cpu)[2:]
+                                   worker_args=worker_args, cpu=cpu)[2:]
             gen_s = float(np.mean([s.seconds for s in sums]))
             # a generation's cycle: from the previous summary to its own (its ask included)
             cycles = np.diff([s.time for s in sums])
             shares = 100 * np.array([s.overhead_s for s in sums[1:]]) / cycles
             ovh = float(np.mean([s.overhead_s for s in sums[1:]]))
-            print(f"  real generation (2 workers {args.worker_args or '(default flags)'}, <= "
+            print(f"  real generation (2 workers {' '.join(worker_args) or '(default flags)'}, <= "
                   f"{args.overhead_max_steps} steps): "
                   f"{gen_s:.2f} s; components / generation = {100 * total / gen_s:.2f}% "
                   f"(target <= 2%)")
