@@ -67,6 +67,7 @@ def closed_loop(bundle, slots: int, steps: int, long: bool = False) -> tuple[flo
 STAND = np.array([3.0, 0.0, -3.0, 0.0], np.float32)
 """Output bias of a policy that holds the walker up (actions near [1, 0, -1, 0])."""
 
+
 def interleaved_ab(bundle, slots: int, steps: int, rounds: int, use) -> dict[bool, list[float]]:
     """Env-steps/s of the closed loop under two variants of the code, ``use(True)`` and
     ``use(False)`` switching between them, alternating which runs first in each round (one
