@@ -336,12 +336,11 @@ def main(argv: list[str] | None = None) -> int:
             ovh = float(np.mean([s.overhead_s for s in sums[1:]]))
             print(f"  real generation (2 workers {' '.join(worker_args) or '(default flags)'}, <= "
                   f"{args.overhead_max_steps} steps): "
-                  f"{gen_s:.2f} s; components / generation = {100 * total / gen_s:.2f}% "
-                  f"(target <= 2%)")
+                  f"{gen_s:.2f} s; components / generation = {100 * total / gen_s:.2f}%")
             print(f"  coordinator's own accounting over {len(cycles)} generations: "
                   f"{ovh * 1000:.1f} ms per generation = {100 * ovh / float(np.mean(cycles)):.2f}% "
                   f"of the generation cycle (per generation: median {np.median(shares):.2f}%, "
-                  f"range {shares.min():.2f}-{shares.max():.2f}%)")
+                  f"range {shares.min():.2f}-{shares.max():.2f}%; target <= 1%)")
             if len(cpu.marks) >= 2:
                 wall, total, groups = cpu.split()
                 n = len(cpu.marks) - 1
