@@ -201,7 +201,8 @@ class ThreadCPU:
         groups = dict.fromkeys(self.GROUPS, 0.0)
         for ident, (group, cpu) in b.items():
             groups[group] = groups.get(group, 0.0) + cpu - a.get(ident, (group, 0.0))[1]
-        groups["zenoh runtime"] = (p1 - p0) - sum(v for k, v in groups.items() if k != "zenoh runtime")
+        python = sum(v for k, v in groups.items() if k != "zenoh runtime")
+        groups["zenoh runtime"] = (p1 - p0) - python  # threads with no Python identity
         return w1 - w0, p1 - p0, groups
 
 

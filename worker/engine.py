@@ -42,7 +42,8 @@ AT_ONCE_PIXELS = 1 << 19
 """Most pixels (all slots' images together) that the convolutions take in one call; above it
 they run block by block. One call over 32 `fast` images (328k pixels) is 1.1-1.2x faster than
 four; at 250x600 one call over 32 images is 0.89-0.94x (its feature maps outgrow the caches),
-so a `paper` engine convolves per block (``benchmarks/convs_at_once_ab.py``). Speed only: the convolutions give the same bits either way."""
+so a `paper` engine convolves per block (``benchmarks/convs_at_once_ab.py``). Speed only: the
+convolutions give the same bits either way."""
 PROGRESS_EPS = 0.01
 """Forward progress (world units, 1 cm) that counts as progress for the early-stop rule; the SB3
 baselines' training episodes end by the same rule (``experiments/sb3_baselines.StallStop``)."""
