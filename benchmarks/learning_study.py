@@ -38,6 +38,7 @@ from dualm.coordinator.command import RUN_FLAGS
 from dualm.coordinator.evolution import Evolution
 from dualm.coordinator.generation import Generation
 from dualm.worker.engine import EpisodeTask, RolloutEngine
+from dualm.worker.evaluate import pace
 
 
 def held_out(engine: RolloutEngine, mean: np.ndarray, n: int, terrains: str = "test") -> dict:
@@ -46,9 +47,10 @@ def held_out(engine: RolloutEngine, mean: np.ndarray, n: int, terrains: str = "t
     res = engine.run([EpisodeTask(i, mean.astype(np.float32), s, full=True)
                       for i, s in enumerate(seeds)])
     r = np.array([x.episode_return for x in res])
+    distance = np.array([x.max_x - x.start_x for x in res])
     return {"held_mean": round(float(r.mean()), 3), "held_std": round(float(r.std()), 3),
-            "fall": float(np.mean([x.fell for x in res])),
-            "dist": round(float(np.mean([x.max_x - x.start_x for x in res])), 2)}
+            "fall": float(np.mean([x.fell for x in res])), "dist": round(float(distance.mean()), 2),
+            "pace": round(pace(distance, np.array([x.moving_steps for x in res])), 3)}
 
 
 STUDY_FLAGS = tuple(f for f in RUN_FLAGS if f.section != "run" and f.name not in

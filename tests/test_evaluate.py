@@ -92,10 +92,30 @@ def test_evaluate_report_is_complete_and_consistent(tiny_run, tmp_path):
         assert entry["ci95"] == pytest.approx(1.96 * r.std(ddof=1) / np.sqrt(6))
         assert 0 <= entry["fell"] <= 1 and 0 <= entry["reached_end"] <= 1
         assert entry["mean_distance"] >= 0
+        # a full episode ends in a fall, at the end of the course, or at the step limit
+        assert entry["fell"] + entry["reached_end"] + entry["timed_out"] == pytest.approx(1)
+        assert entry["pace"] >= 0 and 0 <= entry["stood_steps"] <= entry["mean_steps"]
         for kind, c in entry["obstacles"].items():
             on_course = sum(o.kind == kind and o.start < END_X for course in courses for o in course)
             assert 0 <= c["passed"] <= c["reached"] <= on_course, kind
     assert "held-out return" in out.stdout and "obstacles passed/reached" in out.stdout
+    assert "units/100 steps" in out.stdout
+
+
+def test_pace_counts_the_moving_steps_only():
+    # one walker fell after 400 steps and 10 units; one walked 20 units in 800 steps, then stood
+    # for 1,200 steps until the limit
+    episodes = [
+        {"return": 0.0, "steps": 400, "fell": True, "start_x": 4.0, "max_x": 14.0,
+         "moving_steps": 400},
+        {"return": 20.0, "steps": 2000, "fell": False, "start_x": 4.0, "max_x": 24.0,
+         "moving_steps": 800},
+    ]
+    s = evaluate.summarise(episodes, [[], []], end_x=88.0)
+    assert s["pace"] == pytest.approx(2.5)  # 30 units in 1,200 moving steps
+    assert s["course_steps"] == pytest.approx(3360)  # 84 units at 2.5 per 100 steps
+    assert s["timed_out"] == 0.5 and s["stood_steps"] == pytest.approx(600)
+    assert "course in 3,360 steps" in evaluate.format_report("p", s)
 
 
 def test_evaluate_seed_file_and_worker_count_do_not_change_returns(tiny_run, tmp_path):

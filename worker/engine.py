@@ -78,6 +78,9 @@ class EpisodeResult:
     """Furthest hull x reached."""
     stalled: bool = False
     """The early-stop rule ended it (no forward progress for ``early_stop_steps`` steps)."""
+    moving_steps: int = 0
+    """Steps up to the walker's last forward progress (beyond ``PROGRESS_EPS``); the rest of the
+    episode it stood or crept, e.g. before an obstacle it could not pass."""
 
     def as_result(self, token: int = 0) -> Result:
         """The wire's result of this episode (``task_id`` is its task key)."""
@@ -292,7 +295,7 @@ class RolloutEngine:
             return None
         self._slots[row] = None
         return EpisodeResult(slot.task.task_id, slot.episode_return, slot.steps, bool(info["fell"]),
-                             slot.start_x, slot.max_x, ended_by_stall)
+                             slot.start_x, slot.max_x, ended_by_stall, slot.steps - slot.stalled)
 
     def _progress(self, slot: _Slot, x: float) -> bool:
         """Track the furthest x; True when the early-stop rule fires: no new forward progress

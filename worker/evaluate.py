@@ -11,8 +11,10 @@ rollout engine and spread over ``--workers`` processes; a return depends only on
 parameters, seed), so the numbers do not depend on the worker count.
 
 Reported per policy: mean return with a 95% confidence interval, median and quartiles, the share
-of episodes that fell and that reached the end of the course, the mean distance walked, and per
-obstacle kind the pass rate: of the obstacles the walker reached, the share it got past.
+of episodes that fell and that reached the end of the course, the mean distance walked, per
+obstacle kind the pass rate (of the obstacles the walker reached, the share it got past), and the
+walker's pace: world units per 100 steps while it still made progress, with the share of episodes
+that ran out of time (no fall, not at the end) and the steps the course would take at that pace.
 """
 
 from __future__ import annotations
@@ -79,7 +81,8 @@ class EvaluateConfig:
 
 # ------------------------------------------------------------------------------------ episodes
 def _run_share(args: tuple[str, PolicyConfig, np.ndarray, list[int], int]) -> list[dict]:
-    """One process's share of the episodes: [(return, steps, fell, start_x, max_x)] as dicts."""
+    """One process's share of the episodes: [(return, steps, fell, start_x, max_x,
+    moving_steps)] as dicts."""
     from dualm.common.bundle import load_bundle
     from dualm.worker.engine import EpisodeTask, RolloutEngine
 
@@ -88,7 +91,7 @@ def _run_share(args: tuple[str, PolicyConfig, np.ndarray, list[int], int]) -> li
     engine = RolloutEngine(bundle, policy, slots=min(slots, max(len(seeds), 1)))
     tasks = [EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)]
     return [{"return": r.episode_return, "steps": r.steps, "fell": r.fell, "start_x": r.start_x,
-             "max_x": r.max_x} for r in engine.run(tasks)]
+             "max_x": r.max_x, "moving_steps": r.moving_steps} for r in engine.run(tasks)]
 
 
 def run_episodes(bundle: str, policy: PolicyConfig, params: np.ndarray, seeds: Sequence[int],
@@ -112,6 +115,7 @@ def run_episodes(bundle: str, policy: PolicyConfig, params: np.ndarray, seeds: S
 def random_action_episodes(env_cfg, seeds: Sequence[int]) -> list[dict]:
     """The random-policy baseline: uniform actions in [-1, 1], seeded by the episode seed."""
     from dualm.common.env import make_env
+    from dualm.worker.engine import PROGRESS_EPS
 
     env = make_env(env_cfg)
     out = []
@@ -119,13 +123,16 @@ def random_action_episodes(env_cfg, seeds: Sequence[int]) -> list[dict]:
         rng = np.random.default_rng(int(seed))
         env.reset(seed=int(seed))
         x0 = max_x = env.hull_x
-        total, steps, done, info = 0.0, 0, False, {"fell": False}
+        total, steps, moving, done, info = 0.0, 0, 0, False, {"fell": False}
         while not done:
             _, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
-            total, steps, max_x = total + reward, steps + 1, max(max_x, env.hull_x)
+            total, steps = total + reward, steps + 1
+            if env.hull_x > max_x + PROGRESS_EPS:
+                moving = steps
+            max_x = max(max_x, env.hull_x)
             done = terminated or truncated
         out.append({"return": total, "steps": steps, "fell": bool(info["fell"]), "start_x": x0,
-                    "max_x": max_x})
+                    "max_x": max_x, "moving_steps": moving})
     env.close()
     return out
 
@@ -149,6 +156,9 @@ def summarise(episodes: list[dict], courses: list[list], end_x: float) -> dict[s
     distance = np.array([e["max_x"] - e["start_x"] for e in episodes])
     fell = np.array([e["fell"] for e in episodes], bool)
     reached_end = np.array([e["max_x"] >= end_x and not e["fell"] for e in episodes], bool)
+    # Steps up to the last forward progress; loops that do not track it count every step.
+    moving = np.array([e.get("moving_steps", e["steps"]) for e in episodes], np.float64)
+    walked_pace, starts = pace(distance, moving), [e["start_x"] for e in episodes]
     ci = 1.96 * r.std(ddof=1) / math.sqrt(n) if n > 1 else math.nan
     q25, median, q75 = np.percentile(r, [25, 50, 75])
     obstacles = {}
@@ -170,8 +180,20 @@ def summarise(episodes: list[dict], courses: list[list], end_x: float) -> dict[s
         "min": float(r.min()), "max": float(r.max()),
         "fell": float(fell.mean()), "reached_end": float(reached_end.mean()),
         "mean_distance": float(distance.mean()), "mean_steps": float(np.mean([e["steps"] for e in episodes])),
+        "timed_out": float((~fell & ~reached_end).mean()),
+        "pace": walked_pace,
+        "course_steps": 100.0 * (end_x - float(np.mean(starts))) / walked_pace if walked_pace else None,
+        "stood_steps": float(np.mean([e["steps"] for e in episodes]) - moving.mean()),
         "obstacles": obstacles,
     }
+
+
+def pace(distance: np.ndarray, moving_steps: np.ndarray) -> float:
+    """World units per 100 steps over the episodes' moving steps, pooled (long episodes weigh
+    more). The 84-unit course fits the 2,000-step limit only at a pace of 4.2 or more: a slower
+    gait cannot walk the whole course however few obstacles stop it."""
+    steps = float(moving_steps.sum())
+    return 100.0 * float(distance.sum()) / steps if steps else 0.0
 
 
 def format_report(name: str, s: dict) -> str:
@@ -182,6 +204,11 @@ def format_report(name: str, s: dict) -> str:
         f"  fell {100 * s['fell']:.0f}%  reached the end {100 * s['reached_end']:.0f}%  mean distance "
         f"{s['mean_distance']:.2f}  mean steps {s['mean_steps']:.0f}",
     ]
+    if "pace" in s:  # reports written before the pace was measured lack it
+        course = f"{s['course_steps']:,.0f}" if s["course_steps"] else "-"
+        lines.append(f"  pace {s['pace']:.2f} units/100 steps (the course in {course} steps at it)  "
+                     f"ran out of time {100 * s['timed_out']:.0f}%  stood {s['stood_steps']:.0f} "
+                     "steps after the last progress on average")
     parts = [f"{k} {v['passed']}/{v['reached']}" + (f" ({100 * v['pass_rate']:.0f}%)" if v["reached"] else "")
              for k, v in s["obstacles"].items()]
     if parts:
