@@ -18,7 +18,21 @@ from gymnasium.envs.box2d.bipedal_walker import BipedalWalkerHeuristics
 from dualm.common.config import load_preset
 from dualm.common.env import END_X, make_env
 from dualm.common.seeds import held_out_seeds
-from dualm.worker.evaluate import format_report, summarise
+from dualm.worker.evaluate import format_report, play_episode, summarise
+
+
+def heuristic_gait():
+    """The controller as an observation -> action map: it acts on the observation after each
+    step and stands still (zero torque) for the first."""
+    controller, first = BipedalWalkerHeuristics(), [True]
+
+    def act(obs):
+        if first[0]:
+            first[0] = False
+            return np.zeros(4)
+        return controller.step_heuristic(np.concatenate([obs["state"], np.zeros(10)]))
+
+    return act
 
 
 def main() -> None:
@@ -28,17 +42,7 @@ def main() -> None:
     env = make_env(load_preset("fast").env)
     episodes, courses = [], []
     for seed in held_out_seeds(a.episodes):
-        obs, _ = env.reset(seed=seed)
-        controller, action = BipedalWalkerHeuristics(), np.zeros(4)
-        x0 = max_x = env.hull_x
-        total, steps, done, info = 0.0, 0, False, {"fell": False}
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(action)
-            total, steps, max_x = total + reward, steps + 1, max(max_x, env.hull_x)
-            action = controller.step_heuristic(np.concatenate([obs["state"], np.zeros(10)]))
-            done = terminated or truncated
-        episodes.append({"return": total, "steps": steps, "fell": info["fell"], "start_x": x0,
-                         "max_x": max_x})
+        episodes.append(play_episode(env, seed, heuristic_gait()))
         courses.append(env.obstacles)
     print(format_report("gymnasium's heuristic gait (blind)", summarise(episodes, courses, END_X)))
 

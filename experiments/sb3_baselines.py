@@ -235,18 +235,10 @@ def load(path: str | Path, method: str, device: str = "cpu"):
 def held_out_episodes(model, env_cfg, seeds) -> list[dict]:
     """Full episodes of the deterministic SB3 policy on ``seeds``, in the shape of
     ``worker.evaluate``'s episode records."""
+    from dualm.worker.evaluate import play_episode
+
     env = make_env(env_cfg)
-    out = []
-    for seed in seeds:
-        obs, _ = env.reset(seed=int(seed))
-        x0 = max_x = env.hull_x
-        total, steps, done, info = 0.0, 0, False, {"fell": False}
-        while not done:
-            action, _ = model.predict(obs, deterministic=True)
-            obs, reward, terminated, truncated, info = env.step(action)
-            total, steps, max_x = total + reward, steps + 1, max(max_x, env.hull_x)
-            done = terminated or truncated
-        out.append({"return": total, "steps": steps, "fell": bool(info["fell"]), "start_x": x0,
-                    "max_x": max_x})
+    out = [play_episode(env, seed, lambda obs: model.predict(obs, deterministic=True)[0])
+           for seed in seeds]
     env.close()
     return out

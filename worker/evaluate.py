@@ -25,7 +25,7 @@ import math
 import multiprocessing as mp
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -115,26 +115,36 @@ def run_episodes(bundle: str, policy: PolicyConfig, params: np.ndarray, seeds: S
 def random_action_episodes(env_cfg, seeds: Sequence[int]) -> list[dict]:
     """The random-policy baseline: uniform actions in [-1, 1], seeded by the episode seed."""
     from dualm.common.env import make_env
-    from dualm.worker.engine import PROGRESS_EPS
 
     env = make_env(env_cfg)
     out = []
     for seed in seeds:
         rng = np.random.default_rng(int(seed))
-        env.reset(seed=int(seed))
-        x0 = max_x = env.hull_x
-        total, steps, moving, done, info = 0.0, 0, 0, False, {"fell": False}
-        while not done:
-            _, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
-            total, steps = total + reward, steps + 1
-            if env.hull_x > max_x + PROGRESS_EPS:
-                moving = steps
-            max_x = max(max_x, env.hull_x)
-            done = terminated or truncated
-        out.append({"return": total, "steps": steps, "fell": bool(info["fell"]), "start_x": x0,
-                    "max_x": max_x, "moving_steps": moving})
+
+        def uniform(_obs: dict, rng: np.random.Generator = rng) -> np.ndarray:
+            return rng.uniform(-1, 1, 4).astype(np.float32)
+
+        out.append(play_episode(env, seed, uniform))
     env.close()
     return out
+
+
+def play_episode(env, seed: int, act: Callable[[dict], Any]) -> dict:
+    """One full episode on ``env`` outside the engine, ``act`` mapping each observation to the
+    next action, as an episode record of :func:`run_episodes` (the baselines' loop)."""
+    from dualm.worker.engine import PROGRESS_EPS
+
+    obs, _ = env.reset(seed=int(seed))
+    x0 = best_x = max_x = env.hull_x
+    total, steps, moving, done, info = 0.0, 0, 0, False, {"fell": False}
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(act(obs))
+        total, steps, max_x = total + reward, steps + 1, max(max_x, env.hull_x)
+        if env.hull_x > best_x + PROGRESS_EPS:  # the engine's progress rule
+            best_x, moving = env.hull_x, steps
+        done = terminated or truncated
+    return {"return": total, "steps": steps, "fell": bool(info["fell"]), "start_x": x0,
+            "max_x": max_x, "moving_steps": moving}
 
 
 def course_of(env_cfg, seed: int):
