@@ -8,6 +8,7 @@ values raise :class:`ConfigError` with a one-line message naming the offending e
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -249,6 +250,12 @@ class EvolutionConfig:
     keep its return. A negative value takes away the safe optimum of walking to the first
     obstacle and standing there (a deviation: a training-only reward, like the fall penalty's
     swap; evaluation never stalls and never uses it)."""
+    train_step_cost: float = 0.0
+    """Added to the training return per step the episode lasted (e.g. -0.005); 0, the paper's
+    rule, makes a slow gait worth as much as a fast one until the 2,000-step limit. A negative
+    value makes the pace count in every episode: the evolved walkers move 1-2.3 units per 100
+    steps, and the 84-unit course needs 4.2 to fit the limit (a deviation: a training-only
+    reward; evaluation never uses it)."""
     held_out_every: int = 0
     """Every this many generations, also score the CMA mean on held-out terrains (0: never)."""
     held_out_episodes: int = 16
@@ -273,6 +280,8 @@ class EvolutionConfig:
             raise ConfigError("evolution: popsize >= 2, episodes >= 1 and sigma0 > 0 are required")
         if self.early_stop_steps < 0 or self.max_episode_steps < 0:
             raise ConfigError("evolution: early_stop_steps and max_episode_steps must be >= 0")
+        if not math.isfinite(self.train_step_cost):
+            raise ConfigError(f"evolution.train_step_cost must be a finite number, got {self.train_step_cost}")
         if self.train_stall_penalty and not self.early_stop_steps:
             raise ConfigError("evolution.train_stall_penalty needs early_stop_steps > 0 "
                               "(no episode stalls without the early-stop rule)")

@@ -74,6 +74,7 @@ class RunIdentity:
     pit_starts: float = 0.0
     train_fall_penalty: float = -10.0
     train_stall_penalty: float = 0.0
+    train_step_cost: float = 0.0
     held_out_every: int = 0
     held_out_episodes: int = 16
     mirrored: bool = False

@@ -26,7 +26,7 @@ from dualm.coordinator.service import CoordinatorConfig, main
 EVOLUTION_FIELDS = ("popsize", "sigma0", "episodes", "generations", "seed", "cma", "mirrored",
                     "max_episode_steps", "early_stop_steps", "init_scale", "obstacle_starts",
                     "flat_starts", "flat_starts_until", "pit_starts", "train_fall_penalty",
-                    "train_stall_penalty", "held_out_every", "held_out_episodes")
+                    "train_stall_penalty", "train_step_cost", "held_out_every", "held_out_episodes")
 POLICY_FLAGS = flags_of(PolicyConfig, "policy", ("kind", "hidden", "standardise_inputs"),
                         choices={"kind": ("dualm", "so")},
                         rename={"kind": "policy", "hidden": "policy_hidden"})

@@ -119,12 +119,13 @@ class Generation:
 
     def training_returns(self) -> np.ndarray:
         """(popsize, episodes) returns CMA-ES ranks: the env's returns, with the paper's fall
-        penalty swapped for ``train_fall_penalty`` and ``train_stall_penalty`` added to stalled
-        episodes (both the paper's rule by default)."""
+        penalty swapped for ``train_fall_penalty``, ``train_stall_penalty`` added to stalled
+        episodes and ``train_step_cost`` per step (all three the paper's rule by default)."""
         rows, cols = self.training_slice
         swap = self.cfg.train_fall_penalty - FALL_PENALTY
         return (self._returns[rows, cols] + swap * self._fell[rows, cols]
-                + self.cfg.train_stall_penalty * self._stalled[rows, cols])
+                + self.cfg.train_stall_penalty * self._stalled[rows, cols]
+                + self.cfg.train_step_cost * self._steps[rows, cols])
 
     @property
     def training_episodes(self) -> int:

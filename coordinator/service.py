@@ -591,7 +591,8 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         init_scale=ev.init_scale, obstacle_starts=float(ev.obstacle_starts),
         flat_starts=float(ev.flat_starts), flat_starts_until=ev.flat_starts_until,
         pit_starts=float(ev.pit_starts), train_fall_penalty=float(ev.train_fall_penalty),
-        train_stall_penalty=float(ev.train_stall_penalty), held_out_every=ev.held_out_every,
+        train_stall_penalty=float(ev.train_stall_penalty), train_step_cost=float(ev.train_step_cost),
+        held_out_every=ev.held_out_every,
         held_out_episodes=ev.held_out_episodes, mirrored=ev.mirrored,
         x0_sha256="" if cfg.x0 is None else file_sha256(cfg.x0),
     )

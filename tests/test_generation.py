@@ -75,6 +75,17 @@ def test_the_stall_penalty_lands_on_stalled_training_episodes_only():
         EvolutionConfig(train_stall_penalty=-1.0)
 
 
+def test_the_step_cost_makes_a_slow_walker_worth_less_than_a_fast_one():
+    cfg = EvolutionConfig(popsize=2, episodes=1, train_step_cost=-0.005)
+    g = generation(0, cfg)
+    g.accept(Result(0, 0, 0, 10.0, 1000, False, 10.0))  # 10 units at 1 per 100 steps
+    g.accept(Result(0, 1, 0, 10.0, 250, False, 10.0))  # the same 10 units four times as fast
+    assert g.training_returns()[:, 0].tolist() == pytest.approx([10.0 - 5.0, 10.0 - 1.25])
+    assert EvolutionConfig().train_step_cost == 0.0  # off by default: the paper's rule
+    with pytest.raises(ConfigError, match="train_step_cost must be a finite number"):
+        EvolutionConfig(train_step_cost=float("nan"))
+
+
 def test_partial_results_survive_a_checkpoint_round_trip():
     g = generation(3)
     g.accept(Result(3, 2, 1, 1.25, 40, True, 0.5))
