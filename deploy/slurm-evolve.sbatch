@@ -39,7 +39,7 @@ srun --overlap --nodes="$SLURM_JOB_NUM_NODES" --ntasks-per-node=1 --cpus-per-tas
   bash -c 'n=$SLURM_CPUS_PER_TASK; [ "$(hostname)" = "'"$HEAD"'" ] && n=$((n - 2));
            trap "kill -TERM \$(jobs -p) 2>/dev/null; wait" TERM
            for i in $(seq 1 "$n"); do
-             OMP_NUM_THREADS=1 "'"$DUALM"'" worker --connect "'"$ENDPOINT"'" --run "'"$RUN"'" --id "$(hostname)-$i" &
+             OMP_NUM_THREADS=1 "'"$DUALM"'" worker --connect "'"$ENDPOINT"'" --run "'"$RUN"'" --slots auto --id "$(hostname)-$i" &
            done; wait' &
 WORKERS=$!
 

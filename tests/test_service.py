@@ -309,6 +309,23 @@ def test_one_worker_gives_the_same_final_mean(tiny_bundle_path, tmp_path, procs,
     assert np.array_equal(out.mean, reference_means[2])
 
 
+def test_auto_slots_are_measured_once_per_bundle_and_change_no_return(
+        tiny_bundle_path, tmp_path, procs, reference_means):
+    endpoint = loopback_endpoint(free_port())
+    logs = []
+    for run in ("auto1", "auto2"):  # the second run reuses the first one's measurement
+        worker = procs.worker(endpoint, tmp_path / "cache", run, "--once", "--slots", "auto")
+        out = CoordinatorThread(coord_cfg(tiny_bundle_path, run, tmp_path, endpoint,
+                                          generations=3)).result()
+        assert np.array_equal(out.mean, reference_means[2])
+        assert worker.wait(timeout=30) == 0
+        logs.append(worker.log_path.read_text())
+    assert "slots (measured: 8:" in logs[0] and "env-steps/s" in logs[0]
+    assert "slots (kept in" in logs[1] and "slots (measured" not in logs[1]
+    kept = json.loads(next((tmp_path / "cache").glob("*.slots.json")).read_text())
+    assert kept["numerics"] == numerics_class() and kept["slots"] in (8, 16, 32)
+
+
 def test_results_go_out_together_while_the_queue_is_long(tiny_bundle_path, tmp_path, procs):
     """32 tasks a generation for one 4-slot worker: most of each generation is spent with a long
     queue, where finished results are held and sent together instead of one message per

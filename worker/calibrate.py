@@ -10,9 +10,13 @@ one with the most env-steps/s wins. Slot counts never change returns (the kernel
 
 from __future__ import annotations
 
+import json
 import time
+from pathlib import Path
 
 import numpy as np
+
+from dualm.common.atomic import write_atomic
 
 CANDIDATES = (8, 16, 32)
 SECONDS = 1.5
@@ -49,6 +53,25 @@ def fastest_slots(bundle_path: str, candidates=CANDIDATES, seconds: float = SECO
     """(slot count with the most env-steps/s, {slots: steps/s}) for this bundle on this CPU."""
     from dualm.common.bundle import load_bundle
 
-    bundle = load_bundle(bundle_path)
+    return fastest_slots_of(load_bundle(bundle_path), candidates, seconds)
+
+
+def fastest_slots_of(bundle, candidates=CANDIDATES, seconds: float = SECONDS) -> tuple[int, dict]:
+    """:func:`fastest_slots` for a loaded bundle."""
     rates = {s: steps_per_second(bundle, s, seconds) for s in candidates}
     return max(rates, key=lambda s: rates[s]), rates
+
+
+def cached_fastest_slots(bundle, cache: Path, numerics: str) -> tuple[int, dict | None]:
+    """:func:`fastest_slots_of`, measured once per bundle and CPU class: the choice is kept in
+    ``cache`` (JSON) and reused while its numerics class matches; rates are None when reused."""
+    try:
+        kept = json.loads(cache.read_text())
+        if kept["numerics"] == numerics and int(kept["slots"]) in CANDIDATES:
+            return int(kept["slots"]), None
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # none yet, or unreadable: measure (again)
+    best, rates = fastest_slots_of(bundle)
+    write_atomic(cache, json.dumps({"numerics": numerics, "slots": best,
+                                    "rates": {str(s): round(r, 1) for s, r in rates.items()}}).encode())
+    return best, rates

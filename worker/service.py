@@ -31,7 +31,7 @@ import secrets
 import socket
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -73,6 +73,10 @@ class WorkerConfig:
     """Session: a client of tcp/127.0.0.1:7447 by default."""
     slots: int = 8
     """Episodes run in lockstep (the engine's batch)."""
+    auto_slots: bool = False
+    """Measure the fastest slot count for each run's bundle on this CPU instead (`--slots auto`,
+    ``worker/calibrate.py``; about 5 s, once per bundle: the choice is kept in the cache beside
+    the bundle). Slot counts never change returns."""
     prefetch: int | None = None
     """Tasks kept buffered beyond the slots, so that slots that free are refilled without a
     round trip (default: half the slots, at least 1). The buffer is topped up once it has run
@@ -200,6 +204,8 @@ class Worker:
         try:
             info = self._fetch_info(keys)
             bundle = self._obtain_bundle(keys, info)
+            if self.cfg.auto_slots:  # this run's count; the loop reads it from cfg
+                self.cfg = replace(self.cfg, slots=self._measured_slots(bundle, info.bundle_sha256))
             engine = self._build_engine(bundle, info)
         except (ValueError, OSError) as exc:
             log.error("worker %s: cannot join run %s: %s", self.worker_id, run, exc)
@@ -269,6 +275,16 @@ class Worker:
         log.info("worker %s: bundle %s... fetched (%d bytes), cached at %s",
                  self.worker_id, sha[:12], len(data), path)
         return bundle
+
+    def _measured_slots(self, bundle, sha: str) -> int:
+        from dualm.worker.calibrate import cached_fastest_slots
+
+        cache = Path(os.path.expanduser(self.cfg.cache_dir)) / f"{sha}.slots.json"
+        best, rates = cached_fastest_slots(bundle, cache, self.numerics)
+        how = ("measured: " + ", ".join(f"{s}: {r:.0f}" for s, r in rates.items()) + " env-steps/s"
+               if rates else f"kept in {cache}")
+        log.info("worker %s: %d slots (%s)", self.worker_id, best, how)
+        return best
 
     def _build_engine(self, bundle, info: RunInfo):
         from dualm.common.config import PolicyConfig
@@ -489,7 +505,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from dualm.common.zenoh_config import add_zenoh_arguments
 
     add_zenoh_arguments(parser)
-    parser.add_argument("--slots", type=int, default=8, help="episodes run in lockstep")
+    parser.add_argument("--slots", type=_slots_arg, default=8, metavar="N|auto",
+                        help="episodes run in lockstep; auto: the count that measures fastest "
+                        "for the run's bundle on this CPU (once per bundle, kept in the cache)")
     parser.add_argument("--prefetch", type=int, default=None,
                         help="tasks buffered beyond the free slots, topped up once used (default slots/2, while the queue is long)")
     parser.add_argument("--result-hold", type=float, default=0.5,
@@ -502,6 +520,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", default="INFO")
 
 
+def _slots_arg(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'auto', got {text!r}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     from dualm.common.wire import check_run_name, check_worker_id
 
@@ -512,7 +539,8 @@ def run(args: argparse.Namespace) -> int:
         check_worker_id(args.id)
     cfg = WorkerConfig(
         zenoh=for_endpoints(args.listen, args.connect, args.zenoh_config),
-        slots=args.slots, prefetch=args.prefetch, result_hold_s=args.result_hold, run=args.run,
+        slots=8 if args.slots == "auto" else args.slots, auto_slots=args.slots == "auto",
+        prefetch=args.prefetch, result_hold_s=args.result_hold, run=args.run,
         cache_dir=args.cache_dir,
         once=args.once, worker_id=args.id,
     )
