@@ -24,11 +24,12 @@ from dualm.worker.evaluate import format_report, play_episode, summarise
 def heuristic_gait():
     """The controller as an observation -> action map: it acts on the observation after each
     step and stands still (zero torque) for the first."""
-    controller, first = BipedalWalkerHeuristics(), [True]
+    controller, first = BipedalWalkerHeuristics(), True
 
     def act(obs):
-        if first[0]:
-            first[0] = False
+        nonlocal first
+        if first:
+            first = False
             return np.zeros(4)
         return controller.step_heuristic(np.concatenate([obs["state"], np.zeros(10)]))
 

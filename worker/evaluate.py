@@ -166,6 +166,7 @@ def summarise(episodes: list[dict], courses: list[list], end_x: float) -> dict[s
     distance = np.array([e["max_x"] - e["start_x"] for e in episodes])
     fell = np.array([e["fell"] for e in episodes], bool)
     reached_end = np.array([e["max_x"] >= end_x and not e["fell"] for e in episodes], bool)
+    steps = np.array([e["steps"] for e in episodes], np.float64)
     # Steps up to the last forward progress; loops that do not track it count every step.
     moving = np.array([e.get("moving_steps", e["steps"]) for e in episodes], np.float64)
     walked_pace, starts = pace(distance, moving), [e["start_x"] for e in episodes]
@@ -189,11 +190,11 @@ def summarise(episodes: list[dict], courses: list[list], end_x: float) -> dict[s
         "median": float(median), "q25": float(q25), "q75": float(q75),
         "min": float(r.min()), "max": float(r.max()),
         "fell": float(fell.mean()), "reached_end": float(reached_end.mean()),
-        "mean_distance": float(distance.mean()), "mean_steps": float(np.mean([e["steps"] for e in episodes])),
+        "mean_distance": float(distance.mean()), "mean_steps": float(steps.mean()),
         "timed_out": float((~fell & ~reached_end).mean()),
         "pace": walked_pace,
         "course_steps": 100.0 * (end_x - float(np.mean(starts))) / walked_pace if walked_pace else None,
-        "stood_steps": float(np.mean([e["steps"] for e in episodes]) - moving.mean()),
+        "stood_steps": float(steps.mean() - moving.mean()),
         "obstacles": obstacles,
     }
 
