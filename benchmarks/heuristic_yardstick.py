@@ -12,28 +12,18 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
-from gymnasium.envs.box2d.bipedal_walker import BipedalWalkerHeuristics
-
 from dualm.common.config import load_preset
 from dualm.common.env import END_X, make_env
+from dualm.common.gait import HeuristicGait
 from dualm.common.seeds import held_out_seeds
 from dualm.worker.evaluate import format_report, play_episode, summarise
 
 
 def heuristic_gait():
-    """The controller as an observation -> action map: it acts on the observation after each
-    step and stands still (zero torque) for the first."""
-    controller, first = BipedalWalkerHeuristics(), True
-
-    def act(obs):
-        nonlocal first
-        if first:
-            first = False
-            return np.zeros(4)
-        return controller.step_heuristic(np.concatenate([obs["state"], np.zeros(10)]))
-
-    return act
+    """The controller as an observation -> action map (the base gait of ``--base-gait
+    heuristic``, which is this walker with a zero policy on top)."""
+    gait = HeuristicGait()
+    return lambda obs: gait.act(obs["state"])
 
 
 def main() -> None:

@@ -23,6 +23,8 @@ TERRAIN_KINDS = ("grass", "stairs_up", "stairs_down", "pit", "stump")
 PAPER_TERRAIN = ("grass", "stairs_up", "stairs_down", "pit")
 
 COLLECT_POLICIES = ("uniform", "ou", "net")
+BASE_GAITS = ("none", "heuristic")
+"""``none``: the paper's policy alone; ``heuristic``: a correction to gymnasium's gait."""
 """The random policies data collection can mix (see CollectConfig.policies)."""
 
 
@@ -119,10 +121,16 @@ class PolicyConfig:
     standardise_inputs: bool = False
     """Feed the policy (x - mean) / std of its inputs, measured on the collected data and stored
     in the bundle (a deviation from the paper, which feeds them raw)."""
+    base_gait: str = "none"
+    """``heuristic``: the action is gymnasium's blind hand-written gait plus the policy's output,
+    clipped, so evolution learns a correction to a walking gait (a deviation; ``common/gait.py``).
+    ``none``: the policy alone, as in the paper."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("dualm", "so"):
             raise ConfigError(f"policy.kind must be 'dualm' or 'so', got {self.kind!r}")
+        if self.base_gait not in BASE_GAITS:
+            raise ConfigError(f"policy.base_gait must be one of {BASE_GAITS}, got {self.base_gait!r}")
         if self.hidden <= 0:
             raise ConfigError(f"policy.hidden must be positive, got {self.hidden}")
 

@@ -38,13 +38,14 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from dualm.common.config import BASE_GAITS
 from dualm.common.errors import InvalidInput
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """2: tasks carry their start and full-episode flag, results whether the walker fell and how far
 it got, the run info the input standardisation, summaries the held-out curve. 3: every task
 carries its lease token and every result echoes it; task and result batches name the
-coordinator instance."""
+coordinator instance. 4: the run info names the policy's base gait."""
 MAX_TOKEN = (1 << 62) - 1
 """Lease tokens are random integers in [1, MAX_TOKEN]; 0 is "no token"."""
 PREFIX = "dualm"
@@ -210,6 +211,13 @@ def _str(d: dict, key: str, max_len: int = MAX_ID_LEN) -> str:
     return v
 
 
+def _base_gait(d: dict) -> str:
+    v = _str(d, "policy_base_gait", 16)
+    if v not in BASE_GAITS:
+        raise WireError("malformed", f"policy_base_gait {v!r}")
+    return v
+
+
 def _bool(d: dict, key: str) -> bool:
     v = d.get(key)
     if not isinstance(v, bool):
@@ -277,6 +285,8 @@ class RunInfo:
     episodes: int
     policy_standardise: bool = False
     """The policy sees standardised inputs (the bundle's measured mean and std)."""
+    policy_base_gait: str = "none"
+    """``heuristic``: the policy corrects gymnasium's hand-written gait (``common/gait.py``)."""
     max_episode_steps: int | None = None
     """Episode length cap for this run (None: the bundle preset's limit)."""
     early_stop_steps: int | None = None
@@ -305,6 +315,7 @@ class RunInfo:
             popsize=_int(d, "popsize", 1, 1 << 20),
             episodes=_int(d, "episodes", 1, 1 << 16),
             policy_standardise=_bool(d, "policy_standardise"),
+            policy_base_gait=_base_gait(d),
             max_episode_steps=_opt_int(d, "max_episode_steps", 1, MAX_STEPS),
             early_stop_steps=_opt_int(d, "early_stop_steps", 1, MAX_STEPS),
         )

@@ -239,3 +239,28 @@ def test_standardised_inputs_change_actions_but_not_determinism(bundle, tiny_bun
     again = evaluate(b, params[::-1], [5], slots=8, policy=on, max_episode_steps=STEPS)
     assert not np.array_equal(raw.returns, std.returns)
     assert np.array_equal(std.returns, again.returns[::-1])
+
+
+def test_a_zero_policy_on_the_base_gait_is_the_gait_and_a_correction_stays_deterministic(bundle):
+    import dataclasses
+
+    from dualm.common.gait import HeuristicGait
+    from dualm.worker.evaluate import play_episode
+
+    on = dataclasses.replace(bundle.preset.policy, base_gait="heuristic")
+    n = policy_shape(on, bundle.preset).n_params
+    seeds = [5, 9]
+    zero = evaluate(bundle, np.zeros((1, n), np.float32), seeds, slots=2, policy=on)
+    env = make_env(bundle.preset.env)
+    for e, seed in enumerate(seeds):
+        gait = HeuristicGait()
+        alone = play_episode(env, seed, lambda obs, g=gait: g.act(obs["state"]))
+        assert zero.returns[0, e] == alone["return"] and zero.steps[0, e] == alone["steps"]
+    assert zero.steps.min() > STEPS  # the gait walks: its episodes outlast the cap below
+
+    params = candidates(bundle, 3, seed=7, policy=on) * 0.1
+    corrected = evaluate(bundle, params, seeds, slots=3, policy=on, max_episode_steps=STEPS)
+    again = evaluate(bundle, params[::-1], seeds, slots=8, policy=on, max_episode_steps=STEPS)
+    plain = evaluate(bundle, params, seeds, slots=3, max_episode_steps=STEPS)
+    assert np.array_equal(corrected.returns, again.returns[::-1])
+    assert not np.array_equal(corrected.returns, plain.returns)

@@ -82,3 +82,10 @@ def test_batched_weights_match_the_single_policy():
         w = ref.weights
         expected = np.tanh(w.w2 @ np.tanh(w.w1 @ x[r] + w.b1) + w.b2)
         np.testing.assert_allclose(out[r], expected, rtol=1e-5, atol=1e-6)
+
+
+def test_an_unknown_base_gait_is_a_config_error_naming_it():
+    from dualm.common.config import ConfigError
+
+    with pytest.raises(ConfigError, match="base_gait.*'cpg'"):
+        PolicyConfig(base_gait="cpg")

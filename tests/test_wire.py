@@ -163,6 +163,9 @@ def test_bad_requests_and_info_are_rejected():
     info = RunInfo("r1", "c", SHA, 10, "dualm", 32, 3044, 6, 1).to_dict()
     assert _reason(msgpack.packb(dict(info, bundle_sha256="zz")), "run_info", None) == "malformed"
     assert _reason(msgpack.packb(dict(info, policy_kind="x")), "run_info", None) == "malformed"
+    assert _reason(msgpack.packb(dict(info, policy_base_gait="cpg")), "run_info", None) == "malformed"
+    gait = RunInfo("r1", "c", SHA, 10, "dualm", 32, 3044, 6, 1, policy_base_gait="heuristic")
+    assert decode(encode(gait), "run_info") == gait
 
 
 def test_params_bytes_are_little_endian_float32():

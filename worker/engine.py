@@ -4,6 +4,7 @@ The closed loop per environment step t, for every live slot at once:
 
     o_t --VAE encoder--> z_t                                   (one batched call)
     a_t = policy(s_t, z_t, h_sm_t, h_om_t)                      (one batched matmul per layer)
+          [+ gait(s_t), clipped, with ``policy.base_gait``]     (one controller per slot)
     h_sm_{t+1} = StateModel.advance(s_t, a_t, h_sm_t)           (one batched LSTM step)
     h_om_{t+1} = ObservationModel.advance(z_t, a_t, h_om_t)     (one batched LSTM step)
     s_{t+1}, o_{t+1}, r_t = env.step(a_t)                       (one env per slot)
@@ -33,6 +34,7 @@ import torch
 
 from dualm.common.config import PolicyConfig
 from dualm.common.env import N_STATE, DualMWalker, make_env
+from dualm.common.gait import HeuristicGait
 from dualm.common.policy import BatchedWeights, check_params, policy_shape
 from dualm.common.wire import Result, TaskKey
 
@@ -140,6 +142,8 @@ class RolloutEngine:
         policy = policy or preset.policy
         self.shape = policy_shape(policy, preset)
         self.standardise = policy.standardise_inputs
+        self._gaits: list[HeuristicGait | None] | None = \
+            [None] * slots if policy.base_gait == "heuristic" else None
         self.early_stop_steps = early_stop_steps
         # The envs keep the preset's limit (full episodes); the training cap is the engine's.
         self.max_episode_steps = max_episode_steps
@@ -225,6 +229,8 @@ class RolloutEngine:
         for t in (self._h_sm, self._c_sm, self._h_om, self._c_om):
             t[row].zero_()
         self._weights.load(row, task.params)
+        if self._gaits is not None:
+            self._gaits[row] = HeuristicGait()
         self._slots[row] = _Slot(task, env.hull_x)
         return row
 
@@ -268,6 +274,8 @@ class RolloutEngine:
             if self.standardise:
                 x = b.policy_inputs(x)
             a = self._weights.forward(x, rows)
+            if self._gaits is not None:
+                a = self._with_gait(a, rows.start, live)
             if self.shape.uses_hidden_states:
                 # The hidden states the policy sees at t+1 summarise (s, z, a) up to t (Fig. 2).
                 h, c = b.state_model.advance(s, a, (self._h_sm[rows], self._c_sm[rows]))
@@ -275,6 +283,17 @@ class RolloutEngine:
                 h, c = b.obs_model.advance(z, a, (self._h_om[rows], self._c_om[rows]))
                 self._h_om[rows], self._c_om[rows] = h, c
         return a.numpy()
+
+    def _with_gait(self, a: torch.Tensor, start: int, live: list[int]) -> torch.Tensor:
+        """The block's actions on top of the base gait; the LSTMs see the action the env gets.
+        Elementwise per row, so a row's action still depends on its own row alone."""
+        assert self._gaits is not None
+        base = np.zeros(a.shape, np.float32)
+        for i in live:
+            gait = self._gaits[start + i]
+            assert gait is not None  # started with the slot
+            base[i] = gait.act(self._state[start + i])
+        return torch.clamp(a + torch.from_numpy(base), -1.0, 1.0)
 
     def _env_step(self, row: int, action: np.ndarray) -> EpisodeResult | None:
         slot = self._slots[row]

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from dualm.common.config import PolicyConfig
+from dualm.common.config import BASE_GAITS, PolicyConfig
 from dualm.common.errors import InvalidInput, MissingFile
 from dualm.common.numerics import numerics_class
 from dualm.common.run_dir import RunDir, load_params
@@ -316,6 +316,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bundle", help="model bundle (required with --params; overrides the run's)")
     p.add_argument("--policy", choices=("dualm", "so"), help="policy kind of --params "
                    "(default: the bundle preset's)")
+    p.add_argument("--base-gait", choices=BASE_GAITS, help="base gait of --params (default: the "
+                   "bundle preset's; a run's own comes from its run.json)")
     p.add_argument("--which", choices=("validated", "mean", "best", "all"), default="all",
                    help="which of the run's vectors to score: the CMA mean that scored best on the "
                    "validation terrains, the final CMA mean, the best candidate (default: all)")
@@ -350,6 +352,8 @@ def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
         policy = load_bundle(bundle).preset.policy
         if args.policy:
             policy = replace(policy, kind=args.policy)
+        if args.base_gait:
+            policy = replace(policy, base_gait=args.base_gait)
         policies = [PolicyToScore(Path(args.params).stem, load_params(args.params))]
     elif args.run_dir:
         which = ("validated", "mean", "best") if args.which == "all" else (args.which,)

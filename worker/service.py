@@ -291,7 +291,8 @@ class Worker:
         from dualm.worker.engine import RolloutEngine
 
         policy = PolicyConfig(kind=info.policy_kind, hidden=info.policy_hidden,
-                              standardise_inputs=info.policy_standardise)
+                              standardise_inputs=info.policy_standardise,
+                              base_gait=info.policy_base_gait)
         engine = RolloutEngine(bundle, policy, slots=self.cfg.slots,
                                early_stop_steps=info.early_stop_steps,
                                max_episode_steps=info.max_episode_steps)
