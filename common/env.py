@@ -513,7 +513,8 @@ class DualMWalker(gym.Env):
         near = np.abs(tx - x) < 1.5
         ground = float(np.max(np.asarray(w.terrain_y)[near])) if near.any() else bw.TERRAIN_HEIGHT
         dx, dy = x - START_X, ground - bw.TERRAIN_HEIGHT
-        for body in [w.hull, *w.legs]:
+        bodies: list[Any] = [w.hull, *w.legs]  # gymnasium types them Optional until its reset
+        for body in bodies:
             body.position = (body.position.x + dx, body.position.y + dy)
         full, *_ = w.step(np.zeros(N_ACTION, np.float32))
         w.game_over = False  # touching down from the shift is not a fall
@@ -574,7 +575,7 @@ class _WalkerSprite:
     """
 
     def __init__(self, walker: bw.BipedalWalker):
-        self.bodies = [*walker.legs, walker.hull]
+        self.bodies: list[Any] = [*walker.legs, walker.hull]  # Optional until reset, in gymnasium
         local = [np.asarray(b.fixtures[0].shape.vertices, np.float64) for b in self.bodies]
         self.local = np.concatenate(local)
         sizes = [len(v) for v in local]
