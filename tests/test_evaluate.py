@@ -135,8 +135,14 @@ def test_bare_params_baselines_and_bad_input(tiny_bundle_path, tmp_path):
               "--episodes", "3", "--workers", "1", "--baselines", "--json")
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout)
-    assert set(report["policies"]) == {"zero", "zero policy", "random actions"}
+    assert set(report["policies"]) == {"zero", "zero policy", "random actions", "hand-written gait"}
     assert report["policies"]["zero"]["returns"] == report["policies"]["zero policy"]["returns"]
+    on_gait = cli("evaluate", "--params", str(params), "--bundle", str(tiny_bundle_path),
+                  "--episodes", "3", "--workers", "1", "--base-gait", "heuristic", "--json")
+    assert on_gait.returncode == 0, on_gait.stderr
+    # the zero policy on the base gait is the gait baseline, episode for episode
+    assert json.loads(on_gait.stdout)["policies"]["zero"]["returns"] == \
+        report["policies"]["hand-written gait"]["returns"]
     for bad, message in (
         (["--params", str(params)], "--params needs --bundle"),
         (["--params", str(tmp_path / "missing.npy"), "--bundle", str(tiny_bundle_path)], "not found"),

@@ -129,6 +129,25 @@ def random_action_episodes(env_cfg, seeds: Sequence[int]) -> list[dict]:
     return out
 
 
+def gait_episodes(env_cfg, seeds: Sequence[int]) -> list[dict]:
+    """The hand-written baseline: gymnasium's blind walking state machine (``common/gait.py``),
+    a fresh controller per episode -- what ``--base-gait heuristic`` adds the policy to."""
+    from dualm.common.env import make_env
+    from dualm.common.gait import HeuristicGait
+
+    env = make_env(env_cfg)
+    out = []
+    for seed in seeds:
+        gait = HeuristicGait()
+
+        def walk(obs: dict, gait: HeuristicGait = gait) -> np.ndarray:
+            return gait.act(obs["state"])
+
+        out.append(play_episode(env, seed, walk))
+    env.close()
+    return out
+
+
 def play_episode(env, seed: int, act: Callable[[dict], Any]) -> dict:
     """One full episode on ``env`` outside the engine, ``act`` mapping each observation to the
     next action, as an episode record of :func:`run_episodes` (the baselines' loop)."""
@@ -254,6 +273,8 @@ def main(cfg: EvaluateConfig) -> dict[str, Any]:
     if cfg.baselines:
         episodes = random_action_episodes(preset.env, cfg.seeds)
         report["policies"]["random actions"] = _entry(None, episodes, courses, END_X)
+        episodes = gait_episodes(preset.env, cfg.seeds)
+        report["policies"]["hand-written gait"] = _entry(None, episodes, courses, END_X)
     return report
 
 
@@ -332,7 +353,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also record the first policy's first held-out episodes")
     p.add_argument("--video-episodes", type=int, default=2)
     p.add_argument("--baselines", action="store_true",
-                   help="also score the random policy and the zero policy (x0) on the same seeds")
+                   help="also score the random policy, the zero policy (x0) and gymnasium's "
+                   "blind hand-written gait on the same seeds")
 
 
 def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
