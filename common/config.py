@@ -23,9 +23,9 @@ TERRAIN_KINDS = ("grass", "stairs_up", "stairs_down", "pit", "stump")
 PAPER_TERRAIN = ("grass", "stairs_up", "stairs_down", "pit")
 
 COLLECT_POLICIES = ("uniform", "ou", "net")
+"""The random policies data collection can mix (see CollectConfig.policies)."""
 BASE_GAITS = ("none", "heuristic")
 """``none``: the paper's policy alone; ``heuristic``: a correction to gymnasium's gait."""
-"""The random policies data collection can mix (see CollectConfig.policies)."""
 
 
 class ConfigError(InvalidInput):

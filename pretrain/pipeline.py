@@ -207,5 +207,6 @@ def run(args: argparse.Namespace) -> int:
         print("held-out return (full episodes, terrains evolution never saw): "
               f"{picked}final CMA mean {h['mean']['mean']:.2f} ± {h['mean']['ci95']:.2f}; random actions "
               f"{h['random actions']['mean']:.2f}; zero policy {h['zero policy']['mean']:.2f}; "
-              f"hand-written gait {h['hand-written gait']['mean']:.2f}; standing still would score 0 (details: {e['run_dir']}/evaluate.json)")
+              f"hand-written gait {h['hand-written gait']['mean']:.2f}; standing still would "
+              f"score 0 (details: {e['run_dir']}/evaluate.json)")
     return 0

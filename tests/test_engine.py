@@ -244,17 +244,14 @@ def test_standardised_inputs_change_actions_but_not_determinism(bundle, tiny_bun
 def test_a_zero_policy_on_the_base_gait_is_the_gait_and_a_correction_stays_deterministic(bundle):
     import dataclasses
 
-    from dualm.common.gait import HeuristicGait
-    from dualm.worker.evaluate import play_episode
+    from dualm.worker.evaluate import gait_episodes
 
     on = dataclasses.replace(bundle.preset.policy, base_gait="heuristic")
     n = policy_shape(on, bundle.preset).n_params
     seeds = [5, 9]
     zero = evaluate(bundle, np.zeros((1, n), np.float32), seeds, slots=2, policy=on)
-    env = make_env(bundle.preset.env)
-    for e, seed in enumerate(seeds):
-        gait = HeuristicGait()
-        alone = play_episode(env, seed, lambda obs, g=gait: g.act(obs["state"]))
+    # the gait alone, outside the engine (the loop the baselines share)
+    for e, alone in enumerate(gait_episodes(bundle.preset.env, seeds)):
         assert zero.returns[0, e] == alone["return"] and zero.steps[0, e] == alone["steps"]
     assert zero.steps.min() > STEPS  # the gait walks: its episodes outlast the cap below
 
