@@ -125,6 +125,10 @@ class PolicyConfig:
     """``heuristic``: the action is gymnasium's blind hand-written gait plus the policy's output,
     clipped, so evolution learns a correction to a walking gait (a deviation; ``common/gait.py``).
     ``none``: the policy alone, as in the paper."""
+    lidar: bool = False
+    """Append gymnasium's 10 lidar values to the policy's inputs: privileged sight of the terrain
+    ahead, which the paper replaces by the camera. A diagnostic (a deviation): does the walker
+    learn faster when it sees the ground exactly, i.e. does perception or the search limit it?"""
 
     def __post_init__(self) -> None:
         if self.kind not in ("dualm", "so"):
@@ -133,6 +137,9 @@ class PolicyConfig:
             raise ConfigError(f"policy.base_gait must be one of {BASE_GAITS}, got {self.base_gait!r}")
         if self.hidden <= 0:
             raise ConfigError(f"policy.hidden must be positive, got {self.hidden}")
+        if self.lidar and self.standardise_inputs:
+            # the bundle's input statistics were measured without the lidar
+            raise ConfigError("policy.lidar and policy.standardise_inputs cannot be combined")
 
 
 @dataclass(frozen=True)

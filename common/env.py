@@ -26,7 +26,7 @@ from gymnasium.envs.box2d import bipedal_walker as bw
 from dualm.common import ENV_ID  # noqa: F401  (registered on package import)
 from dualm.common.config import EnvConfig
 from dualm.common.seeds import HELD_OUT_BIT, START_KINDS
-from dualm.common.spaces import FALL_PENALTY, N_ACTION, N_STATE
+from dualm.common.spaces import FALL_PENALTY, N_ACTION, N_LIDAR, N_STATE
 
 VIEW_H, VIEW_W = bw.VIEWPORT_H, bw.VIEWPORT_W  # gymnasium's 400x600 third-person view
 CROP_H = 250  # the paper keeps the lower 250 rows of the grey view (Fig. 4)
@@ -41,6 +41,10 @@ gap (2.3 to 4.2 units long), so the walker lands on flat ground with the obstacl
 # gymnasium's obstacle codes in `_generate_terrain`; it picks one with integers(1, _STATES_).
 _GYM_CODE = {"stump": 1, "stairs_up": 2, "stairs_down": 2, "pit": 3}
 _N_GYM_STATES = 4  # gymnasium: GRASS, STUMP, STAIRS, PIT, _STATES_ = range(5)
+# gymnasium's lidar fan: ray i leaves the hull at 1.5 * i / 10 rad from straight down, towards the
+# front, LIDAR_RANGE long; each ray's end offset, computed as gymnasium computes it per step.
+_LIDAR_REACH = [(math.sin(1.5 * i / 10.0) * bw.LIDAR_RANGE, math.cos(1.5 * i / 10.0) * bw.LIDAR_RANGE)
+                for i in range(N_LIDAR)]
 
 # gymnasium's colours (RGB); grey uses ITU-R BT.601 luma, the same weights as cv2.COLOR_RGB2GRAY.
 SKY = (215, 215, 255)
@@ -255,6 +259,19 @@ class _CourseWalker(bw.BipedalWalker):
         terminated = bool(self.game_over or x < 0 or x > END_X)
         return state, 0.0, terminated, False, {}
 
+    def lidar_ranges(self) -> np.ndarray:
+        """float32[10]: gymnasium's lidar values at the hull's position now (the fraction of each
+        ray's range to the first terrain it hits, 1 where none), the values its step would append
+        to the state. Cast on demand only: the paper's walker does not observe them."""
+        pos = self.body.position
+        out = np.empty(N_LIDAR, np.float32)
+        for i, (ray, (dx, dy)) in enumerate(zip(self.lidar, _LIDAR_REACH, strict=True)):
+            ray.fraction = 1.0  # gymnasium's callback keeps the last hit's fraction
+            ray.p1, ray.p2 = pos, (pos[0] + dx, pos[1] - dy)
+            Box2D.b2World.RayCast(self.world, ray, ray.p1, ray.p2)  # the instance's is a no-op
+            out[i] = ray.fraction
+        return out
+
     def _generate_terrain(self, hardcore: bool) -> None:
         if self._cached is not None:
             self._rebuild(self._cached)
@@ -456,6 +473,11 @@ class DualMWalker(gym.Env):
     @property
     def hull_x(self) -> float:
         return float(self.walker.body.position.x)
+
+    def lidar_ranges(self) -> np.ndarray:
+        """float32[10]: gymnasium's lidar values now (``policy.lidar``, a diagnostic: the paper's
+        walker sees the image instead)."""
+        return self.walker.lidar_ranges()
 
     @property
     def course(self) -> list[tuple[str, float]]:

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from dualm.common.config import PolicyConfig, Preset
-from dualm.common.spaces import N_ACTION, N_STATE
+from dualm.common.spaces import N_ACTION, N_LIDAR, N_STATE
 
 
 @dataclass(frozen=True)
@@ -29,6 +29,8 @@ class PolicyShape:
     n_in: int
     hidden: int
     n_out: int = N_ACTION
+    lidar: bool = False
+    """The last N_LIDAR inputs are gymnasium's lidar values (``PolicyConfig.lidar``)."""
 
     @property
     def n_params(self) -> int:
@@ -40,11 +42,13 @@ class PolicyShape:
 
 
 def policy_shape(policy: PolicyConfig, preset: Preset) -> PolicyShape:
-    """Input size N_s + N_z (+ N_hs + N_ho for DualM-Control), section III.B."""
+    """Input size N_s + N_z (+ N_hs + N_ho for DualM-Control), section III.B (+ the lidar)."""
     n_in = N_STATE + preset.vae.n_z
     if policy.kind == "dualm":
         n_in += preset.models.state_hidden + preset.models.obs_hidden
-    return PolicyShape(kind=policy.kind, n_in=n_in, hidden=policy.hidden)
+    if policy.lidar:
+        n_in += N_LIDAR
+    return PolicyShape(kind=policy.kind, n_in=n_in, hidden=policy.hidden, lidar=policy.lidar)
 
 
 def fan_in_scales(shape: PolicyShape) -> np.ndarray:
@@ -108,9 +112,14 @@ class DualMPolicy:
         """(N_s + N_z + N_hs + N_ho,) input vector, in the order of Fig. 2."""
         return np.concatenate([s, z, h_sm, h_om]).astype(np.float32)
 
-    def act(self, s, z, h_sm=None, h_om=None) -> np.ndarray:
+    def act(self, s, z, h_sm=None, h_om=None, lidar=None) -> np.ndarray:
+        """``lidar``: float[10], for (and only for) a ``lidar`` shape."""
+        if (lidar is not None) != self.shape.lidar:
+            raise ValueError(f"this policy {'needs' if self.shape.lidar else 'takes no'} lidar values")
         w = self.weights
         x = self.inputs(s, z, h_sm, h_om)
+        if lidar is not None:
+            x = np.concatenate([x, np.asarray(lidar, np.float32)])
         return np.tanh(w.w2 @ np.tanh(w.w1 @ x + w.b1) + w.b2)
 
 

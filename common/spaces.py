@@ -10,3 +10,6 @@ N_ACTION = 4
 """Torques of the four leg joints, in [-1, 1]."""
 FALL_PENALTY = -10.0
 """The paper's fall reward: a fall gives -10 and ends the episode (section IV.A)."""
+N_LIDAR = 10
+"""gymnasium's lidar rays (its observation's last ten values), which the paper replaces with the
+camera image; only the ``policy.lidar`` diagnostic observes them."""

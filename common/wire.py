@@ -41,7 +41,7 @@ import numpy as np
 from dualm.common.config import BASE_GAITS
 from dualm.common.errors import InvalidInput
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 """2: tasks carry their start and full-episode flag, results whether the walker fell and how far
 it got, the run info the input standardisation, summaries the held-out curve. 3: every task
 carries its lease token and every result echoes it; task and result batches name the
@@ -287,6 +287,8 @@ class RunInfo:
     """The policy sees standardised inputs (the bundle's measured mean and std)."""
     policy_base_gait: str = "none"
     """``heuristic``: the policy corrects gymnasium's hand-written gait (``common/gait.py``)."""
+    policy_lidar: bool = False
+    """The policy also sees gymnasium's 10 lidar values (a diagnostic; ``PolicyConfig.lidar``)."""
     max_episode_steps: int | None = None
     """Episode length cap for this run (None: the bundle preset's limit)."""
     early_stop_steps: int | None = None
@@ -316,6 +318,7 @@ class RunInfo:
             episodes=_int(d, "episodes", 1, 1 << 16),
             policy_standardise=_bool(d, "policy_standardise"),
             policy_base_gait=_base_gait(d),
+            policy_lidar=_bool(d, "policy_lidar"),
             max_episode_steps=_opt_int(d, "max_episode_steps", 1, MAX_STEPS),
             early_stop_steps=_opt_int(d, "early_stop_steps", 1, MAX_STEPS),
         )

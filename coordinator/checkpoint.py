@@ -79,6 +79,7 @@ class RunIdentity:
     held_out_episodes: int = 16
     mirrored: bool = False
     policy_base_gait: str = "none"
+    policy_lidar: bool = False
     x0_sha256: str = ""
     """sha256 of the ``--x0`` file the search started from ("": zeros)."""
 

@@ -33,7 +33,8 @@ EVOLUTION_FIELDS = ("popsize", "sigma0", "episodes", "generations", "seed", "cma
                     "max_episode_steps", "early_stop_steps", "init_scale", "obstacle_starts",
                     "flat_starts", "flat_starts_until", "pit_starts", "train_fall_penalty",
                     "train_stall_penalty", "train_step_cost", "held_out_every", "held_out_episodes")
-POLICY_FLAGS = flags_of(PolicyConfig, "policy", ("kind", "hidden", "standardise_inputs", "base_gait"),
+POLICY_FLAGS = flags_of(PolicyConfig, "policy", ("kind", "hidden", "standardise_inputs", "base_gait",
+                                                  "lidar"),
                         choices={"kind": ("dualm", "so"), "base_gait": BASE_GAITS},
                         rename={"kind": "policy", "hidden": "policy_hidden"})
 """The evolved network's flags (also `dualm collect-policy`'s: the policy a run evolved)."""

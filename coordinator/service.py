@@ -210,7 +210,8 @@ class Coordinator:
             bundle_size=len(bundle_bytes), policy_kind=cfg.policy.kind,
             policy_hidden=cfg.policy.hidden, n_params=n_params, popsize=cfg.evolution.popsize,
             episodes=cfg.evolution.episodes, policy_standardise=cfg.policy.standardise_inputs,
-            policy_base_gait=cfg.policy.base_gait, max_episode_steps=cfg.max_episode_steps,
+            policy_base_gait=cfg.policy.base_gait, policy_lidar=cfg.policy.lidar,
+            max_episode_steps=cfg.max_episode_steps,
             early_stop_steps=cfg.early_stop_steps,
         )
         self._info_bytes = encode(self._info)
@@ -594,7 +595,7 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         train_stall_penalty=float(ev.train_stall_penalty), train_step_cost=float(ev.train_step_cost),
         held_out_every=ev.held_out_every,
         held_out_episodes=ev.held_out_episodes, mirrored=ev.mirrored,
-        policy_base_gait=cfg.policy.base_gait,
+        policy_base_gait=cfg.policy.base_gait, policy_lidar=cfg.policy.lidar,
         x0_sha256="" if cfg.x0 is None else file_sha256(cfg.x0),
     )
 

@@ -241,6 +241,29 @@ def test_standardised_inputs_change_actions_but_not_determinism(bundle, tiny_bun
     assert np.array_equal(std.returns, again.returns[::-1])
 
 
+def test_the_lidar_diagnostic_sees_the_envs_lidar_and_stays_deterministic(bundle):
+    import dataclasses
+
+    on = dataclasses.replace(bundle.preset.policy, lidar=True)
+    shape = policy_shape(on, bundle.preset)
+    params = candidates(bundle, 3, seed=8, policy=on)
+    seeds = [5, 9]
+    seeing = evaluate(bundle, params, seeds, slots=3, policy=on, max_episode_steps=STEPS)
+    again = evaluate(bundle, params[::-1], seeds, slots=8, policy=on, max_episode_steps=STEPS)
+    assert np.array_equal(seeing.returns, again.returns[::-1])
+    blind = params.copy()  # the lidar's weights are the last ten columns of W1
+    blind[:, : shape.hidden * shape.n_in].reshape(3, shape.hidden, shape.n_in)[:, :, -10:] = 0
+    assert not np.array_equal(seeing.returns,
+                              evaluate(bundle, blind, seeds, slots=3, policy=on,
+                                       max_episode_steps=STEPS).returns)
+    engine = RolloutEngine(bundle, on, slots=2)
+    engine.submit(EpisodeTask("t", params[0], 5), row=1)
+    for _ in range(3):
+        engine.step()
+        # what the policy sees next step is the env's lidar now
+        assert np.array_equal(engine._lidar[1], engine.envs[1].lidar_ranges())
+
+
 def test_a_zero_policy_on_the_base_gait_is_the_gait_and_a_correction_stays_deterministic(bundle):
     import dataclasses
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import functools
+
+import Box2D
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -66,6 +69,38 @@ def test_state_is_gymnasiums_first_14_values_step_by_step(terrain):
     env = DualMWalker(image_shape=FAST, terrain=terrain)
     obs, _ = env.reset(seed=3)
     assert obs["state"].shape == (14,) and obs["state"].dtype == np.float32
+
+
+class _GymnasiumLidar(_GymnasiumStep):
+    """gymnasium's own step with its lidar cast (the world's real ``RayCast``)."""
+
+    def reset(self, **kwargs):
+        out = super().reset(**kwargs)
+        self.world.RayCast = functools.partial(Box2D.b2World.RayCast, self.world)
+        return out
+
+
+def test_lidar_ranges_are_gymnasiums_last_10_values():
+    for seed in range(3):
+        ours, ref = env_module._CourseWalker(("stairs_up", "stairs_down", "pit")), \
+            _GymnasiumLidar(("stairs_up", "stairs_down", "pit"))
+        ours.reset(seed=seed)
+        ref.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        hits = 0
+        for t in range(200):
+            action = rng.uniform(-1, 1, 4).astype(np.float32)
+            _, _, done, _, _ = ours.step(action)
+            r, _, _, _, _ = ref.step(action)
+            lidar = ours.lidar_ranges()
+            assert lidar.dtype == np.float32 and np.array_equal(lidar, r[14:]), (seed, t)
+            hits += int((lidar < 1).sum())
+            if done:
+                break
+        assert hits > 0  # the rays reach the ground
+    env = DualMWalker(image_shape=FAST)
+    env.reset(seed=1)
+    assert env.lidar_ranges().shape == (10,)
 
 
 def test_reset_and_step_are_deterministic_for_a_seed():

@@ -143,6 +143,16 @@ def test_bare_params_baselines_and_bad_input(tiny_bundle_path, tmp_path):
     # the zero policy on the base gait is the gait baseline, episode for episode
     assert json.loads(on_gait.stdout)["policies"]["zero"]["returns"] == \
         report["policies"]["hand-written gait"]["returns"]
+    # the lidar diagnostic: a zero policy is the zero policy, and a vector without the lidar
+    # inputs is refused with its length
+    np.save(tmp_path / "zero_lidar.npy", np.zeros(3044 + 32 * 10, np.float32))
+    seen = [cli("evaluate", "--params", str(p), "--bundle", str(tiny_bundle_path), "--episodes", "3",
+                "--workers", "1", "--lidar", "--json") for p in (tmp_path / "zero_lidar.npy", params)]
+    assert seen[0].returncode == 0, seen[0].stderr
+    assert json.loads(seen[0].stdout)["policies"]["zero_lidar"]["returns"] == \
+        report["policies"]["zero"]["returns"]
+    assert seen[1].returncode != 0 and "3044 parameters" in seen[1].stderr and \
+        "has 3364" in seen[1].stderr, seen[1].stderr
     for bad, message in (
         (["--params", str(params)], "--params needs --bundle"),
         (["--params", str(tmp_path / "missing.npy"), "--bundle", str(tiny_bundle_path)], "not found"),

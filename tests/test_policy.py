@@ -84,6 +84,28 @@ def test_batched_weights_match_the_single_policy():
         np.testing.assert_allclose(out[r], expected, rtol=1e-5, atol=1e-6)
 
 
+def test_the_lidar_diagnostic_appends_ten_inputs():
+    from dualm.common.config import ConfigError
+
+    preset = load_preset("fast")
+    plain, seeing = policy_shape(PolicyConfig(), preset), policy_shape(PolicyConfig(lidar=True), preset)
+    assert seeing.lidar and seeing.n_in == plain.n_in + 10 and seeing.n_params == 3044 + 32 * 10
+    rng = np.random.default_rng(3)
+    params = rng.normal(size=seeing.n_params).astype(np.float32)
+    policy = DualMPolicy(seeing, params)
+    s, z, h_sm, h_om, lidar = (rng.normal(size=n) for n in (14, 16, 28, 32, 10))
+    w = policy.weights  # the lidar values are the last ten inputs
+    x = np.concatenate([s, z, h_sm, h_om, lidar]).astype(np.float32)
+    expected = np.tanh(w.w2 @ np.tanh(w.w1 @ x + w.b1) + w.b2)
+    np.testing.assert_allclose(policy.act(s, z, h_sm, h_om, lidar), expected, rtol=1e-6)
+    with pytest.raises(ValueError, match="needs lidar"):
+        policy.act(s, z, h_sm, h_om)
+    with pytest.raises(ValueError, match="takes no lidar"):
+        DualMPolicy(plain, params[: plain.n_params]).act(s, z, h_sm, h_om, lidar)
+    with pytest.raises(ConfigError, match="lidar and policy.standardise_inputs"):
+        PolicyConfig(lidar=True, standardise_inputs=True)
+
+
 def test_an_unknown_base_gait_is_a_config_error_naming_it():
     from dualm.common.config import ConfigError
 

@@ -246,19 +246,23 @@ def test_the_stall_penalty_reaches_the_fleets_returns(tiny_bundle_path, tmp_path
     assert out.generation == 2 and np.array_equal(out.mean, want)
 
 
-def test_the_base_gait_reaches_the_fleets_engines(tiny_bundle_path, tmp_path, fleet):
+@pytest.mark.parametrize("change", [{"base_gait": "heuristic"}, {"lidar": True}],
+                         ids=["base_gait", "lidar"])
+def test_the_policy_settings_reach_the_fleets_engines(tiny_bundle_path, tmp_path, fleet, change):
+    """The base gait and the lidar diagnostic travel in the run info to every worker's engine."""
     from dualm.common.bundle import load_bundle
     from dualm.common.policy import policy_param_count
     from dualm.worker.engine import evaluate
 
     bundle = load_bundle(tiny_bundle_path)
-    policy = replace(bundle.preset.policy, base_gait="heuristic")
+    policy = replace(bundle.preset.policy, **change)
     evo = Evolution(policy_param_count(policy, bundle), replace(EVO, generations=1))
     ev = evaluate(bundle, evo.ask(), episode_seeds(EVO.seed, 0, EVO.episodes), slots=3,
                   policy=policy, max_episode_steps=MAX_STEPS)
     evo.tell(ev.returns)
     assert not np.array_equal(evo.mean, reference_run(tiny_bundle_path, replace(EVO, generations=1))[0])
-    cfg = coord_cfg(tiny_bundle_path, "gait", tmp_path, fleet, generations=1, policy=policy)
+    cfg = coord_cfg(tiny_bundle_path, next(iter(change)).replace("_", "-"), tmp_path, fleet,
+                    generations=1, policy=policy)
     out = CoordinatorThread(cfg, wait_workers=2).result()
     assert out.generation == 1 and np.array_equal(out.mean, evo.mean)
 

@@ -166,6 +166,9 @@ def test_bad_requests_and_info_are_rejected():
     assert _reason(msgpack.packb(dict(info, policy_base_gait="cpg")), "run_info", None) == "malformed"
     gait = RunInfo("r1", "c", SHA, 10, "dualm", 32, 3044, 6, 1, policy_base_gait="heuristic")
     assert decode(encode(gait), "run_info") == gait
+    assert _reason(msgpack.packb(dict(info, policy_lidar="yes")), "run_info", None) == "malformed"
+    lidar = RunInfo("r1", "c", SHA, 10, "dualm", 32, 3364, 6, 1, policy_lidar=True)
+    assert decode(encode(lidar), "run_info") == lidar
 
 
 def test_params_bytes_are_little_endian_float32():

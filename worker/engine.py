@@ -5,6 +5,7 @@ The closed loop per environment step t, for every live slot at once:
     o_t --VAE encoder--> z_t                                   (one batched call)
     a_t = policy(s_t, z_t, h_sm_t, h_om_t)                      (one batched matmul per layer)
           [+ gait(s_t), clipped, with ``policy.base_gait``]     (one controller per slot)
+          [policy inputs + lidar_t, with ``policy.lidar``]        (ten ray casts per slot)
     h_sm_{t+1} = StateModel.advance(s_t, a_t, h_sm_t)           (one batched LSTM step)
     h_om_{t+1} = ObservationModel.advance(z_t, a_t, h_om_t)     (one batched LSTM step)
     s_{t+1}, o_{t+1}, r_t = env.step(a_t)                       (one env per slot)
@@ -36,6 +37,7 @@ from dualm.common.config import PolicyConfig
 from dualm.common.env import N_STATE, DualMWalker, make_env
 from dualm.common.gait import HeuristicGait
 from dualm.common.policy import BatchedWeights, check_params, policy_shape
+from dualm.common.spaces import N_LIDAR
 from dualm.common.wire import Result, TaskKey
 
 KERNEL_BATCH = 8
@@ -157,6 +159,9 @@ class RolloutEngine:
         self._image = np.zeros((rows, h, w), np.uint8)
         self._state_t = torch.from_numpy(self._state)
         self._image_t = torch.from_numpy(self._image)
+        # The lidar diagnostic's values, cast per step only when the policy sees them.
+        self._lidar = np.ones((rows, N_LIDAR), np.float32) if self.shape.lidar else None
+        self._lidar_t = None if self._lidar is None else torch.from_numpy(self._lidar)
         m = preset.models
         self._h_sm = torch.zeros(rows, m.state_hidden)
         self._c_sm = torch.zeros(rows, m.state_hidden)
@@ -226,6 +231,8 @@ class RolloutEngine:
         obs, _ = env.reset(seed=task.seed, options={"start": task.start})
         self._state[row] = obs["state"]
         self._image[row] = obs["image"]
+        if self._lidar is not None:
+            self._lidar[row] = env.lidar_ranges()
         for t in (self._h_sm, self._c_sm, self._h_om, self._c_om):
             t[row].zero_()
         self._weights.load(row, task.params)
@@ -271,6 +278,8 @@ class RolloutEngine:
                 x = torch.cat([s, z, self._h_sm[rows], self._h_om[rows]], dim=1)
             else:
                 x = torch.cat([s, z], dim=1)
+            if self._lidar_t is not None:
+                x = torch.cat([x, self._lidar_t[rows]], dim=1)
             if self.standardise:
                 x = b.policy_inputs(x)
             a = self._weights.forward(x, rows)
@@ -304,6 +313,8 @@ class RolloutEngine:
         slot.steps += 1
         self._state[row] = obs["state"]
         self._image[row] = obs["image"]
+        if self._lidar is not None:
+            self._lidar[row] = env.lidar_ranges()
         stalled = self._progress(slot, info["hull_x"])
         ended_by_stall = False
         if not (terminated or truncated or slot.task.full):

@@ -339,6 +339,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "(default: the bundle preset's)")
     p.add_argument("--base-gait", choices=BASE_GAITS, help="base gait of --params (default: the "
                    "bundle preset's; a run's own comes from its run.json)")
+    p.add_argument("--lidar", action="store_true", help="--params sees gymnasium's 10 lidar values "
+                   "too (the policy.lidar diagnostic; a run's own setting comes from its run.json)")
     p.add_argument("--which", choices=("validated", "mean", "best", "all"), default="all",
                    help="which of the run's vectors to score: the CMA mean that scored best on the "
                    "validation terrains, the final CMA mean, the best candidate (default: all)")
@@ -376,6 +378,8 @@ def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
             policy = replace(policy, kind=args.policy)
         if args.base_gait:
             policy = replace(policy, base_gait=args.base_gait)
+        if args.lidar:
+            policy = replace(policy, lidar=True)
         policies = [PolicyToScore(Path(args.params).stem, load_params(args.params))]
     elif args.run_dir:
         which = ("validated", "mean", "best") if args.which == "all" else (args.which,)
@@ -399,7 +403,7 @@ def _check_lengths(policies, policy: PolicyConfig, bundle: str) -> None:
     for p in policies:
         if len(p.params) != n:
             raise InvalidInput(f"{p.name}: {len(p.params)} parameters, but the {policy.kind} policy "
-                               f"of this bundle has {n} (another bundle or --policy?)")
+                               f"of this bundle has {n} (another bundle, --policy or --lidar?)")
 
 
 def _sb3_spec(spec: str) -> tuple[str, str]:
