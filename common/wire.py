@@ -45,7 +45,8 @@ SCHEMA_VERSION = 5
 """2: tasks carry their start and full-episode flag, results whether the walker fell and how far
 it got, the run info the input standardisation, summaries the held-out curve. 3: every task
 carries its lease token and every result echoes it; task and result batches name the
-coordinator instance. 4: the run info names the policy's base gait."""
+coordinator instance. 4: the run info names the policy's base gait. 5: and whether it sees
+the lidar."""
 MAX_TOKEN = (1 << 62) - 1
 """Lease tokens are random integers in [1, MAX_TOKEN]; 0 is "no token"."""
 PREFIX = "dualm"

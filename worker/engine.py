@@ -5,7 +5,7 @@ The closed loop per environment step t, for every live slot at once:
     o_t --VAE encoder--> z_t                                   (one batched call)
     a_t = policy(s_t, z_t, h_sm_t, h_om_t)                      (one batched matmul per layer)
           [+ gait(s_t), clipped, with ``policy.base_gait``]     (one controller per slot)
-          [policy inputs + lidar_t, with ``policy.lidar``]        (ten ray casts per slot)
+          [inputs + lidar_t, with ``policy.lidar``]             (ten ray casts per slot)
     h_sm_{t+1} = StateModel.advance(s_t, a_t, h_sm_t)           (one batched LSTM step)
     h_om_{t+1} = ObservationModel.advance(z_t, a_t, h_om_t)     (one batched LSTM step)
     s_{t+1}, o_{t+1}, r_t = env.step(a_t)                       (one env per slot)
