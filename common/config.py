@@ -139,7 +139,8 @@ class PolicyConfig:
             raise ConfigError(f"policy.hidden must be positive, got {self.hidden}")
         if self.lidar and self.standardise_inputs:
             # the bundle's input statistics were measured without the lidar
-            raise ConfigError("policy.lidar and policy.standardise_inputs cannot be combined")
+            raise ConfigError("policy.lidar and policy.standardise_inputs (--lidar, "
+                              "--standardise-inputs) cannot be combined")
 
 
 @dataclass(frozen=True)

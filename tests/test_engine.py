@@ -257,7 +257,10 @@ def test_the_lidar_diagnostic_sees_the_envs_lidar_and_stays_deterministic(bundle
                               evaluate(bundle, blind, seeds, slots=3, policy=on,
                                        max_episode_steps=STEPS).returns)
     engine = RolloutEngine(bundle, on, slots=2)
-    engine.submit(EpisodeTask("t", params[0], 5), row=1)
+    engine.submit(EpisodeTask("t", params[0], 5, start="obstacle"), row=1)
+    # right after the reset (here moved before an obstacle), then after each step
+    assert np.array_equal(engine._lidar[1], engine.envs[1].lidar_ranges())
+    assert (engine._lidar[1] < 1).any()  # the rays reach the ground at the start
     for _ in range(3):
         engine.step()
         # what the policy sees next step is the env's lidar now

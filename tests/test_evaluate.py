@@ -147,7 +147,7 @@ def test_bare_params_baselines_and_bad_input(tiny_bundle_path, tmp_path):
     # inputs is refused with its length
     np.save(tmp_path / "zero_lidar.npy", np.zeros(3044 + 32 * 10, np.float32))
     seen = [cli("evaluate", "--params", str(p), "--bundle", str(tiny_bundle_path), "--episodes", "3",
-                "--workers", "1", "--lidar", "--json") for p in (tmp_path / "zero_lidar.npy", params)]
+                "--workers", "1", "--lidar", "on", "--json") for p in (tmp_path / "zero_lidar.npy", params)]
     assert seen[0].returncode == 0, seen[0].stderr
     assert json.loads(seen[0].stdout)["policies"]["zero_lidar"]["returns"] == \
         report["policies"]["zero"]["returns"]
@@ -157,6 +157,7 @@ def test_bare_params_baselines_and_bad_input(tiny_bundle_path, tmp_path):
         (["--params", str(params)], "--params needs --bundle"),
         (["--params", str(tmp_path / "missing.npy"), "--bundle", str(tiny_bundle_path)], "not found"),
         ([str(tmp_path)], "not a run directory"),
+        ([str(tmp_path), "--lidar", "on"], "--lidar applies to --params only"),
         (["--params", str(params), "--bundle", str(tiny_bundle_path), "--seed-file",
           str(tmp_path / "none.txt")], "seed file not found"),
     ):

@@ -35,6 +35,7 @@ import numpy as np
 from dualm.common.config import BASE_GAITS, PolicyConfig
 from dualm.common.errors import InvalidInput, MissingFile
 from dualm.common.numerics import numerics_class
+from dualm.common.options import on_off
 from dualm.common.run_dir import RunDir, load_params
 from dualm.common.seeds import held_out_seeds
 
@@ -339,8 +340,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "(default: the bundle preset's)")
     p.add_argument("--base-gait", choices=BASE_GAITS, help="base gait of --params (default: the "
                    "bundle preset's; a run's own comes from its run.json)")
-    p.add_argument("--lidar", action="store_true", help="--params sees gymnasium's 10 lidar values "
-                   "too (the policy.lidar diagnostic; a run's own setting comes from its run.json)")
+    p.add_argument("--lidar", type=on_off, metavar="on|off", help="whether --params sees "
+                   "gymnasium's 10 lidar values too (the policy.lidar diagnostic; default: the "
+                   "bundle preset's; a run's own setting comes from its run.json)")
     p.add_argument("--which", choices=("validated", "mean", "best", "all"), default="all",
                    help="which of the run's vectors to score: the CMA mean that scored best on the "
                    "validation terrains, the final CMA mean, the best candidate (default: all)")
@@ -378,10 +380,15 @@ def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
             policy = replace(policy, kind=args.policy)
         if args.base_gait:
             policy = replace(policy, base_gait=args.base_gait)
-        if args.lidar:
-            policy = replace(policy, lidar=True)
+        if args.lidar is not None:
+            policy = replace(policy, lidar=args.lidar)
         policies = [PolicyToScore(Path(args.params).stem, load_params(args.params))]
     elif args.run_dir:
+        given = [f for f, v in (("--policy", args.policy), ("--base-gait", args.base_gait),
+                                ("--lidar", args.lidar)) if v is not None]
+        if given:
+            raise InvalidInput(f"{given[0]} applies to --params only: a run's policy comes from "
+                               "its run.json")
         which = ("validated", "mean", "best") if args.which == "all" else (args.which,)
         bundle, policy, policies = run_policies(Path(args.run_dir), which)
         bundle = args.bundle or bundle
