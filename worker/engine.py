@@ -229,10 +229,7 @@ class RolloutEngine:
     def _start(self, row: int, task: EpisodeTask) -> int:
         env = self.envs[row]
         obs, _ = env.reset(seed=task.seed, options={"start": task.start})
-        self._state[row] = obs["state"]
-        self._image[row] = obs["image"]
-        if self._lidar is not None:
-            self._lidar[row] = env.lidar_ranges()
+        self._observe(row, obs)
         for t in (self._h_sm, self._c_sm, self._h_om, self._c_om):
             t[row].zero_()
         self._weights.load(row, task.params)
@@ -274,12 +271,12 @@ class RolloutEngine:
                 gather = self._gather and len(live) < KERNEL_BATCH
                 features = b.vae.conv_features(self._image_t[rows], live if gather else None)
             z = b.vae.mean_head(features)
+            parts = [s, z]
             if self.shape.uses_hidden_states:
-                x = torch.cat([s, z, self._h_sm[rows], self._h_om[rows]], dim=1)
-            else:
-                x = torch.cat([s, z], dim=1)
+                parts += [self._h_sm[rows], self._h_om[rows]]
             if self._lidar_t is not None:
-                x = torch.cat([x, self._lidar_t[rows]], dim=1)
+                parts.append(self._lidar_t[rows])
+            x = torch.cat(parts, dim=1)  # one copy into the policy's input, in Fig. 2's order
             if self.standardise:
                 x = b.policy_inputs(x)
             a = self._weights.forward(x, rows)
@@ -311,10 +308,7 @@ class RolloutEngine:
         obs, reward, terminated, truncated, info = env.step(action)
         slot.episode_return += reward
         slot.steps += 1
-        self._state[row] = obs["state"]
-        self._image[row] = obs["image"]
-        if self._lidar is not None:
-            self._lidar[row] = env.lidar_ranges()
+        self._observe(row, obs)
         stalled = self._progress(slot, info["hull_x"])
         ended_by_stall = False
         if not (terminated or truncated or slot.task.full):
@@ -326,6 +320,13 @@ class RolloutEngine:
         self._slots[row] = None
         return EpisodeResult(slot.task.task_id, slot.episode_return, slot.steps, bool(info["fell"]),
                              slot.start_x, slot.max_x, ended_by_stall, slot.steps - slot.stalled)
+
+    def _observe(self, row: int, obs: dict) -> None:
+        """Slot ``row``'s new observation into the engine's input buffers."""
+        self._state[row] = obs["state"]
+        self._image[row] = obs["image"]
+        if self._lidar is not None:
+            self._lidar[row] = self.envs[row].lidar_ranges()
 
     def _progress(self, slot: _Slot, x: float) -> bool:
         """Track the furthest x; True when the early-stop rule fires: no new forward progress

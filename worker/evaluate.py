@@ -115,36 +115,34 @@ def run_episodes(bundle: str, policy: PolicyConfig, params: np.ndarray, seeds: S
 
 def random_action_episodes(env_cfg, seeds: Sequence[int]) -> list[dict]:
     """The random-policy baseline: uniform actions in [-1, 1], seeded by the episode seed."""
-    from dualm.common.env import make_env
 
-    env = make_env(env_cfg)
-    out = []
-    for seed in seeds:
-        rng = np.random.default_rng(int(seed))
+    def uniform(seed: int) -> Callable[[dict], np.ndarray]:
+        rng = np.random.default_rng(seed)
+        return lambda _obs: rng.uniform(-1, 1, 4).astype(np.float32)
 
-        def uniform(_obs: dict, rng: np.random.Generator = rng) -> np.ndarray:
-            return rng.uniform(-1, 1, 4).astype(np.float32)
-
-        out.append(play_episode(env, seed, uniform))
-    env.close()
-    return out
+    return baseline_episodes(env_cfg, seeds, uniform)
 
 
 def gait_episodes(env_cfg, seeds: Sequence[int]) -> list[dict]:
     """The hand-written baseline: gymnasium's blind walking state machine (``common/gait.py``),
     a fresh controller per episode -- what ``--base-gait heuristic`` adds the policy to."""
-    from dualm.common.env import make_env
     from dualm.common.gait import HeuristicGait
 
-    env = make_env(env_cfg)
-    out = []
-    for seed in seeds:
+    def walk(_seed: int) -> Callable[[dict], np.ndarray]:
         gait = HeuristicGait()
+        return lambda obs: gait.act(obs["state"])
 
-        def walk(obs: dict, gait: HeuristicGait = gait) -> np.ndarray:
-            return gait.act(obs["state"])
+    return baseline_episodes(env_cfg, seeds, walk)
 
-        out.append(play_episode(env, seed, walk))
+
+def baseline_episodes(env_cfg, seeds: Sequence[int],
+                      controller: Callable[[int], Callable[[dict], Any]]) -> list[dict]:
+    """Full episodes outside the engine on one env, ``controller(seed)`` giving each episode a
+    fresh observation -> action map."""
+    from dualm.common.env import make_env
+
+    env = make_env(env_cfg)
+    out = [play_episode(env, seed, controller(int(seed))) for seed in seeds]
     env.close()
     return out
 
@@ -376,19 +374,13 @@ def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
             raise InvalidInput("--params needs --bundle and no RUN_DIR")
         bundle = args.bundle
         policy = load_bundle(bundle).preset.policy
-        if args.policy:
-            policy = replace(policy, kind=args.policy)
-        if args.base_gait:
-            policy = replace(policy, base_gait=args.base_gait)
-        if args.lidar is not None:
-            policy = replace(policy, lidar=args.lidar)
+        policy = replace(policy, **{field: v for _, field, v in _policy_flags(args)})
         policies = [PolicyToScore(Path(args.params).stem, load_params(args.params))]
     elif args.run_dir:
-        given = [f for f, v in (("--policy", args.policy), ("--base-gait", args.base_gait),
-                                ("--lidar", args.lidar)) if v is not None]
+        given = _policy_flags(args)
         if given:
-            raise InvalidInput(f"{given[0]} applies to --params only: a run's policy comes from "
-                               "its run.json")
+            raise InvalidInput(f"{given[0][0]} applies to --params only: a run's policy comes "
+                               "from its run.json")
         which = ("validated", "mean", "best") if args.which == "all" else (args.which,)
         bundle, policy, policies = run_policies(Path(args.run_dir), which)
         bundle = args.bundle or bundle
@@ -400,6 +392,13 @@ def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
     seeds = read_seed_file(args.seed_file) if args.seed_file else tuple(held_out_seeds(args.episodes))
     return EvaluateConfig(bundle=bundle, policy=policy, policies=tuple(policies), seeds=seeds,
                           workers=min(args.workers, len(seeds)), baselines=args.baselines, sb3=sb3)
+
+
+def _policy_flags(args: argparse.Namespace) -> list[tuple[str, str, Any]]:
+    """(flag, PolicyConfig field, value) of each policy flag given for ``--params``."""
+    flags = (("--policy", "kind", args.policy), ("--base-gait", "base_gait", args.base_gait),
+             ("--lidar", "lidar", args.lidar))
+    return [f for f in flags if f[2] is not None]
 
 
 def _check_lengths(policies, policy: PolicyConfig, bundle: str) -> None:
