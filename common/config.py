@@ -117,7 +117,8 @@ class PolicyConfig:
     kind: str = "dualm"
     """``dualm``: input (s, z, h_sm, h_om); ``so``: the "Control with S and O" ablation, (s, z)."""
     hidden: int = 32
-    """Width of the first fully connected layer."""
+    """Width of the first fully connected layer; 0: no hidden layer, a = tanh(W x + b) (the
+    linear controller of World Models; a deviation from the paper's two layers)."""
     standardise_inputs: bool = False
     """Feed the policy (x - mean) / std of its inputs, measured on the collected data and stored
     in the bundle (a deviation from the paper, which feeds them raw)."""
@@ -135,8 +136,8 @@ class PolicyConfig:
             raise ConfigError(f"policy.kind must be 'dualm' or 'so', got {self.kind!r}")
         if self.base_gait not in BASE_GAITS:
             raise ConfigError(f"policy.base_gait must be one of {BASE_GAITS}, got {self.base_gait!r}")
-        if self.hidden <= 0:
-            raise ConfigError(f"policy.hidden must be positive, got {self.hidden}")
+        if self.hidden < 0:
+            raise ConfigError(f"policy.hidden must be 0 (linear) or positive, got {self.hidden}")
         if self.lidar and self.standardise_inputs:
             # the bundle's input statistics were measured without the lidar
             raise ConfigError("policy.lidar and policy.standardise_inputs (--lidar, "

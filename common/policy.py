@@ -2,10 +2,12 @@
 
 `DualMPolicy` sees (s, z, h_sm, h_om): state, VAE latent, and the hidden states of the state and
 observation models (Fig. 2). `SOPolicy` is the paper's "Control with S and O" ablation: (s, z) only.
-Both are two fully connected layers with tanh after each, so actions land in gymnasium's [-1, 1].
+Both are two fully connected layers with tanh after each, so actions land in gymnasium's [-1, 1];
+``hidden = 0`` makes either one layer, a = tanh(W x + b): the linear controller World Models
+evolves with CMA-ES (Ha & Schmidhuber 2018; a deviation from the paper's two layers).
 
 CMA-ES works on a flat float vector; the layout is [W1 (hidden x n_in, row-major), b1, W2 (4 x hidden),
-b2]. Many candidates are evaluated at once as a batch of weight sets (``BatchedWeights``), one per
+b2], or [W (4 x n_in), b] for a linear policy (stored as W1, b1 with W2, b2 empty). Many candidates are evaluated at once as a batch of weight sets (``BatchedWeights``), one per
 rollout slot.
 """
 
@@ -33,7 +35,19 @@ class PolicyShape:
     """The last N_LIDAR inputs are gymnasium's lidar values (``PolicyConfig.lidar``)."""
 
     @property
+    def linear(self) -> bool:
+        """No hidden layer: a = tanh(W x + b) (``PolicyConfig.hidden = 0``)."""
+        return self.hidden == 0
+
+    @property
+    def first_width(self) -> int:
+        """Rows of W1: the hidden layer's width, or the actions' for a linear policy."""
+        return self.n_out if self.linear else self.hidden
+
+    @property
     def n_params(self) -> int:
+        if self.linear:
+            return self.n_in * self.n_out + self.n_out
         return self.n_in * self.hidden + self.hidden + self.hidden * self.n_out + self.n_out
 
     @property
@@ -55,8 +69,10 @@ def fan_in_scales(shape: PolicyShape) -> np.ndarray:
     """Per-parameter 1 / sqrt(fan-in) in the flat layout: W1 and b1 get 1/sqrt(n_in), W2 and b2
     1/sqrt(hidden) (``EvolutionConfig.init_scale = "fan_in"``)."""
     h, n_in, n_out = shape.hidden, shape.n_in, shape.n_out
-    first, second = 1.0 / np.sqrt(n_in), 1.0 / np.sqrt(h)
-    return np.concatenate([np.full(h * n_in + h, first), np.full(n_out * h + n_out, second)])
+    first = np.full(shape.first_width * (n_in + 1), 1.0 / np.sqrt(n_in))
+    if shape.linear:
+        return first
+    return np.concatenate([first, np.full(n_out * h + n_out, 1.0 / np.sqrt(h))])
 
 
 def policy_param_count(policy: PolicyConfig, preset_or_bundle) -> int:
@@ -65,7 +81,8 @@ def policy_param_count(policy: PolicyConfig, preset_or_bundle) -> int:
 
 
 class PolicyWeights(NamedTuple):
-    """One policy's weights: W1 (hidden, n_in), b1 (hidden,), W2 (n_out, hidden), b2 (n_out,)."""
+    """One policy's weights: W1 (hidden, n_in), b1 (hidden,), W2 (n_out, hidden), b2 (n_out,);
+    for a linear policy W1 (n_out, n_in), b1 (n_out,) and W2, b2 empty."""
 
     w1: np.ndarray
     b1: np.ndarray
@@ -89,7 +106,11 @@ def check_params(params: np.ndarray, shape: PolicyShape) -> np.ndarray:
 def unflatten(params: np.ndarray, shape: PolicyShape) -> PolicyWeights:
     p = check_params(params, shape)
     h, n_in, n_out = shape.hidden, shape.n_in, shape.n_out
-    i1, i2, i3 = h * n_in, h * n_in + h, h * n_in + h + n_out * h
+    f = shape.first_width
+    i1, i2 = f * n_in, f * n_in + f
+    if shape.linear:
+        return PolicyWeights(p[:i1].reshape(f, n_in), p[i1:i2], p[i2:i2].reshape(0, 0), p[i2:])
+    i3 = i2 + n_out * h
     return PolicyWeights(p[:i1].reshape(h, n_in), p[i1:i2], p[i2:i3].reshape(n_out, h), p[i3:])
 
 
@@ -120,7 +141,8 @@ class DualMPolicy:
         x = self.inputs(s, z, h_sm, h_om)
         if lidar is not None:
             x = np.concatenate([x, np.asarray(lidar, np.float32)])
-        return np.tanh(w.w2 @ np.tanh(w.w1 @ x + w.b1) + w.b2)
+        first = np.tanh(w.w1 @ x + w.b1)
+        return first if self.shape.linear else np.tanh(w.w2 @ first + w.b2)
 
 
 class SOPolicy(DualMPolicy):
@@ -146,8 +168,8 @@ class BatchedWeights:
     def __init__(self, shape: PolicyShape, rows: int):
         self.shape = shape
         h, n_in, n_out = shape.hidden, shape.n_in, shape.n_out
-        self.w1 = torch.zeros(rows, h, n_in)
-        self.b1 = torch.zeros(rows, h, 1)
+        self.w1 = torch.zeros(rows, shape.first_width, n_in)
+        self.b1 = torch.zeros(rows, shape.first_width, 1)
         self.w2 = torch.zeros(rows, n_out, h)
         self.b2 = torch.zeros(rows, n_out, 1)
 
@@ -155,10 +177,13 @@ class BatchedWeights:
         w = unflatten(params, self.shape)
         self.w1[row] = torch.from_numpy(w.w1)
         self.b1[row, :, 0] = torch.from_numpy(w.b1)
-        self.w2[row] = torch.from_numpy(w.w2)
-        self.b2[row, :, 0] = torch.from_numpy(w.b2)
+        if not self.shape.linear:
+            self.w2[row] = torch.from_numpy(w.w2)
+            self.b2[row, :, 0] = torch.from_numpy(w.b2)
 
     def forward(self, x: torch.Tensor, rows: slice) -> torch.Tensor:
         """x: (R', n_in) for the slots ``rows`` -> (R', n_out) actions in [-1, 1]."""
-        hidden = torch.tanh(torch.baddbmm(self.b1[rows], self.w1[rows], x.unsqueeze(-1)))
-        return torch.tanh(torch.baddbmm(self.b2[rows], self.w2[rows], hidden)).squeeze(-1)
+        first = torch.tanh(torch.baddbmm(self.b1[rows], self.w1[rows], x.unsqueeze(-1)))
+        if self.shape.linear:
+            return first.squeeze(-1)
+        return torch.tanh(torch.baddbmm(self.b2[rows], self.w2[rows], first)).squeeze(-1)

@@ -313,7 +313,7 @@ class RunInfo:
             bundle_sha256=sha,
             bundle_size=_int(d, "bundle_size", 1, 1 << 40),
             policy_kind=kind,
-            policy_hidden=_int(d, "policy_hidden", 1, 1 << 16),
+            policy_hidden=_int(d, "policy_hidden", 0, 1 << 16),
             n_params=_int(d, "n_params", 1, MAX_PARAMS),
             popsize=_int(d, "popsize", 1, 1 << 20),
             episodes=_int(d, "episodes", 1, 1 << 16),

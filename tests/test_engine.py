@@ -150,9 +150,9 @@ def reference_return(bundle, params: np.ndarray, seed: int, policy: PolicyConfig
     return total, steps
 
 
-@pytest.mark.parametrize("kind", ["dualm", "so"])
-def test_engine_matches_a_plain_one_episode_loop(bundle, kind):
-    policy = PolicyConfig(kind=kind, hidden=bundle.preset.policy.hidden)
+@pytest.mark.parametrize("kind,hidden", [("dualm", None), ("so", None), ("dualm", 0)])
+def test_engine_matches_a_plain_one_episode_loop(bundle, kind, hidden):
+    policy = PolicyConfig(kind=kind, hidden=bundle.preset.policy.hidden if hidden is None else hidden)
     params = candidates(bundle, 3, seed=3, policy=policy)
     got = evaluate(bundle, params, [21, 22], slots=4, policy=policy, max_episode_steps=STEPS)
     for k in range(3):

@@ -153,11 +153,20 @@ def test_bare_params_baselines_and_bad_input(tiny_bundle_path, tmp_path):
         report["policies"]["zero"]["returns"]
     assert seen[1].returncode != 0 and "3044 parameters" in seen[1].stderr and \
         "has 3364" in seen[1].stderr, seen[1].stderr
+    # a linear policy (--policy-hidden 0): zero weights act as the zero policy does
+    np.save(tmp_path / "zero_linear.npy", np.zeros(4 * 90 + 4, np.float32))
+    linear = cli("evaluate", "--params", str(tmp_path / "zero_linear.npy"), "--bundle",
+                 str(tiny_bundle_path), "--episodes", "3", "--workers", "1", "--policy-hidden", "0",
+                 "--json")
+    assert linear.returncode == 0, linear.stderr
+    assert json.loads(linear.stdout)["policies"]["zero_linear"]["returns"] == \
+        report["policies"]["zero"]["returns"]
     for bad, message in (
         (["--params", str(params)], "--params needs --bundle"),
         (["--params", str(tmp_path / "missing.npy"), "--bundle", str(tiny_bundle_path)], "not found"),
         ([str(tmp_path)], "not a run directory"),
         ([str(tmp_path), "--lidar", "on"], "--lidar applies to --params only"),
+        ([str(tmp_path), "--policy-hidden", "0"], "--policy-hidden applies to --params only"),
         (["--params", str(params), "--bundle", str(tiny_bundle_path), "--seed-file",
           str(tmp_path / "none.txt")], "seed file not found"),
     ):

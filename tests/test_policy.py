@@ -84,6 +84,38 @@ def test_batched_weights_match_the_single_policy():
         np.testing.assert_allclose(out[r], expected, rtol=1e-5, atol=1e-6)
 
 
+def test_a_linear_policy_is_one_tanh_layer_on_the_same_inputs():
+    """``hidden = 0``: a = tanh(W x + b), World Models' controller; [W, b] is the flat layout."""
+    from dualm.common.config import ConfigError
+    from dualm.common.policy import fan_in_scales
+
+    preset = load_preset("fast")
+    shape = policy_shape(PolicyConfig(hidden=0), preset)
+    assert shape.linear and shape.n_in == 90 and shape.n_params == 4 * 90 + 4 == 364
+    so = policy_shape(PolicyConfig("so", hidden=0), preset)
+    assert so.n_params == 4 * 30 + 4
+    rng = np.random.default_rng(4)
+    params = rng.normal(size=(3, shape.n_params)).astype(np.float32)
+    w = unflatten(params[0], shape)
+    assert w.w1.shape == (4, 90) and w.b1.shape == (4,) and w.w2.size == w.b2.size == 0
+    assert np.array_equal(w.w1.ravel(), params[0, :360]) and np.array_equal(w.b1, params[0, 360:])
+    assert np.array_equal(flatten(w), params[0])
+    x = rng.normal(size=(3, 90)).astype(np.float32)
+    batch = BatchedWeights(shape, rows=3)
+    for r in range(3):
+        batch.load(r, params[r])
+    out = batch.forward(torch.from_numpy(x), slice(0, 3)).numpy()
+    s, z, h_sm, h_om = np.split(x[1], [14, 30, 58])
+    expected = np.tanh(params[1, :360].reshape(4, 90) @ x[1] + params[1, 360:])
+    np.testing.assert_allclose(DualMPolicy(shape, params[1]).act(s, z, h_sm, h_om), expected, rtol=1e-6)
+    np.testing.assert_allclose(out[1], expected, rtol=1e-5, atol=1e-6)
+    assert np.array_equal(fan_in_scales(shape), np.full(364, 1 / np.sqrt(90)))
+    with pytest.raises(ValueError, match="length 364"):
+        DualMPolicy(shape, np.zeros(3044, np.float32))
+    with pytest.raises(ConfigError, match="policy.hidden must be 0 .linear. or positive, got -1"):
+        PolicyConfig(hidden=-1)
+
+
 def test_the_lidar_diagnostic_appends_ten_inputs():
     from dualm.common.config import ConfigError
 

@@ -246,10 +246,11 @@ def test_the_stall_penalty_reaches_the_fleets_returns(tiny_bundle_path, tmp_path
     assert out.generation == 2 and np.array_equal(out.mean, want)
 
 
-@pytest.mark.parametrize("change", [{"base_gait": "heuristic"}, {"lidar": True}],
-                         ids=["base_gait", "lidar"])
+@pytest.mark.parametrize("change", [{"base_gait": "heuristic"}, {"lidar": True}, {"hidden": 0}],
+                         ids=["base_gait", "lidar", "linear"])
 def test_the_policy_settings_reach_the_fleets_engines(tiny_bundle_path, tmp_path, fleet, change):
-    """The base gait and the lidar diagnostic travel in the run info to every worker's engine."""
+    """The base gait, the lidar diagnostic and a linear policy travel in the run info to every
+    worker's engine."""
     from dualm.common.bundle import load_bundle
     from dualm.common.policy import policy_param_count
     from dualm.worker.engine import evaluate

@@ -336,6 +336,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bundle", help="model bundle (required with --params; overrides the run's)")
     p.add_argument("--policy", choices=("dualm", "so"), help="policy kind of --params "
                    "(default: the bundle preset's)")
+    p.add_argument("--policy-hidden", type=int, metavar="N", help="hidden width of --params "
+                   "(0: a linear policy; default: the bundle preset's)")
     p.add_argument("--base-gait", choices=BASE_GAITS, help="base gait of --params (default: the "
                    "bundle preset's; a run's own comes from its run.json)")
     p.add_argument("--lidar", type=on_off, metavar="on|off", help="whether --params sees "
@@ -396,8 +398,8 @@ def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
 
 def _policy_flags(args: argparse.Namespace) -> list[tuple[str, str, Any]]:
     """(flag, PolicyConfig field, value) of each policy flag given for ``--params``."""
-    flags = (("--policy", "kind", args.policy), ("--base-gait", "base_gait", args.base_gait),
-             ("--lidar", "lidar", args.lidar))
+    flags = (("--policy", "kind", args.policy), ("--policy-hidden", "hidden", args.policy_hidden),
+             ("--base-gait", "base_gait", args.base_gait), ("--lidar", "lidar", args.lidar))
     return [f for f in flags if f[2] is not None]
 
 
@@ -409,7 +411,7 @@ def _check_lengths(policies, policy: PolicyConfig, bundle: str) -> None:
     for p in policies:
         if len(p.params) != n:
             raise InvalidInput(f"{p.name}: {len(p.params)} parameters, but the {policy.kind} policy "
-                               f"of this bundle has {n} (another bundle, --policy or --lidar?)")
+                               f"of this bundle has {n} (another bundle, --policy, --policy-hidden or --lidar?)")
 
 
 def _sb3_spec(spec: str) -> tuple[str, str]:
