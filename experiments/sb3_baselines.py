@@ -161,16 +161,18 @@ def build_model(cfg: BaselineConfig, env) -> Any:
         "activation_fn": nn.Tanh,
     }
     device = resolve_device(cfg.device)
+    # the actor has the evolved policy's layer; a linear policy (hidden = 0) has none
+    pi = [p.policy.hidden] if p.policy.hidden else []
     if cfg.method == "ppo":
         # rl-baselines3-zoo's BipedalWalkerHardcore-v3 PPO settings, at this machine's env count.
-        policy_kwargs["net_arch"] = {"pi": [p.policy.hidden], "vf": [64, 64]}
+        policy_kwargs["net_arch"] = {"pi": pi, "vf": [64, 64]}
         return sb3.PPO("MultiInputPolicy", env, n_steps=2048, batch_size=64, n_epochs=10,
                        gamma=0.99, gae_lambda=0.95, ent_coef=0.001, learning_rate=2.5e-4,
                        clip_range=0.2, policy_kwargs=policy_kwargs, seed=cfg.seed,
                        device=device, verbose=0)
     from stable_baselines3.common.noise import NormalActionNoise
 
-    policy_kwargs["net_arch"] = {"pi": [p.policy.hidden], "qf": [400, 300]}
+    policy_kwargs["net_arch"] = {"pi": pi, "qf": [400, 300]}
     noise = NormalActionNoise(np.zeros(4), 0.1 * np.ones(4))
     # The TD3 paper's batch of 100 and, for CPU time only, one gradient step per
     # ``td3_train_every`` env steps: a step through the image CNNs of the actor, both critics
