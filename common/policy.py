@@ -7,8 +7,9 @@ Both are two fully connected layers with tanh after each, so actions land in gym
 evolves with CMA-ES (Ha & Schmidhuber 2018; a deviation from the paper's two layers).
 
 CMA-ES works on a flat float vector; the layout is [W1 (hidden x n_in, row-major), b1, W2 (4 x hidden),
-b2], or [W (4 x n_in), b] for a linear policy (stored as W1, b1 with W2, b2 empty). Many candidates are evaluated at once as a batch of weight sets (``BatchedWeights``), one per
-rollout slot.
+b2], or [W (4 x n_in), b] for a linear policy (stored as W1, b1 with W2, b2 empty). Many
+candidates are evaluated at once as a batch of weight sets (``BatchedWeights``), one per rollout
+slot.
 """
 
 from __future__ import annotations
@@ -67,7 +68,8 @@ def policy_shape(policy: PolicyConfig, preset: Preset) -> PolicyShape:
 
 def fan_in_scales(shape: PolicyShape) -> np.ndarray:
     """Per-parameter 1 / sqrt(fan-in) in the flat layout: W1 and b1 get 1/sqrt(n_in), W2 and b2
-    1/sqrt(hidden) (``EvolutionConfig.init_scale = "fan_in"``)."""
+    1/sqrt(hidden) (``EvolutionConfig.init_scale = "fan_in"``); a linear policy's W and b get
+    1/sqrt(n_in)."""
     h, n_in, n_out = shape.hidden, shape.n_in, shape.n_out
     first = np.full(shape.first_width * (n_in + 1), 1.0 / np.sqrt(n_in))
     if shape.linear:
