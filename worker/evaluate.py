@@ -32,10 +32,10 @@ from typing import Any
 
 import numpy as np
 
-from dualm.common.config import BASE_GAITS, PolicyConfig
+from dualm.common.config import PolicyConfig
 from dualm.common.errors import InvalidInput, MissingFile
 from dualm.common.numerics import numerics_class
-from dualm.common.options import on_off
+from dualm.common.options import add_flags
 from dualm.common.run_dir import RunDir, load_params
 from dualm.common.seeds import held_out_seeds
 
@@ -334,15 +334,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a stable-baselines3 baseline to score, e.g. ppo:runs/table1/ppo.zip "
                    "(repeatable; needs --bundle for the env)")
     p.add_argument("--bundle", help="model bundle (required with --params; overrides the run's)")
-    p.add_argument("--policy", choices=("dualm", "so"), help="policy kind of --params "
-                   "(default: the bundle preset's)")
-    p.add_argument("--policy-hidden", type=int, metavar="N", help="hidden width of --params "
-                   "(0: a linear policy; default: the bundle preset's)")
-    p.add_argument("--base-gait", choices=BASE_GAITS, help="base gait of --params (default: the "
-                   "bundle preset's; a run's own comes from its run.json)")
-    p.add_argument("--lidar", type=on_off, metavar="on|off", help="whether --params sees "
-                   "gymnasium's 10 lidar values too (the policy.lidar diagnostic; default: the "
-                   "bundle preset's; a run's own setting comes from its run.json)")
+    from dualm.coordinator.command import POLICY_FLAGS
+
+    add_flags(p, POLICY_FLAGS)  # --policy, --policy-hidden, ...: of --params (a run has its own)
     p.add_argument("--which", choices=("validated", "mean", "best", "all"), default="all",
                    help="which of the run's vectors to score: the CMA mean that scored best on the "
                    "validation terrains, the final CMA mean, the best candidate (default: all)")
@@ -398,9 +392,10 @@ def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
 
 def _policy_flags(args: argparse.Namespace) -> list[tuple[str, str, Any]]:
     """(flag, PolicyConfig field, value) of each policy flag given for ``--params``."""
-    flags = (("--policy", "kind", args.policy), ("--policy-hidden", "hidden", args.policy_hidden),
-             ("--base-gait", "base_gait", args.base_gait), ("--lidar", "lidar", args.lidar))
-    return [f for f in flags if f[2] is not None]
+    from dualm.coordinator.command import POLICY_FLAGS
+
+    return [(f.flag, f.name, getattr(args, f.dest)) for f in POLICY_FLAGS
+            if getattr(args, f.dest) is not None]
 
 
 def _check_lengths(policies, policy: PolicyConfig, bundle: str) -> None:
@@ -411,7 +406,8 @@ def _check_lengths(policies, policy: PolicyConfig, bundle: str) -> None:
     for p in policies:
         if len(p.params) != n:
             raise InvalidInput(f"{p.name}: {len(p.params)} parameters, but the {policy.kind} policy "
-                               f"of this bundle has {n} (another bundle, --policy, --policy-hidden or --lidar?)")
+                               f"of this bundle has {n} (another bundle, --policy, --policy-hidden or "
+                               "--lidar?)")
 
 
 def _sb3_spec(spec: str) -> tuple[str, str]:
