@@ -135,8 +135,9 @@ def _evolve(job: PipelineJob, provenance_sha: str) -> dict:
 
 
 def _held_out(job: PipelineJob, run_dir: Path) -> dict:
-    """The walker as `dualm evaluate` sees it: the final CMA mean on held-out terrains, next to
-    the random and zero policies on the same terrains; written to ``RUN_DIR/evaluate.json``."""
+    """The walker as `dualm evaluate` sees it: the validated and the final CMA mean on held-out
+    terrains, next to the random and zero policies and gymnasium's hand-written gait on the same
+    terrains; written to ``RUN_DIR/evaluate.json``."""
     from dualm.common.seeds import held_out_seeds
     from dualm.worker import evaluate
 
