@@ -15,10 +15,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from replay_reference import EPISODES, kept_policies, references, replay
 
+from dualm.common.bundle import load_bundle
+from dualm.common.config import PolicyConfig
 from dualm.common.numerics import numerics_class
+from dualm.worker.engine import EpisodeTask, RolloutEngine
 
 RESULTS = Path(__file__).resolve().parent.parent / "results"
 PRESETS = sorted(p.name for p in RESULTS.glob("*") if (p / "evaluate.json").is_file())
@@ -62,3 +66,30 @@ def test_committed_policies_reproduce_their_held_out_returns(preset):
         "Either the numerics changed (then regenerate the committed results), or this machine "
         "differs from the one that recorded them in what the class does not capture "
         "(common/numerics.py): compare `dualm evaluate` with the committed statistics")
+
+
+BEST = RESULTS / "study" / "linear20" / "LIN_full_s2_mean_28928"
+"""The best policy measured (README, "Does the walker walk?"): a learning-study CMA mean, a bare
+``.npy`` beside its ``dualm evaluate --json`` report rather than a run folder."""
+
+
+def _replay_bare(stem: Path, episodes: int) -> tuple[dict, list[float]]:
+    report = json.loads(stem.with_suffix(".test.json").read_text())
+    bundle = load_bundle(RESULTS.parent / report["bundle"])
+    engine = RolloutEngine(bundle, PolicyConfig(**report["policy"]), slots=episodes)
+    params = np.load(stem.with_suffix(".npy"))
+    tasks = [EpisodeTask(i, params, s, full=True) for i, s in enumerate(report["seeds"][:episodes])]
+    return report, [r.episode_return for r in engine.run(tasks)]
+
+
+def test_the_best_study_policy_reproduces_its_held_out_returns():
+    report, got = _replay_bare(BEST, EPISODES)
+    (entry,) = report["policies"].values()
+    if report["numerics"] != numerics_class():
+        _, again = _replay_bare(BEST, 1)
+        assert again == got[:1], "the replay is not deterministic here"
+        pytest.skip(f"{BEST.name} was scored on CPU class {report['numerics']!r}, this is "
+                    f"{numerics_class()!r}: compare `dualm evaluate --params {BEST}.npy` by hand")
+    assert got == entry["returns"][:EPISODES], (
+        f"{BEST}: the returns differ from the committed ones; the numerics changed (regenerate "
+        "the committed results) or this machine differs in what the CPU class does not capture")
