@@ -31,18 +31,23 @@ def kept_policies(folder: Path, report: dict) -> list[str]:
             if n in report["policies"] and (folder / f"{n}_params.npy").is_file()]
 
 
+def replay_params(bundle_path: Path, report: dict, params: dict[str, np.ndarray],
+                  episodes: int) -> dict[str, list[float]]:
+    """Name -> returns of those parameters on the first ``episodes`` seeds of a `dualm evaluate`
+    report (its policy settings), full episodes, on this machine."""
+    engine = RolloutEngine(load_bundle(bundle_path), PolicyConfig(**report["policy"]),
+                           slots=episodes)
+    seeds = report["seeds"][:episodes]
+    return {name: [r.episode_return for r in engine.run(
+                [EpisodeTask(i, p, s, full=True) for i, s in enumerate(seeds)])]
+            for name, p in params.items()}
+
+
 def replay(folder: Path, episodes: int = EPISODES) -> dict[str, list[float]]:
     """Policy name -> returns of its first ``episodes`` held-out episodes, on this machine."""
     report = json.loads((folder / "evaluate.json").read_text())
-    bundle = load_bundle(folder / "bundle.pt")
-    engine = RolloutEngine(bundle, PolicyConfig(**report["policy"]), slots=episodes)
-    seeds = report["seeds"][:episodes]
-    out = {}
-    for name in kept_policies(folder, report):
-        params = np.load(folder / f"{name}_params.npy")
-        got = engine.run([EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)])
-        out[name] = [r.episode_return for r in got]
-    return out
+    params = {n: np.load(folder / f"{n}_params.npy") for n in kept_policies(folder, report)}
+    return replay_params(folder / "bundle.pt", report, params, episodes)
 
 
 def references(folder: Path) -> dict[str, dict[str, list[float]]]:

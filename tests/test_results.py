@@ -17,12 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from replay_reference import EPISODES, kept_policies, references, replay
+from replay_reference import EPISODES, kept_policies, references, replay, replay_params
 
-from dualm.common.bundle import load_bundle
-from dualm.common.config import PolicyConfig
 from dualm.common.numerics import numerics_class
-from dualm.worker.engine import EpisodeTask, RolloutEngine
 
 RESULTS = Path(__file__).resolve().parent.parent / "results"
 PRESETS = sorted(p.name for p in RESULTS.glob("*") if (p / "evaluate.json").is_file())
@@ -75,11 +72,9 @@ BEST = RESULTS / "study" / "linear20" / "LIN_full_s2_mean_28928"
 
 def _replay_bare(stem: Path, episodes: int) -> tuple[dict, list[float]]:
     report = json.loads(stem.with_suffix(".test.json").read_text())
-    bundle = load_bundle(RESULTS.parent / report["bundle"])
-    engine = RolloutEngine(bundle, PolicyConfig(**report["policy"]), slots=episodes)
-    params = np.load(stem.with_suffix(".npy"))
-    tasks = [EpisodeTask(i, params, s, full=True) for i, s in enumerate(report["seeds"][:episodes])]
-    return report, [r.episode_return for r in engine.run(tasks)]
+    params = {stem.name: np.load(stem.with_suffix(".npy"))}
+    return report, replay_params(RESULTS.parent / report["bundle"], report, params,
+                                 episodes)[stem.name]
 
 
 def test_the_best_study_policy_reproduces_its_held_out_returns():
