@@ -19,6 +19,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import msgpack
+import zenoh
 import numpy as np
 import pytest
 import torch
@@ -514,7 +515,9 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(
     with open_session(ZenohConfig(mode="client", connect=(fleet,))) as s:
         for payloads in junk.values():
             for p in payloads:
-                s.put(keys.results, p)
+                # BLOCK, as workers publish: the 4 MB oversized message fills the link's queue,
+                # and under zenoh's default (DROP) the puts behind it were lost now and then
+                s.put(keys.results, p, congestion_control=zenoh.CongestionControl.BLOCK)
         # bad task queries: garbage, wrong run, wrong-length request; none may get tasks
         for payload in (b"garbage", wire.encode(wire.TaskRequest("other", "intruder", 4)),
                         msgpack.packb({"kind": "task_request", "version": wire.SCHEMA_VERSION,
