@@ -19,6 +19,8 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Any
 
+from dualm.common.config import BASE_GAITS, PolicyConfig
+
 
 @dataclass(frozen=True)
 class Flag:
@@ -116,3 +118,11 @@ def to_argv(args: argparse.Namespace, flags: tuple[Flag, ...]) -> list[str]:
         if value is not None:
             argv += [f.flag, ("on" if value else "off") if f.type is on_off else str(value)]
     return argv
+
+
+POLICY_FLAGS = flags_of(PolicyConfig, "policy", ("kind", "hidden", "standardise_inputs", "base_gait",
+                                                  "lidar"),
+                        choices={"kind": ("dualm", "so"), "base_gait": BASE_GAITS},
+                        rename={"kind": "policy", "hidden": "policy_hidden"})
+"""The evolved network's flags: ``dualm coordinator``/``up``'s, and those of ``dualm evaluate
+--params`` and ``dualm collect-policy`` (the policy a bare vector or a run evolved)."""

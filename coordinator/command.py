@@ -15,14 +15,13 @@ from pathlib import Path
 from typing import Any
 
 from dualm.common.config import (
-    BASE_GAITS,
     EvolutionConfig,
     PolicyConfig,
     resolve,
     with_current_evolution,
 )
 from dualm.common.errors import InvalidInput
-from dualm.common.options import add_flags, flags_of, given
+from dualm.common.options import POLICY_FLAGS, add_flags, flags_of, given
 from dualm.common.run_dir import RunDir
 from dualm.common.wire import check_run_name
 from dualm.common.zenoh_config import add_zenoh_arguments, for_endpoints
@@ -33,11 +32,6 @@ EVOLUTION_FIELDS = ("popsize", "sigma0", "episodes", "generations", "seed", "cma
                     "max_episode_steps", "early_stop_steps", "init_scale", "obstacle_starts",
                     "flat_starts", "flat_starts_until", "pit_starts", "train_fall_penalty",
                     "train_stall_penalty", "train_step_cost", "held_out_every", "held_out_episodes")
-POLICY_FLAGS = flags_of(PolicyConfig, "policy", ("kind", "hidden", "standardise_inputs", "base_gait",
-                                                  "lidar"),
-                        choices={"kind": ("dualm", "so"), "base_gait": BASE_GAITS},
-                        rename={"kind": "policy", "hidden": "policy_hidden"})
-"""The evolved network's flags (also `dualm collect-policy`'s: the policy a run evolved)."""
 RUN_FLAGS = (
     *flags_of(EvolutionConfig, "evolution", EVOLUTION_FIELDS,
               choices={"cma": ("full", "sep"), "init_scale": ("uniform", "fan_in")}),

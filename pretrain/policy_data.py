@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from dualm.common.config import PolicyConfig
 from dualm.common.errors import InvalidInput, MissingFile
-from dualm.common.options import add_flags, given
+from dualm.common.options import POLICY_FLAGS, add_flags, given
 from dualm.common.run_dir import file_sha256, load_params
 from dualm.common.seeds import HELD_OUT_BIT
 from dualm.pretrain.collect import (
@@ -311,14 +311,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--per-shard", type=int, default=d.episodes_per_shard)
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--no-progress", action="store_true")
-    from dualm.coordinator.command import POLICY_FLAGS
-
     add_flags(p, POLICY_FLAGS)  # the run's own --policy, --policy-hidden, --standardise-inputs
 
 
 def run(args: argparse.Namespace) -> int:
     from dualm.common.bundle import load_bundle
-    from dualm.coordinator.command import POLICY_FLAGS
 
     settings = PolicyDataSettings(args.episodes, args.sigma, args.seed, args.obstacle_starts,
                                   args.early_stop_steps, args.max_steps, args.per_shard)

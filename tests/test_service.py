@@ -19,10 +19,10 @@ from dataclasses import replace
 from pathlib import Path
 
 import msgpack
-import zenoh
 import numpy as np
 import pytest
 import torch
+import zenoh
 
 from dualm.common import wire
 from dualm.common.bundle import load_bundle, save_bundle

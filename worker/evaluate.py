@@ -35,7 +35,7 @@ import numpy as np
 from dualm.common.config import PolicyConfig
 from dualm.common.errors import InvalidInput, MissingFile
 from dualm.common.numerics import numerics_class
-from dualm.common.options import add_flags
+from dualm.common.options import POLICY_FLAGS, add_flags
 from dualm.common.run_dir import RunDir, load_params
 from dualm.common.seeds import held_out_seeds
 
@@ -334,8 +334,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a stable-baselines3 baseline to score, e.g. ppo:runs/table1/ppo.zip "
                    "(repeatable; needs --bundle for the env)")
     p.add_argument("--bundle", help="model bundle (required with --params; overrides the run's)")
-    from dualm.coordinator.command import POLICY_FLAGS
-
     add_flags(p, POLICY_FLAGS)  # --policy, --policy-hidden, ...: of --params (a run has its own)
     p.add_argument("--which", choices=("validated", "mean", "best", "all"), default="all",
                    help="which of the run's vectors to score: the CMA mean that scored best on the "
@@ -392,8 +390,6 @@ def config_from_args(args: argparse.Namespace) -> EvaluateConfig:
 
 def _policy_flags(args: argparse.Namespace) -> list[tuple[str, str, Any]]:
     """(flag, PolicyConfig field, value) of each policy flag given for ``--params``."""
-    from dualm.coordinator.command import POLICY_FLAGS
-
     return [(f.flag, f.name, getattr(args, f.dest)) for f in POLICY_FLAGS
             if getattr(args, f.dest) is not None]
 
