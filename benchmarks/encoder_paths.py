@@ -21,12 +21,12 @@ that is slower is not worth that. Prints microseconds per call and the ratio eng
 from __future__ import annotations
 
 import argparse
-import time
 from collections.abc import Callable
 from typing import cast
 
 import torch
 import torch.nn.functional as F
+from call_overhead import per_call_us  # the sibling script (benchmarks/ is on sys.path)
 from torch import nn
 from torch.utils import mkldnn
 
@@ -34,15 +34,9 @@ from dualm.common.config import load_preset
 from dualm.common.vae import VAE, _onednn_conv
 
 
-def per_call_us(fn: Callable[[], torch.Tensor], seconds: float = 1.0) -> float:
-    """Mean time of one call, warm, over about ``seconds``."""
-    for _ in range(5):
-        fn()
-    n, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        fn()
-        n += 1
-    return (time.perf_counter() - start) / n * 1e6
+def warm_us(fn: Callable[[], torch.Tensor]) -> float:
+    """Time of one call, warm, over about a second of calls (their cost spans 0.3-30 ms)."""
+    return per_call_us(fn, max(10, round(1e6 / per_call_us(fn, 3))))
 
 
 def _plain_copy(conv: nn.Module) -> nn.Conv2d:
@@ -113,7 +107,7 @@ def measure(preset: str, batch: int, rounds: int) -> None:
         for r in range(rounds):
             order = list(calls) if r % 2 == 0 else list(reversed(calls))
             for name in order:
-                times[name].append(per_call_us(calls[name]))
+                times[name].append(warm_us(calls[name]))
     engine = min(times["engine"])
     for name, ts in times.items():
         print(f"{preset:5s} B={batch:<3d} {name:8s} {min(ts):8.0f} us/call (rounds "
