@@ -92,7 +92,8 @@ def main() -> None:
     evo = Evolution(shape.n_params, ev, fan_in_scales(shape) if ev.init_scale == "fan_in" else None,
                     x0)
     train = RolloutEngine(bundle, policy, slots=a.slots, early_stop_steps=ev.early_stop_steps or None,
-                          max_episode_steps=ev.max_episode_steps or None)
+                          max_episode_steps=ev.max_episode_steps or None,
+                          stall_progress=ev.stall_progress)
     scorer = RolloutEngine(bundle, policy, slots=a.slots)
     out = Path(a.out)
     out.write_text(json.dumps({"type": "config", "bundle": a.bundle, "terrains": a.terrains, "x0": a.x0,

@@ -239,6 +239,12 @@ class EvolutionConfig:
     early_stop_steps: int = 0
     """End an episode after this many steps without forward progress (0: never). Saves the
     2000-step episodes of walkers that learned to stand still; a stalled walker keeps its return."""
+    stall_progress: float = 0.01
+    """Forward progress (world units past the furthest point that last counted) that restarts
+    the early-stop count. The default, 1 cm, ends only a walker that stands; a larger one also
+    ends a walker that creeps: 0.5 with ``early_stop_steps`` 100 asks for 0.5 units per 100
+    steps, where a 1-cm rule lets a walker that sees the obstacle creep up to it and stop there
+    for free (a deviation when it is not the default; evaluation never stops early)."""
     max_episode_steps: int = 0
     """Episode length cap during evolution (0: the env's limit, 2000)."""
     init_scale: str = "uniform"
@@ -297,6 +303,9 @@ class EvolutionConfig:
             raise ConfigError("evolution: popsize >= 2, episodes >= 1 and sigma0 > 0 are required")
         if self.early_stop_steps < 0 or self.max_episode_steps < 0:
             raise ConfigError("evolution: early_stop_steps and max_episode_steps must be >= 0")
+        if not (math.isfinite(self.stall_progress) and 0.0 < self.stall_progress <= 10.0):
+            raise ConfigError("evolution.stall_progress must be in (0, 10] world units, "
+                              f"got {self.stall_progress}")
         if not math.isfinite(self.train_step_cost):
             raise ConfigError(f"evolution.train_step_cost must be a finite number, got {self.train_step_cost}")
         if self.train_stall_penalty and not self.early_stop_steps:

@@ -203,6 +203,15 @@ def _opt_float(d: dict, key: str) -> float:
     return math.nan if d.get(key) is None else _float(d, key)
 
 
+def _stall_progress(d: dict) -> float:
+    if d.get("stall_progress") is None:
+        return 0.01
+    v = _float(d, "stall_progress")
+    if not 0.0 < v <= 10.0:
+        raise WireError("malformed", f"stall_progress must be in (0, 10], got {v}")
+    return v
+
+
 def _str(d: dict, key: str, max_len: int = MAX_ID_LEN) -> str:
     v = d.get(key)
     if not isinstance(v, str):
@@ -294,6 +303,9 @@ class RunInfo:
     """Episode length cap for this run (None: the bundle preset's limit)."""
     early_stop_steps: int | None = None
     """End an episode after this many steps without forward progress (None: never)."""
+    stall_progress: float = 0.01
+    """The progress (world units) that restarts the early-stop count (``EvolutionConfig``);
+    absent from older coordinators, whose rule was 1 cm."""
     kind: str = field(default="run_info", init=False)
 
     def to_dict(self) -> dict[str, Any]:
@@ -322,6 +334,7 @@ class RunInfo:
             policy_lidar=_bool(d, "policy_lidar"),
             max_episode_steps=_opt_int(d, "max_episode_steps", 1, MAX_STEPS),
             early_stop_steps=_opt_int(d, "early_stop_steps", 1, MAX_STEPS),
+            stall_progress=_stall_progress(d),
         )
 
 

@@ -66,6 +66,7 @@ class RunIdentity:
     seed: int
     max_episode_steps: int | None
     early_stop_steps: int | None
+    stall_progress: float = 0.01
     policy_standardise: bool = False
     init_scale: str = "uniform"
     obstacle_starts: float = 0.0

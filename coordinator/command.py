@@ -29,9 +29,10 @@ from dualm.coordinator.dispatch import DispatchConfig
 from dualm.coordinator.service import CoordinatorConfig, main
 
 EVOLUTION_FIELDS = ("popsize", "sigma0", "episodes", "generations", "seed", "cma", "mirrored",
-                    "max_episode_steps", "early_stop_steps", "init_scale", "obstacle_starts",
-                    "flat_starts", "flat_starts_until", "pit_starts", "train_fall_penalty",
-                    "train_stall_penalty", "train_step_cost", "held_out_every", "held_out_episodes")
+                    "max_episode_steps", "early_stop_steps", "stall_progress", "init_scale",
+                    "obstacle_starts", "flat_starts", "flat_starts_until", "pit_starts",
+                    "train_fall_penalty", "train_stall_penalty", "train_step_cost",
+                    "held_out_every", "held_out_episodes")
 RUN_FLAGS = (
     *flags_of(EvolutionConfig, "evolution", EVOLUTION_FIELDS,
               choices={"cma": ("full", "sep"), "init_scale": ("uniform", "fan_in")}),

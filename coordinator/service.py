@@ -213,6 +213,7 @@ class Coordinator:
             policy_base_gait=cfg.policy.base_gait, policy_lidar=cfg.policy.lidar,
             max_episode_steps=cfg.max_episode_steps,
             early_stop_steps=cfg.early_stop_steps,
+            stall_progress=float(cfg.evolution.stall_progress),
         )
         self._info_bytes = encode(self._info)
         self._declared: list[Any] = []
@@ -588,7 +589,8 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         bundle_sha256=sha, n_params=n_params, policy_kind=cfg.policy.kind,
         policy_hidden=cfg.policy.hidden, popsize=ev.popsize, sigma0=float(ev.sigma0),
         episodes=ev.episodes, cma=ev.cma, seed=ev.seed, max_episode_steps=cfg.max_episode_steps,
-        early_stop_steps=cfg.early_stop_steps, policy_standardise=cfg.policy.standardise_inputs,
+        early_stop_steps=cfg.early_stop_steps, stall_progress=float(ev.stall_progress),
+        policy_standardise=cfg.policy.standardise_inputs,
         init_scale=ev.init_scale, obstacle_starts=float(ev.obstacle_starts),
         flat_starts=float(ev.flat_starts), flat_starts_until=ev.flat_starts_until,
         pit_starts=float(ev.pit_starts), train_fall_penalty=float(ev.train_fall_penalty),

@@ -176,6 +176,28 @@ def test_early_stop_ends_stalled_episodes(bundle):
     assert not short.run([EpisodeTask("c", params[0], 1)])[0].stalled  # the cap ended it
 
 
+def test_a_larger_stall_progress_also_ends_episodes_that_creep(bundle):
+    # Progress has to add up to stall_progress within each window: 10 units in 20 steps is more
+    # than any walker moves, so every episode ends at exactly 20 steps, stalled; a pace rule
+    # never ends an episode later than the 1-cm rule, and the default is the 1-cm rule.
+    params = candidates(bundle, 6, seed=3)
+    tasks = [EpisodeTask(k, params[k], 1 + k) for k in range(len(params))]
+
+    def run(**kw):
+        return RolloutEngine(bundle, slots=2, early_stop_steps=20, max_episode_steps=400, **kw).run(tasks)
+
+    default, cm, strict = run(), run(stall_progress=0.01), run(stall_progress=10.0)
+    assert [(r.steps, r.episode_return) for r in default] == [(r.steps, r.episode_return) for r in cm]
+    assert all(r.stalled and r.steps == 20 for r in strict if not r.fell)
+    assert sum(not r.fell for r in strict) >= 3
+    paced = run(stall_progress=0.3)
+    assert all(p.steps <= d.steps for p, d in zip(paced, default, strict=True))
+    assert any(p.steps < d.steps for p, d in zip(paced, default, strict=True)), \
+        [(p.steps, d.steps) for p, d in zip(paced, default, strict=True)]
+    with pytest.raises(ValueError, match="stall_progress"):
+        RolloutEngine(bundle, slots=1, early_stop_steps=20, stall_progress=0.0)
+
+
 def test_bad_tasks_are_rejected_with_clear_errors(bundle):
     engine = RolloutEngine(bundle, slots=1, max_episode_steps=STEPS)
     n = engine.n_params

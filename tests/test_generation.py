@@ -73,6 +73,9 @@ def test_the_stall_penalty_lands_on_stalled_training_episodes_only():
     assert plain.training_returns()[0, 0] == 5.0  # the paper's rule: a stalled walker keeps it
     with pytest.raises(ConfigError, match="train_stall_penalty needs early_stop_steps"):
         EvolutionConfig(train_stall_penalty=-1.0)
+    for bad in (0.0, -0.5, float("nan"), 20.0):
+        with pytest.raises(ConfigError, match="stall_progress must be in"):
+            EvolutionConfig(stall_progress=bad)
 
 
 def test_the_step_cost_makes_a_slow_walker_worth_less_than_a_fast_one():

@@ -222,7 +222,8 @@ def stall_reference(bundle_path: Path, evo_cfg: EvolutionConfig) -> np.ndarray:
     bundle = load_bundle(bundle_path)
     evo = Evolution(policy_param_count(bundle.preset.policy, bundle), evo_cfg)
     engine = RolloutEngine(bundle, bundle.preset.policy, slots=3,
-                           early_stop_steps=evo_cfg.early_stop_steps, max_episode_steps=MAX_STEPS)
+                           early_stop_steps=evo_cfg.early_stop_steps, max_episode_steps=MAX_STEPS,
+                           stall_progress=evo_cfg.stall_progress)
     stalled = 0
     for g in range(evo_cfg.generations):
         gen = Generation(g, evo_cfg, evo.ask(), evo.mean)
@@ -236,12 +237,17 @@ def stall_reference(bundle_path: Path, evo_cfg: EvolutionConfig) -> np.ndarray:
     return evo.mean
 
 
-def test_the_stall_penalty_reaches_the_fleets_returns(tiny_bundle_path, tmp_path, fleet):
-    # sigma0 0.5: some candidates fall (-10) and some stall, so a -50 stall changes the ranks
-    stall = dict(sigma0=0.5, early_stop_steps=20, train_stall_penalty=-50.0, generations=2)
+@pytest.mark.parametrize("pace", [{}, {"stall_progress": 0.02}], ids=["1cm", "paced"])
+def test_the_stall_penalty_reaches_the_fleets_returns(tiny_bundle_path, tmp_path, fleet, pace):
+    # sigma0 0.5: some candidates fall (-10) and some stall, so a -50 stall changes the ranks;
+    # a stall rule that asks for 2 cm per 20 steps travels in the run info to the workers
+    stall = dict(sigma0=0.5, early_stop_steps=20, train_stall_penalty=-50.0, generations=2, **pace)
     want = stall_reference(tiny_bundle_path, replace(EVO, **stall))
     unpenalised = stall_reference(tiny_bundle_path, replace(EVO, **dict(stall, train_stall_penalty=0.0)))
     assert not np.array_equal(want, unpenalised)
+    if pace:
+        assert not np.array_equal(want, stall_reference(tiny_bundle_path, replace(EVO, **dict(
+            stall, stall_progress=0.01))))
     cfg = coord_cfg(tiny_bundle_path, "stall", tmp_path, fleet, **stall)
     out = CoordinatorThread(replace(cfg, early_stop_steps=20), wait_workers=2).result()
     assert out.generation == 2 and np.array_equal(out.mean, want)

@@ -172,6 +172,12 @@ def test_bad_requests_and_info_are_rejected():
     linear = RunInfo("r1", "c", SHA, 10, "dualm", 0, 364, 6, 1)  # policy.hidden = 0: linear
     assert decode(encode(linear), "run_info") == linear
     assert _reason(msgpack.packb(dict(info, policy_hidden=-1)), "run_info", None) == "range"
+    paced = RunInfo("r1", "c", SHA, 10, "dualm", 0, 364, 6, 1, early_stop_steps=100,
+                    stall_progress=0.5)
+    assert decode(encode(paced), "run_info") == paced
+    assert decode(msgpack.packb(info), "run_info").stall_progress == 0.01  # an older coordinator
+    for bad in (0.0, -1.0, 11.0, "0.5"):
+        assert _reason(msgpack.packb(dict(info, stall_progress=bad)), "run_info", None) == "malformed"
 
 
 def test_params_bytes_are_little_endian_float32():

@@ -49,8 +49,9 @@ four; at 250x600 one call over 32 images is 0.89-0.94x (its feature maps outgrow
 so a `paper` engine convolves per block (``benchmarks/convs_at_once_ab.py``). Speed only: the
 convolutions give the same bits either way."""
 PROGRESS_EPS = 0.01
-"""Forward progress (world units, 1 cm) that counts as progress for the early-stop rule; the SB3
-baselines' training episodes end by the same rule (``experiments/sb3_baselines.StallStop``)."""
+"""Forward progress (world units, 1 cm) that counts as moving, and the early-stop rule's default
+(``EvolutionConfig.stall_progress``); the SB3 baselines' training episodes end by the same rule
+(``experiments/sb3_baselines.StallStop``)."""
 
 
 @dataclass(frozen=True)
@@ -104,7 +105,8 @@ class Evaluation(NamedTuple):
 class _Slot:
     """Book-keeping of the episode running in one slot (the tensors live in the engine)."""
 
-    __slots__ = ("task", "episode_return", "steps", "start_x", "max_x", "best_x", "stalled")
+    __slots__ = ("task", "episode_return", "steps", "start_x", "max_x", "best_x", "stalled",
+                 "anchor_x", "short")
 
     def __init__(self, task: EpisodeTask, x0: float):
         self.task = task
@@ -113,7 +115,9 @@ class _Slot:
         self.start_x = x0
         self.max_x = x0
         self.best_x = x0
-        self.stalled = 0
+        self.stalled = 0  # steps since the walker last moved 1 cm past best_x
+        self.anchor_x = x0
+        self.short = 0  # steps since it last moved stall_progress past anchor_x: the early stop
 
 
 class RolloutEngine:
@@ -131,12 +135,16 @@ class RolloutEngine:
         early_stop_steps: int | None = None,
         max_episode_steps: int | None = None,
         render: bool = False,
+        stall_progress: float = PROGRESS_EPS,
     ):
-        """``render``: the envs also draw gymnasium's colour view (``envs[i].render()``), for videos."""
+        """``render``: the envs also draw gymnasium's colour view (``envs[i].render()``), for videos.
+        ``stall_progress``: the progress (world units) each ``early_stop_steps`` window must add."""
         if slots < 1:
             raise ValueError(f"slots must be at least 1, got {slots}")
         if early_stop_steps is not None and early_stop_steps < 1:
             raise ValueError(f"early_stop_steps must be positive or None, got {early_stop_steps}")
+        if not stall_progress > 0:
+            raise ValueError(f"stall_progress must be positive, got {stall_progress}")
         torch.set_num_threads(1)
         bundle.vae.channels_last()  # the encoder runs every step: its fastest CPU layout
         preset = bundle.preset
@@ -147,6 +155,7 @@ class RolloutEngine:
         self._gaits: list[HeuristicGait | None] | None = \
             [None] * slots if policy.base_gait == "heuristic" else None
         self.early_stop_steps = early_stop_steps
+        self.stall_progress = stall_progress
         # The envs keep the preset's limit (full episodes); the training cap is the engine's.
         self.max_episode_steps = max_episode_steps
         env_cfg = preset.env
@@ -329,14 +338,19 @@ class RolloutEngine:
             self._lidar[row] = self.envs[row].lidar_ranges()
 
     def _progress(self, slot: _Slot, x: float) -> bool:
-        """Track the furthest x; True when the early-stop rule fires: no new forward progress
-        (beyond 1 cm) for ``early_stop_steps`` steps."""
+        """Track the furthest x; True when the early-stop rule fires: no forward progress of
+        ``stall_progress`` (1 cm by default) for ``early_stop_steps`` steps."""
         slot.max_x = max(slot.max_x, x)
         if x > slot.best_x + PROGRESS_EPS:
             slot.best_x, slot.stalled = x, 0
         else:
             slot.stalled += 1
-        return self.early_stop_steps is not None and slot.stalled >= self.early_stop_steps
+        # Two counts, because the moving steps (the pace a report shows) keep the 1-cm rule.
+        if x > slot.anchor_x + self.stall_progress:
+            slot.anchor_x, slot.short = x, 0
+        else:
+            slot.short += 1
+        return self.early_stop_steps is not None and slot.short >= self.early_stop_steps
 
     def run(self, tasks: Sequence[EpisodeTask]) -> list[EpisodeResult]:
         """Run all ``tasks`` to completion with continuous batching; results in task order."""

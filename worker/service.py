@@ -295,7 +295,8 @@ class Worker:
                               base_gait=info.policy_base_gait, lidar=info.policy_lidar)
         engine = RolloutEngine(bundle, policy, slots=self.cfg.slots,
                                early_stop_steps=info.early_stop_steps,
-                               max_episode_steps=info.max_episode_steps)
+                               max_episode_steps=info.max_episode_steps,
+                               stall_progress=info.stall_progress)
         if engine.n_params != info.n_params:
             raise InvalidInput(f"the bundle's policy has {engine.n_params} parameters, the run "
                              f"info says {info.n_params}")
