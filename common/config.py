@@ -308,6 +308,9 @@ class EvolutionConfig:
                               f"got {self.stall_progress}")
         if not math.isfinite(self.train_step_cost):
             raise ConfigError(f"evolution.train_step_cost must be a finite number, got {self.train_step_cost}")
+        if self.stall_progress != 0.01 and not self.early_stop_steps:
+            raise ConfigError(f"evolution.stall_progress {self.stall_progress} needs "
+                              "early_stop_steps > 0 (it sets the early-stop rule's pace)")
         if self.train_stall_penalty and not self.early_stop_steps:
             raise ConfigError("evolution.train_stall_penalty needs early_stop_steps > 0 "
                               "(no episode stalls without the early-stop rule)")

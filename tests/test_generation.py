@@ -75,7 +75,10 @@ def test_the_stall_penalty_lands_on_stalled_training_episodes_only():
         EvolutionConfig(train_stall_penalty=-1.0)
     for bad in (0.0, -0.5, float("nan"), 20.0):
         with pytest.raises(ConfigError, match="stall_progress must be in"):
-            EvolutionConfig(stall_progress=bad)
+            EvolutionConfig(early_stop_steps=100, stall_progress=bad)
+    with pytest.raises(ConfigError, match="stall_progress 0.5 needs early_stop_steps"):
+        EvolutionConfig(stall_progress=0.5)
+    assert EvolutionConfig(early_stop_steps=100, stall_progress=0.5).stall_progress == 0.5
 
 
 def test_the_step_cost_makes_a_slow_walker_worth_less_than_a_fast_one():
