@@ -26,6 +26,10 @@ COLLECT_POLICIES = ("uniform", "ou", "net")
 """The random policies data collection can mix (see CollectConfig.policies)."""
 BASE_GAITS = ("none", "heuristic")
 """``none``: the paper's policy alone; ``heuristic``: a correction to gymnasium's gait."""
+STALL_PROGRESS_1CM = 0.01
+"""The early-stop rule's default progress (world units): 1 cm, so only a walker that stands stalls."""
+STALL_PROGRESS_MAX = 10.0
+"""The largest ``stall_progress`` accepted: more than any walker moves in one early-stop window."""
 
 
 class ConfigError(InvalidInput):
@@ -239,7 +243,7 @@ class EvolutionConfig:
     early_stop_steps: int = 0
     """End an episode after this many steps without forward progress (0: never). Saves the
     2000-step episodes of walkers that learned to stand still; a stalled walker keeps its return."""
-    stall_progress: float = 0.01
+    stall_progress: float = STALL_PROGRESS_1CM
     """Forward progress (world units past the furthest point that last counted) that restarts
     the early-stop count. The default, 1 cm, ends only a walker that stands; a larger one also
     ends a walker that creeps: 0.5 with ``early_stop_steps`` 100 asks for 0.5 units per 100
@@ -303,12 +307,12 @@ class EvolutionConfig:
             raise ConfigError("evolution: popsize >= 2, episodes >= 1 and sigma0 > 0 are required")
         if self.early_stop_steps < 0 or self.max_episode_steps < 0:
             raise ConfigError("evolution: early_stop_steps and max_episode_steps must be >= 0")
-        if not (math.isfinite(self.stall_progress) and 0.0 < self.stall_progress <= 10.0):
-            raise ConfigError("evolution.stall_progress must be in (0, 10] world units, "
+        if not (math.isfinite(self.stall_progress) and 0.0 < self.stall_progress <= STALL_PROGRESS_MAX):
+            raise ConfigError(f"evolution.stall_progress must be in (0, {STALL_PROGRESS_MAX:g}] world units, "
                               f"got {self.stall_progress}")
         if not math.isfinite(self.train_step_cost):
             raise ConfigError(f"evolution.train_step_cost must be a finite number, got {self.train_step_cost}")
-        if self.stall_progress != 0.01 and not self.early_stop_steps:
+        if self.stall_progress != STALL_PROGRESS_1CM and not self.early_stop_steps:
             raise ConfigError(f"evolution.stall_progress {self.stall_progress} needs "
                               "early_stop_steps > 0 (it sets the early-stop rule's pace)")
         if self.train_stall_penalty and not self.early_stop_steps:

@@ -38,7 +38,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from dualm.common.config import BASE_GAITS
+from dualm.common.config import BASE_GAITS, STALL_PROGRESS_1CM, STALL_PROGRESS_MAX
 from dualm.common.errors import InvalidInput
 
 SCHEMA_VERSION = 6
@@ -206,10 +206,10 @@ def _opt_float(d: dict, key: str) -> float:
 
 def _stall_progress(d: dict) -> float:
     if d.get("stall_progress") is None:
-        return 0.01
+        return STALL_PROGRESS_1CM
     v = _float(d, "stall_progress")
-    if not 0.0 < v <= 10.0:
-        raise WireError("malformed", f"stall_progress must be in (0, 10], got {v}")
+    if not 0.0 < v <= STALL_PROGRESS_MAX:
+        raise WireError("malformed", f"stall_progress must be in (0, {STALL_PROGRESS_MAX:g}], got {v}")
     return v
 
 
@@ -304,9 +304,9 @@ class RunInfo:
     """Episode length cap for this run (None: the bundle preset's limit)."""
     early_stop_steps: int | None = None
     """End an episode after this many steps without forward progress (None: never)."""
-    stall_progress: float = 0.01
-    """The progress (world units) that restarts the early-stop count (``EvolutionConfig``);
-    absent from older coordinators, whose rule was 1 cm."""
+    stall_progress: float = STALL_PROGRESS_1CM
+    """The progress (world units) that restarts the early-stop count (``EvolutionConfig``); a
+    document without it means the 1-cm rule."""
     kind: str = field(default="run_info", init=False)
 
     def to_dict(self) -> dict[str, Any]:

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from dualm.common.atomic import write_atomic
+from dualm.common.config import STALL_PROGRESS_1CM
 from dualm.common.errors import InvalidInput
 from dualm.common.wire import TaskKey
 from dualm.coordinator.generation import Partial
@@ -66,7 +67,7 @@ class RunIdentity:
     seed: int
     max_episode_steps: int | None
     early_stop_steps: int | None
-    stall_progress: float = 0.01
+    stall_progress: float = STALL_PROGRESS_1CM  # checkpoints from before the field: 1 cm
     policy_standardise: bool = False
     init_scale: str = "uniform"
     obstacle_starts: float = 0.0

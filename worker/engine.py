@@ -33,7 +33,7 @@ from typing import NamedTuple, cast
 import numpy as np
 import torch
 
-from dualm.common.config import PolicyConfig
+from dualm.common.config import STALL_PROGRESS_1CM, PolicyConfig
 from dualm.common.env import N_STATE, DualMWalker, make_env
 from dualm.common.gait import HeuristicGait
 from dualm.common.policy import BatchedWeights, check_params, policy_shape
@@ -48,7 +48,7 @@ they run block by block. One call over 32 `fast` images (328k pixels) is 1.1-1.2
 four; at 250x600 one call over 32 images is 0.89-0.94x (its feature maps outgrow the caches),
 so a `paper` engine convolves per block (``benchmarks/convs_at_once_ab.py``). Speed only: the
 convolutions give the same bits either way."""
-PROGRESS_EPS = 0.01
+PROGRESS_EPS = STALL_PROGRESS_1CM
 """Forward progress (world units, 1 cm) that counts as moving, and the early-stop rule's default
 (``EvolutionConfig.stall_progress``); the SB3 baselines' training episodes end by the same rule
 (``experiments/sb3_baselines.StallStop``)."""
