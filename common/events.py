@@ -53,17 +53,19 @@ class CoordinatorLiveliness:
 
 @dataclass(frozen=True)
 class TaskReply:
-    """A task batch answering a query of the run loop ``loop`` (worker)."""
+    """A task batch answering query number ``query`` of the run loop ``loop`` (worker)."""
 
     loop: Any
     batch: TaskBatch
+    query: int = 0
 
 
 @dataclass(frozen=True)
 class QueryDone:
-    """The task query of ``loop`` got all its replies (worker)."""
+    """Task query number ``query`` of ``loop`` got all its replies, or timed out (worker)."""
 
     loop: Any
+    query: int = 0
 
 
 @dataclass(frozen=True)

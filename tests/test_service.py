@@ -40,6 +40,7 @@ from dualm.coordinator.dispatch import DispatchConfig
 from dualm.coordinator.evolution import Evolution, episode_seeds
 from dualm.coordinator.service import CoordinatorConfig, note_numerics
 from dualm.coordinator.service import main as coordinator_main
+from dualm.worker.service import WorkerConfig
 
 # method="thread": a test blocked inside a native Zenoh call still ends (the signal method would
 # wait for the call to return).
@@ -546,7 +547,10 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(
 def test_a_rogue_tasks_replier_is_ignored_and_changes_nothing(
         tiny_bundle_path, tmp_path, fleet, reference_means):
     """A second queryable on the run's tasks key answers every worker query with its own
-    parameter vectors and a "finished" flag: workers follow the instance they joined only."""
+    parameter vectors and a "finished" flag, after the coordinator has answered, and never
+    finishes the query: workers follow the instance they joined only, keep the coordinator's
+    batch (a get's default consolidation would keep the rogue's, the later reply on the same
+    key) and do not wait for the rogue (their query timeout is 30 s; the run takes seconds)."""
     ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "rogue", tmp_path, fleet))
     assert ct.ready.wait(60)
     keys = wire.Keys("rogue")
@@ -554,19 +558,46 @@ def test_a_rogue_tasks_replier_is_ignored_and_changes_nothing(
     bogus = wire.TaskBatch(run="rogue", generation=0, n_params=n, finished=True,
                            tasks=(wire.Task(0, 0, 0, 1, np.full(n, 9.0, np.float32), token=1),),
                            coordinator_id="c1-rogue")
-    answered = []
+    held = []  # a Query is finished when it is dropped: these never are, until the run is over
 
     def reply(query):
+        time.sleep(0.05)
         query.reply(keys.tasks, wire.encode(bogus))
-        answered.append(1)
+        held.append(query)
 
     with open_session(ZenohConfig(mode="client", connect=(fleet,))) as s:
         rogue = s.declare_queryable(keys.tasks, reply)
-        out = ct.result()
+        out = ct.result(timeout=WorkerConfig.query_timeout - 5)
+        answered = len(held)
+        held.clear()
         rogue.undeclare()
     assert answered, "the rogue was never asked: the test did not test anything"
     assert out.generation == EVO.generations
     assert np.array_equal(out.mean, reference_means[-1])
+
+
+def test_a_rogue_bundle_replier_answering_first_does_not_keep_a_worker_out(
+        tiny_bundle_path, tmp_path, procs, reference_means):
+    """A second queryable on the bundle key answers at once with bytes that are not the bundle:
+    a new worker checks every reply against the run info's hash and joins on the real one."""
+    endpoint = loopback_endpoint(free_port())
+    ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "rb", tmp_path, endpoint, generations=2))
+    assert ct.ready.wait(60)
+    key = wire.Keys("rb").bundle(ct.coord.bundle_sha256)
+    size = len(tiny_bundle_path.read_bytes())
+    asked = []
+
+    def reply(query):
+        query.reply(key, b"\0" * size)  # the right size, the wrong bytes
+        asked.append(1)
+
+    with open_session(ZenohConfig(mode="client", connect=(endpoint,))) as s:
+        rogue = s.declare_queryable(key, reply)
+        procs.worker(endpoint, tmp_path / "cache", "fresh", "--once")
+        out = ct.result()
+        rogue.undeclare()
+    assert asked, "the rogue was never asked: the test did not test anything"
+    assert np.array_equal(out.mean, reference_means[1])
 
 
 def test_multi_host_shape_router_and_clients_on_loopback(

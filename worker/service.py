@@ -32,6 +32,7 @@ import socket
 import time
 from collections import deque
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -237,7 +238,8 @@ class Worker:
 
     # -- joining --------------------------------------------------------------------------------
     def _fetch_info(self, keys: Keys) -> RunInfo:
-        for reply in self.session.get(keys.info, timeout=10.0):
+        for reply in self.session.get(keys.info, timeout=10.0,
+                                      consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is None:
                 continue
             try:
@@ -261,16 +263,24 @@ class Worker:
                 path.unlink(missing_ok=True)
         if info.bundle_size > MAX_BUNDLE_BYTES:
             raise InvalidInput(f"bundle of {info.bundle_size} bytes is over the {MAX_BUNDLE_BYTES} limit")
-        data = None
-        for reply in self.session.get(keys.bundle(sha), timeout=self.cfg.bundle_timeout):
-            if reply.ok is not None:
-                data = reply.ok.payload.to_bytes()
+        data, bundle, why = None, None, f"no reply on {keys.bundle(sha)}"
+        # Every reply, not only the latest per key (the default consolidation): the first one
+        # that is the bundle the run info names wins, whoever else answers on its key.
+        for reply in self.session.get(keys.bundle(sha), timeout=self.cfg.bundle_timeout,
+                                      consolidation=zenoh.ConsolidationMode.NONE):
+            if reply.ok is None:
+                continue
+            data = reply.ok.payload.to_bytes()
+            if len(data) != info.bundle_size:
+                why = f"bundle is {len(data)} bytes, the run info says {info.bundle_size}"
+                continue
+            try:
+                bundle = bundle_from_bytes(data, expected_sha256=sha, source=keys.bundle(sha))
                 break
-        if data is None:
-            raise InvalidInput(f"no reply on {keys.bundle(sha)}")
-        if len(data) != info.bundle_size:
-            raise InvalidInput(f"bundle is {len(data)} bytes, the run info says {info.bundle_size}")
-        bundle = bundle_from_bytes(data, expected_sha256=sha, source=keys.bundle(sha))
+            except BundleError as exc:
+                why = str(exc)
+        if bundle is None or data is None:
+            raise InvalidInput(why)
         write_atomic(path, data)  # a worker killed mid-write leaves no torn bundle
         log.info("worker %s: bundle %s... fetched (%d bytes), cached at %s",
                  self.worker_id, sha[:12], len(data), path)
@@ -316,7 +326,9 @@ class _RunLoop:
         """Lease token of every task in hand (buffered or running), echoed with its result."""
         self.generation = -1
         self.in_flight = False
-        self.got_reply = False
+        """A task query is out and the coordinator has not answered it yet."""
+        self.query = 0
+        """Number of the last task query sent: answers to an earlier one change no query state."""
         self.retry_at = 0.0
         self.backoff = 0.1
         self.queued = 0  # the coordinator's queue length, as of the last reply
@@ -327,7 +339,7 @@ class _RunLoop:
             keys.results, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
 
     # callbacks of the task query (Zenoh threads)
-    def _on_reply(self, reply: zenoh.Reply) -> None:
+    def _on_reply(self, query: int, reply: zenoh.Reply) -> None:
         if reply.ok is None:
             return
         try:
@@ -342,10 +354,10 @@ class _RunLoop:
         except WireError as exc:
             self.w.rejects.note(exc.reason, exc.detail)
             return
-        self.w.inbox.put(TaskReply(self, batch))
+        self.w.inbox.put(TaskReply(self, batch, query))
 
-    def _on_done(self) -> None:
-        self.w.inbox.put(QueryDone(self))
+    def _on_done(self, query: int) -> None:
+        self.w.inbox.put(QueryDone(self, query))
 
     def run(self) -> None:
         try:
@@ -390,16 +402,19 @@ class _RunLoop:
                 raise _Leave("coordinator gone")
             case TaskReply(loop, _) | QueryDone(loop) if loop is not self:
                 return  # a late answer to a query of a run left before
-            case TaskReply(_, batch):
-                self.got_reply = True
-                self._take(batch)
-            case QueryDone():
-                self.in_flight = False
-                if self.got_reply:
+            case TaskReply(_, batch, query):
+                if query == self.query:
+                    # The coordinator answers a query once: the next one may go out now, not
+                    # when every other replier on the key (a rogue, a stale instance) is done.
+                    self.in_flight = False
                     self.backoff = 0.1
-                else:  # no reply at all (no queryable right now): back off instead of spinning
-                    self.retry_at = time.monotonic() + self.backoff
-                    self.backoff = min(2.0, self.backoff * 2)
+                self._take(batch)
+            case QueryDone(_, query) if query != self.query or not self.in_flight:
+                return  # answered already (the next query may be out)
+            case QueryDone():  # no valid reply (no coordinator right now): back off, don't spin
+                self.in_flight = False
+                self.retry_at = time.monotonic() + self.backoff
+                self.backoff = min(2.0, self.backoff * 2)
 
     def _take(self, batch: TaskBatch) -> None:
         if batch.generation > self.generation:
@@ -448,10 +463,16 @@ class _RunLoop:
         req = TaskRequest(run=self.keys.run, worker_id=self.w.worker_id, max_tasks=want, held=held,
                           numerics=self.w.numerics)
         self.in_flight = True
-        self.got_reply = False
+        self.query += 1
+        q = self.query
+        # No consolidation: by default a get keeps only the latest reply per key, so a second
+        # replier on the tasks key answering after the coordinator would drop the coordinator's
+        # batch, and its tasks would sit leased to this worker until their lease expired.
         self.w.session.get(
-            self.keys.tasks, zenoh.handlers.Callback(self._on_reply, self._on_done),
+            self.keys.tasks,
+            zenoh.handlers.Callback(partial(self._on_reply, q), partial(self._on_done, q)),
             payload=encode(req), timeout=self.w.cfg.query_timeout,
+            consolidation=zenoh.ConsolidationMode.NONE,
         )
 
     def _collect(self, finished: list) -> None:
