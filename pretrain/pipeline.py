@@ -172,6 +172,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="then evolve the policy for this many seconds (0: pretraining only)")
     p.add_argument("--evolve-workers", type=int, default=os.cpu_count() or 1,
                    help="worker processes of the evolution stage (default: one per core)")
+    p.add_argument("--held-out-episodes", type=int, default=PipelineJob.held_out_episodes,
+                   help="held-out terrains the evolved policy and the baselines are scored on "
+                        "after the evolution stage (full 2,000-step episodes)")
     add_device_argument(p)
 
 
@@ -181,11 +184,13 @@ def run(args: argparse.Namespace) -> int:
     preset = override(preset, "train", vae_epochs=args.vae_epochs, model_epochs=args.model_epochs,
                       vae_frames_per_epoch=args.frames_per_epoch)
     data, run_dir = train_vae.default_paths(preset)
-    if args.evolve_seconds < 0 or args.evolve_workers < 1:
-        raise InvalidInput("--evolve-seconds must be >= 0 and --evolve-workers >= 1")
+    if args.evolve_seconds < 0 or args.evolve_workers < 1 or args.held_out_episodes < 1:
+        raise InvalidInput("--evolve-seconds must be >= 0, --evolve-workers and "
+                           "--held-out-episodes >= 1")
     job = PipelineJob(preset, args.data or data, args.out or run_dir, args.workers,
                       progress=not args.no_progress, evolve_seconds=args.evolve_seconds,
-                      evolve_workers=args.evolve_workers, device=resolve_device(args.device))
+                      evolve_workers=args.evolve_workers, held_out_episodes=args.held_out_episodes,
+                      device=resolve_device(args.device))
     s = main(job)
     print(f"[pipeline] {s['seconds']['total']:.0f} s in all; validation losses: "
           f"state model {s['state_model_val_loss']:.4f} (next = current "

@@ -211,7 +211,8 @@ def test_cli_chain_collect_train_vae_train_models_figures(tmp_path):
 def test_cli_pipeline_tiny_budget(tmp_path):
     r = dualm("pipeline", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"),
               "--episodes", "3", "--max-steps", "25", "--vae-epochs", "1", "--model-epochs", "1",
-              "--workers", "1", "--no-progress", "--evolve-seconds", "25", "--evolve-workers", "1")
+              "--workers", "1", "--no-progress", "--evolve-seconds", "25", "--evolve-workers", "1",
+              "--held-out-episodes", "4")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "model bundle:" in r.stdout and (tmp_path / "r" / "bundle.pt").is_file()
     summary = json.loads((tmp_path / "r" / "pipeline.json").read_text())
@@ -223,6 +224,11 @@ def test_cli_pipeline_tiny_budget(tmp_path):
     assert evolution["generations"] >= 1 and Path(evolution["plot"]).is_file()
     assert (run_dir / "generations.jsonl").is_file() and any((run_dir / "checkpoints").iterdir())
     assert "evolution:" in r.stdout
+    # ... and the walker was scored on the held-out terrains asked for, next to the baselines.
+    report = json.loads((run_dir / "evaluate.json").read_text())
+    assert report["seed_stream"] == "held-out" and len(report["seeds"]) == 4
+    assert {"mean", "zero policy", "random actions"} <= set(report["policies"])
+    assert all(p["episodes"] == 4 == len(p["returns"]) for p in report["policies"].values())
 
 
 def test_cli_bad_inputs_are_one_line_errors(tmp_path):
