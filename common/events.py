@@ -57,7 +57,7 @@ class TaskReply:
 
     loop: Any
     batch: TaskBatch
-    query: int = 0
+    query: int
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,7 @@ class QueryDone:
     """Task query number ``query`` of ``loop`` got all its replies, or timed out (worker)."""
 
     loop: Any
-    query: int = 0
+    query: int
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,7 @@ from dualm.coordinator.checkpoint import (
 )
 from dualm.coordinator.dispatch import DispatchConfig
 from dualm.coordinator.evolution import Evolution, episode_seeds
-from dualm.coordinator.service import CoordinatorConfig, note_numerics
+from dualm.coordinator.service import Coordinator, CoordinatorConfig, note_numerics
 from dualm.coordinator.service import main as coordinator_main
 from dualm.worker.service import WorkerConfig
 
@@ -547,12 +547,13 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(
 def test_a_rogue_tasks_replier_is_ignored_and_changes_nothing(
         tiny_bundle_path, tmp_path, fleet, reference_means):
     """A second queryable on the run's tasks key answers every worker query with its own
-    parameter vectors and a "finished" flag, after the coordinator has answered, and never
-    finishes the query: workers follow the instance they joined only, keep the coordinator's
-    batch (a get's default consolidation would keep the rogue's, the later reply on the same
-    key) and do not wait for the rogue (their query timeout is 30 s; the run takes seconds)."""
-    ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "rogue", tmp_path, fleet))
-    assert ct.ready.wait(60)
+    parameter vectors and a "finished" flag, 50 ms late (after the coordinator's immediate
+    answers), and never finishes the query: workers follow the instance they joined only, keep
+    the coordinator's batch (a get's default consolidation would keep the rogue's, the later
+    reply on the same key) and do not wait for the rogue (their query timeout is 30 s; the run
+    takes seconds once the fleet has joined)."""
+    ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "rogue", tmp_path, fleet), wait_workers=2)
+    assert ct.ready.wait(90)
     keys = wire.Keys("rogue")
     n = ct.coord.n_params
     bogus = wire.TaskBatch(run="rogue", generation=0, n_params=n, finished=True,
@@ -577,9 +578,17 @@ def test_a_rogue_tasks_replier_is_ignored_and_changes_nothing(
 
 
 def test_a_rogue_bundle_replier_answering_first_does_not_keep_a_worker_out(
-        tiny_bundle_path, tmp_path, procs, reference_means):
-    """A second queryable on the bundle key answers at once with bytes that are not the bundle:
-    a new worker checks every reply against the run info's hash and joins on the real one."""
+        tiny_bundle_path, tmp_path, procs, reference_means, monkeypatch):
+    """A second queryable on the bundle key answers at once with bytes that are not the bundle,
+    before the coordinator (held back here): a new worker checks every reply against the run
+    info's hash and joins on the real one."""
+    real = Coordinator._on_bundle
+
+    def late(self, query):
+        time.sleep(0.3)
+        real(self, query)
+
+    monkeypatch.setattr(Coordinator, "_on_bundle", late)
     endpoint = loopback_endpoint(free_port())
     ct = CoordinatorThread(coord_cfg(tiny_bundle_path, "rb", tmp_path, endpoint, generations=2))
     assert ct.ready.wait(60)
@@ -593,10 +602,12 @@ def test_a_rogue_bundle_replier_answering_first_does_not_keep_a_worker_out(
 
     with open_session(ZenohConfig(mode="client", connect=(endpoint,))) as s:
         rogue = s.declare_queryable(key, reply)
-        procs.worker(endpoint, tmp_path / "cache", "fresh", "--once")
+        worker = procs.worker(endpoint, tmp_path / "cache", "fresh", "--once")
         out = ct.result()
         rogue.undeclare()
     assert asked, "the rogue was never asked: the test did not test anything"
+    assert worker.wait(30) == 0
+    assert "is not the bundle, skipped" in worker.log_path.read_text()  # it came first
     assert np.array_equal(out.mean, reference_means[1])
 
 

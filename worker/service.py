@@ -8,9 +8,10 @@ Life of a worker:
    the local cache (``~/.cache/dualm/bundles/<sha>.pt``) or from ``dualm/<run>/bundle/<sha>``
    (verified either way), build the rollout engine, declare ``dualm/<run>/workers/<id>``.
 3. Work: keep up to ``slots + prefetch`` tasks in hand (running or buffered) by asking the
-   ``tasks`` queryable for what is missing once the buffer has run dry, one query in flight at a
-   time, answered asynchronously; the rollout loop steps the engine and never waits on the
-   network while it has episodes to run.
+   ``tasks`` queryable for what is missing once the buffer has run dry, one unanswered query at
+   a time (answered ones may stay open while other repliers on the key finish), answered
+   asynchronously; the rollout loop steps the engine and never waits on the network while it
+   has episodes to run.
    Finished episodes go back in ResultBatches, held back and sent together while the
    coordinator's queue is long (see ``WorkerConfig.result_hold_s``).
 4. Leave when the coordinator's token goes away (or its reply says the run is finished): drop
@@ -266,19 +267,23 @@ class Worker:
         data, bundle, why = None, None, f"no reply on {keys.bundle(sha)}"
         # Every reply, not only the latest per key (the default consolidation): the first one
         # that is the bundle the run info names wins, whoever else answers on its key.
-        for reply in self.session.get(keys.bundle(sha), timeout=self.cfg.bundle_timeout,
+        # A short channel: unconsolidated, a flood of bundle-sized replies would queue in memory.
+        for reply in self.session.get(keys.bundle(sha), zenoh.handlers.FifoChannel(2),
+                                      timeout=self.cfg.bundle_timeout,
                                       consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is None:
                 continue
             data = reply.ok.payload.to_bytes()
-            if len(data) != info.bundle_size:
-                why = f"bundle is {len(data)} bytes, the run info says {info.bundle_size}"
-                continue
             try:
+                if len(data) != info.bundle_size:
+                    raise InvalidInput(f"bundle is {len(data)} bytes, the run info says "
+                                       f"{info.bundle_size}")
                 bundle = bundle_from_bytes(data, expected_sha256=sha, source=keys.bundle(sha))
                 break
-            except BundleError as exc:
+            except InvalidInput as exc:  # BundleError included
                 why = str(exc)
+                log.warning("worker %s: a reply on the bundle key is not the bundle, skipped: %s",
+                            self.worker_id, why)
         if bundle is None or data is None:
             raise InvalidInput(why)
         write_atomic(path, data)  # a worker killed mid-write leaves no torn bundle
@@ -327,7 +332,7 @@ class _RunLoop:
         self.generation = -1
         self.in_flight = False
         """A task query is out and the coordinator has not answered it yet."""
-        self.query = 0
+        self.query_seq = 0
         """Number of the last task query sent: answers to an earlier one change no query state."""
         self.retry_at = 0.0
         self.backoff = 0.1
@@ -403,13 +408,13 @@ class _RunLoop:
             case TaskReply(loop, _) | QueryDone(loop) if loop is not self:
                 return  # a late answer to a query of a run left before
             case TaskReply(_, batch, query):
-                if query == self.query:
+                if query == self.query_seq:
                     # The coordinator answers a query once: the next one may go out now, not
                     # when every other replier on the key (a rogue, a stale instance) is done.
                     self.in_flight = False
                     self.backoff = 0.1
                 self._take(batch)
-            case QueryDone(_, query) if query != self.query or not self.in_flight:
+            case QueryDone(_, query) if query != self.query_seq or not self.in_flight:
                 return  # answered already (the next query may be out)
             case QueryDone():  # no valid reply (no coordinator right now): back off, don't spin
                 self.in_flight = False
@@ -463,14 +468,17 @@ class _RunLoop:
         req = TaskRequest(run=self.keys.run, worker_id=self.w.worker_id, max_tasks=want, held=held,
                           numerics=self.w.numerics)
         self.in_flight = True
-        self.query += 1
-        q = self.query
+        self.query_seq += 1
+        q = self.query_seq
         # No consolidation: by default a get keeps only the latest reply per key, so a second
         # replier on the tasks key answering after the coordinator would drop the coordinator's
         # batch, and its tasks would sit leased to this worker until their lease expired.
+        # Direct callbacks: they only decode and enqueue, and an answered query that stays open
+        # (another replier not done) would otherwise hold a thread of its own.
         self.w.session.get(
             self.keys.tasks,
-            zenoh.handlers.Callback(partial(self._on_reply, q), partial(self._on_done, q)),
+            zenoh.handlers.Callback(partial(self._on_reply, q), partial(self._on_done, q),
+                                    indirect=False),
             payload=encode(req), timeout=self.w.cfg.query_timeout,
             consolidation=zenoh.ConsolidationMode.NONE,
         )
