@@ -30,7 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from dualm.common import wire
-from dualm.common.zenoh_config import ZenohConfig, free_port, loopback_endpoint, open_session
+from dualm.common.zenoh_config import (
+    ZenohConfig,
+    free_port,
+    get_every_reply,
+    loopback_endpoint,
+    open_session,
+)
 
 CLI = [sys.executable, "-m", "dualm.common.cli"]
 
@@ -47,7 +53,7 @@ def _responder(endpoint: str, run: str, sessions: int, k: int, stop: mp.Event) -
             pub = s.declare_publisher(keys.results, express=True)
             req = wire.encode(wire.TaskRequest(run, worker_id, k, held=0))
             while not stop.is_set():
-                for reply in s.get(keys.tasks, payload=req, timeout=10.0):
+                for reply in get_every_reply(s, keys.tasks, payload=req, timeout=10.0):
                     if reply.ok is None:
                         continue
                     batch = wire.decode(reply.ok.payload.to_bytes(), "task_batch", run)

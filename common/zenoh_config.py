@@ -22,6 +22,7 @@ import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -166,6 +167,17 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
         raise InvalidInput(f"cannot open zenoh session ({cfg.mode} on {where}): {exc}") from None
     finally:
         done.set()
+
+
+def get_every_reply(session: zenoh.Session, selector: str, handler: Any = None, **kw: Any):
+    """``session.get`` that delivers every reply as it arrives (no consolidation).
+
+    Zenoh's default keeps only the latest reply per key and holds replies until the query ends,
+    so a second replier on a key (a rogue, a stale instance of a run) answering after the one
+    that counts would displace it: the caller's checks (coordinator instance, bundle hash) can
+    only pick the right reply if they see them all.
+    """
+    return session.get(selector, handler, consolidation=zenoh.ConsolidationMode.NONE, **kw)
 
 
 def _say_while_waiting(where: str, done: threading.Event) -> None:

@@ -59,7 +59,7 @@ from dualm.common.wire import (
     encode,
     run_of_key,
 )
-from dualm.common.zenoh_config import ZenohConfig, for_endpoints, open_session
+from dualm.common.zenoh_config import ZenohConfig, for_endpoints, get_every_reply, open_session
 
 log = logging.getLogger("dualm.worker")
 
@@ -239,8 +239,7 @@ class Worker:
 
     # -- joining --------------------------------------------------------------------------------
     def _fetch_info(self, keys: Keys) -> RunInfo:
-        for reply in self.session.get(keys.info, timeout=10.0,
-                                      consolidation=zenoh.ConsolidationMode.NONE):
+        for reply in get_every_reply(self.session, keys.info, timeout=10.0):
             if reply.ok is None:
                 continue
             try:
@@ -265,12 +264,10 @@ class Worker:
         if info.bundle_size > MAX_BUNDLE_BYTES:
             raise InvalidInput(f"bundle of {info.bundle_size} bytes is over the {MAX_BUNDLE_BYTES} limit")
         data, bundle, why = None, None, f"no reply on {keys.bundle(sha)}"
-        # Every reply, not only the latest per key (the default consolidation): the first one
-        # that is the bundle the run info names wins, whoever else answers on its key.
-        # A short channel: unconsolidated, a flood of bundle-sized replies would queue in memory.
-        for reply in self.session.get(keys.bundle(sha), zenoh.handlers.FifoChannel(2),
-                                      timeout=self.cfg.bundle_timeout,
-                                      consolidation=zenoh.ConsolidationMode.NONE):
+        # The first reply that is the bundle the run info names wins, whoever else answers on
+        # its key; a short channel, so that a flood of bundle-sized replies cannot queue up.
+        for reply in get_every_reply(self.session, keys.bundle(sha), zenoh.handlers.FifoChannel(2),
+                                     timeout=self.cfg.bundle_timeout):
             if reply.ok is None:
                 continue
             data = reply.ok.payload.to_bytes()
@@ -284,7 +281,7 @@ class Worker:
                 why = str(exc)
                 log.warning("worker %s: a reply on the bundle key is not the bundle, skipped: %s",
                             self.worker_id, why)
-        if bundle is None or data is None:
+        if bundle is None or data is None:  # data: for the type checker (set with bundle)
             raise InvalidInput(why)
         write_atomic(path, data)  # a worker killed mid-write leaves no torn bundle
         log.info("worker %s: bundle %s... fetched (%d bytes), cached at %s",
@@ -470,17 +467,15 @@ class _RunLoop:
         self.in_flight = True
         self.query_seq += 1
         q = self.query_seq
-        # No consolidation: by default a get keeps only the latest reply per key, so a second
-        # replier on the tasks key answering after the coordinator would drop the coordinator's
-        # batch, and its tasks would sit leased to this worker until their lease expired.
-        # Direct callbacks: they only decode and enqueue, and an answered query that stays open
-        # (another replier not done) would otherwise hold a thread of its own.
-        self.w.session.get(
-            self.keys.tasks,
+        # Every reply (a consolidated get could drop the coordinator's batch for a later
+        # replier's, leaving its tasks leased here until their lease expired). Direct callbacks:
+        # they only decode and enqueue, and an answered query that stays open (another replier
+        # not done) would otherwise hold a thread of its own.
+        get_every_reply(
+            self.w.session, self.keys.tasks,
             zenoh.handlers.Callback(partial(self._on_reply, q), partial(self._on_done, q),
                                     indirect=False),
             payload=encode(req), timeout=self.w.cfg.query_timeout,
-            consolidation=zenoh.ConsolidationMode.NONE,
         )
 
     def _collect(self, finished: list) -> None:
