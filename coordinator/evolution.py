@@ -195,6 +195,54 @@ def _forget_drawer() -> None:
 os.register_at_fork(before=_drain_drawer, after_in_child=_forget_drawer)
 
 
+@dataclass(frozen=True)
+class CovarianceSummary:
+    """How far a strategy's covariance has moved from the identity it starts at.
+
+    With n parameters pycma's full-covariance rates are about 2 / n^2 (rank one) and
+    2 mu_eff / n^2 (rank mu) a generation, so at a few hundred parameters a few hundred
+    generations leave C near the identity and the search is an isotropic ES. sep-CMA adapts its
+    diagonal (n + 2) / 3 times faster."""
+
+    generation: int
+    n: int
+    cma: str
+    """``full`` or ``sep``."""
+    sigma: float
+    c1: float
+    """Rank-one learning rate per generation (sep-CMA's own rate for a sep strategy)."""
+    cmu: float
+    """Rank-mu learning rate per generation (likewise)."""
+    eigenvalues: tuple[float, float, float]
+    """min, median and max eigenvalue of C (of its diagonal for sep-CMA)."""
+    std_range: tuple[float, float]
+    """min and max of sqrt(diag C): the per-parameter step-size multipliers."""
+
+    @property
+    def condition(self) -> float:
+        return self.eigenvalues[2] / self.eigenvalues[0]
+
+
+def covariance_summary(es: cma.CMAEvolutionStrategy) -> CovarianceSummary:
+    """The :class:`CovarianceSummary` of a pycma strategy (full or sep)."""
+    sep = bool(es.opts["CMA_diagonal"])
+    eig: np.ndarray
+    sd: np.ndarray
+    if sep:  # pycma 4 keeps sep-CMA's diagonal in sigma_vec's scaling; its C stays 1
+        sd = np.broadcast_to(np.asarray(es.sigma_vec.scaling, np.float64), (int(es.N),))
+        eig = sd ** 2
+        rates = (es.sp.c1_sep, es.sp.cmu_sep)
+    else:
+        c = np.asarray(es.sm.C, np.float64)
+        eig, sd = np.linalg.eigvalsh(c), np.sqrt(np.diag(c))
+        rates = (es.sp.c1, es.sp.cmu)
+    return CovarianceSummary(
+        generation=int(es.countiter), n=int(es.N), cma="sep" if sep else "full",
+        sigma=float(es.sigma), c1=float(rates[0]), cmu=float(rates[1]),
+        eigenvalues=(float(eig.min()), float(np.median(eig)), float(eig.max())),
+        std_range=(float(sd.min()), float(sd.max())))
+
+
 def set_randn(es: cma.CMAEvolutionStrategy, randn: Any) -> None:
     """Make ``randn`` the strategy's sampler of standard normals, everywhere pycma keeps one: its
     options, the options it was given and its sampler."""
@@ -337,6 +385,16 @@ class Evolution:
     @property
     def sigma(self) -> float:
         return float(self._es.sigma)
+
+    def covariance(self) -> CovarianceSummary:
+        """How far the covariance has moved from the identity (:class:`CovarianceSummary`)."""
+        return covariance_summary(self._es)
+
+    @staticmethod
+    def covariance_of_state(data: bytes) -> CovarianceSummary:
+        """:meth:`covariance` of a :meth:`state_bytes` snapshot (a checkpoint's), without the
+        run's config."""
+        return covariance_summary(pickle.loads(data)["es"])
 
     def state_bytes(self) -> bytes:
         """Everything needed to continue exactly: pycma's strategy (with its RNG) and bookkeeping.

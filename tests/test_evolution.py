@@ -274,6 +274,28 @@ def checkpoint(g: int, ident: RunIdentity) -> Checkpoint:
                       elapsed_s=1.0, evaluations=6 * g, partial={(g, 0, 0): (1.5, 60)})
 
 
+def test_the_covariance_summary_starts_at_the_identity_and_sees_sep_adapt_its_diagonal():
+    scales = np.logspace(0, 2, N)  # an ill-scaled bowl: the per-parameter step sizes should part
+    summaries = {}
+    for kind in ("full", "sep"):
+        evo = Evolution(N, EvolutionConfig(popsize=8, sigma0=0.3, episodes=1, seed=3, cma=kind))
+        start = evo.covariance()
+        assert (start.generation, start.n, start.cma) == (0, N, kind)
+        assert start.eigenvalues == pytest.approx((1, 1, 1), abs=1e-3)
+        assert start.std_range == pytest.approx((1, 1), abs=1e-3)
+        for _ in range(150):
+            x = evo.ask().astype(np.float64)
+            evo.tell(-((scales * (x - 0.3)) ** 2).sum(axis=1, keepdims=True))
+        summaries[kind] = evo.covariance()
+        assert Evolution.covariance_of_state(evo.state_bytes()) == summaries[kind]
+    full, sep = summaries["full"], summaries["sep"]
+    assert full.generation == sep.generation == 150
+    # sep-CMA's rates are (n + 2) / 3 times the full ones: it moves much further in as many steps
+    assert sep.cmu / full.cmu == pytest.approx((N + 2) / 3, rel=0.2)
+    assert sep.std_range[0] < 0.5 * sep.std_range[1]
+    assert sep.condition > full.condition > 1.0
+
+
 def test_mirrored_sampling_pairs_every_candidate_with_its_twin():
     cfg = EvolutionConfig(popsize=8, sigma0=0.3, episodes=1, seed=2, mirrored=True)
     evo = Evolution(N, cfg)
