@@ -53,3 +53,14 @@ class PolicyInputs(nn.Module):
         """x [B, n] (n <= n_in, a prefix of the full input) -> standardised and clipped [B, n]."""
         n = x.shape[-1]
         return ((x - self.shift[:n]) / self.scale[:n]).clamp(-CLIP, CLIP)
+
+
+def standardised_first_layer(w1: Tensor, b1: Tensor, inputs: PolicyInputs) -> tuple[Tensor, Tensor]:
+    """The first layer (W1, b1) of a policy fed raw inputs, rewritten for standardised ones:
+    W1 x + b1 = (W1 * scale) x_std + (b1 + W1 shift), exact wherever the clip does not bite.
+
+    So an evolved policy can be continued with ``standardise_inputs`` on, as the same walker
+    searched in another metric (an isotropic search perturbs every standardised input alike)."""
+    n = w1.shape[1]
+    shift, scale = inputs.shift[:n].to(w1.dtype), inputs.scale[:n].to(w1.dtype)
+    return w1 * scale, b1 + w1 @ shift

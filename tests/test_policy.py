@@ -143,3 +143,20 @@ def test_an_unknown_base_gait_is_a_config_error_naming_it():
 
     with pytest.raises(ConfigError, match="base_gait.*'cpg'"):
         PolicyConfig(base_gait="cpg")
+
+
+def test_a_raw_input_policy_rewritten_for_standardised_inputs_gives_the_same_actions():
+    from dualm.common.policy_inputs import PolicyInputs, standardised_first_layer
+
+    g = torch.Generator().manual_seed(5)
+    n_in = 90
+    inputs = PolicyInputs(n_in)
+    inputs.fit(torch.randn(500, n_in, generator=g) * torch.rand(n_in, generator=g) * 3 + 0.7)
+    w1, b1 = torch.randn(4, n_in, generator=g), torch.randn(4, generator=g)
+    x = inputs.shift + inputs.scale * torch.randn(64, n_in, generator=g).clamp(-3, 3)  # no clip
+    w1s, b1s = standardised_first_layer(w1, b1, inputs)
+    torch.testing.assert_close(inputs(x) @ w1s.T + b1s, x @ w1.T + b1, rtol=1e-4, atol=1e-4)
+    # the "Control with S and O" policy sees a prefix of the inputs, and so does the rewrite
+    w1s, b1s = standardised_first_layer(w1[:, :30], b1, inputs)
+    torch.testing.assert_close(inputs(x[:, :30]) @ w1s.T + b1s, x[:, :30] @ w1[:, :30].T + b1,
+                               rtol=1e-4, atol=1e-4)
