@@ -36,7 +36,7 @@ def main() -> None:
         raise SystemExit(f"{a.bundle}: the bundle has no measured input statistics")
     shape = policy_shape(PolicyConfig(kind=a.policy, hidden=a.policy_hidden), bundle.preset)
     w = unflatten(np.load(a.params), shape)
-    w1, b1 = standardised_first_layer(torch.from_numpy(w.w1.copy()), torch.from_numpy(w.b1.copy()),
+    w1, b1 = standardised_first_layer(torch.from_numpy(w.w1), torch.from_numpy(w.b1),
                                       bundle.policy_inputs)
     np.save(a.out, flatten(w._replace(w1=w1.numpy(), b1=b1.numpy())))
     print(f"{a.out}: {shape.n_params} parameters, first layer rewritten for standardised inputs")
