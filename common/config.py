@@ -30,6 +30,8 @@ STALL_PROGRESS_1CM = 0.01
 """The early-stop rule's default progress (world units): 1 cm, so only a walker that stands stalls."""
 STALL_PROGRESS_MAX = 10.0
 """The largest ``stall_progress`` accepted: more than any walker moves in one early-stop window."""
+RANK_MU_RATE_MAX = 1000.0
+"""The largest ``evolution.rank_mu_rate`` accepted (``Evolution`` also refuses c1 + cmu above 1)."""
 
 
 class ConfigError(InvalidInput):
@@ -232,6 +234,13 @@ class EvolutionConfig:
     """Stop after this many generations (the whole run, resumes included)."""
     cma: str = "sep"
     """``full`` covariance or ``sep`` (diagonal, linear cost in the parameter count)."""
+    rank_mu_rate: float = 1.0
+    """Multiplier of pycma's rank-mu covariance learning rate cmu (its ``CMA_rankmu``). At the
+    linear policy's 364 parameters and 32 candidates cmu is 1.1e-4 a generation, so a few
+    hundred generations leave C near the identity and "full" CMA is an isotropic ES; 50 makes
+    C adapt over about 200 generations (a deviation from pycma's defaults when not 1; full CMA
+    only). The rank-one rate stays pycma's: pycma 4 refuses a rank-one multiplier above about 5
+    at these populations, and at 1.5e-5 that rate would not matter either way."""
     mirrored: bool = False
     """Mirrored (antithetic) sampling: candidates come in pairs m + sigma*y and m - sigma*y
     (pycma's unconditional mirroring), as estool and OpenAI-ES sample; needs an even popsize.
@@ -301,6 +310,11 @@ class EvolutionConfig:
             raise ConfigError(f"evolution.flat_starts_until must be >= 0, got {self.flat_starts_until}")
         if self.held_out_every < 0 or self.held_out_episodes < 1:
             raise ConfigError("evolution: held_out_every >= 0 and held_out_episodes >= 1 are required")
+        if not (math.isfinite(self.rank_mu_rate) and 0.0 < self.rank_mu_rate <= RANK_MU_RATE_MAX):
+            raise ConfigError(f"evolution.rank_mu_rate must be in (0, {RANK_MU_RATE_MAX:g}], got {self.rank_mu_rate}")
+        if self.rank_mu_rate != 1.0 and self.cma != "full":
+            raise ConfigError("evolution.rank_mu_rate needs cma 'full' (sep-CMA adapts its diagonal "
+                              f"at its own rates), got cma {self.cma!r}")
         if self.mirrored and self.popsize % 2:
             raise ConfigError(f"evolution.mirrored needs an even popsize, got {self.popsize}")
         if self.popsize < 2 or self.episodes < 1 or self.sigma0 <= 0:

@@ -80,6 +80,7 @@ class RunIdentity:
     held_out_every: int = 0
     held_out_episodes: int = 16
     mirrored: bool = False
+    rank_mu_rate: float = 1.0
     policy_base_gait: str = "none"
     policy_lidar: bool = False
     x0_sha256: str = ""

@@ -28,7 +28,8 @@ from dualm.common.zenoh_config import add_zenoh_arguments, for_endpoints
 from dualm.coordinator.dispatch import DispatchConfig
 from dualm.coordinator.service import CoordinatorConfig, main
 
-EVOLUTION_FIELDS = ("popsize", "sigma0", "episodes", "generations", "seed", "cma", "mirrored",
+EVOLUTION_FIELDS = ("popsize", "sigma0", "episodes", "generations", "seed", "cma",
+                    "rank_mu_rate", "mirrored",
                     "max_episode_steps", "early_stop_steps", "stall_progress", "init_scale",
                     "obstacle_starts", "flat_starts", "flat_starts_until", "pit_starts",
                     "train_fall_penalty", "train_stall_penalty", "train_step_cost",

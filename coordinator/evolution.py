@@ -31,7 +31,7 @@ from typing import Any
 import cma
 import numpy as np
 
-from dualm.common.config import EvolutionConfig
+from dualm.common.config import ConfigError, EvolutionConfig
 from dualm.common.seeds import episode_seeds  # noqa: F401  (the coordinator's seed stream)
 
 WORST_FITNESS = 1.0e9
@@ -212,7 +212,7 @@ class CovarianceSummary:
     c1: float
     """Rank-one learning rate per generation (sep-CMA's own rate for a sep strategy)."""
     cmu: float
-    """Rank-mu learning rate per generation (likewise)."""
+    """Rank-mu learning rate per generation (likewise), times ``evolution.rank_mu_rate``."""
     eigenvalues: tuple[float, float, float]
     """min, median and max eigenvalue of C (of its diagonal for sep-CMA)."""
     std_range: tuple[float, float]
@@ -231,16 +231,34 @@ def covariance_summary(es: cma.CMAEvolutionStrategy) -> CovarianceSummary:
     if sep:  # pycma 4 keeps sep-CMA's diagonal in sigma_vec's scaling; its C stays 1
         sd = np.broadcast_to(np.asarray(es.sigma_vec.scaling, np.float64), (int(es.N),))
         eig = sd ** 2
-        rates = (es.sp.c1_sep, es.sp.cmu_sep)
     else:
         c = np.asarray(es.sm.C, np.float64)
         eig, sd = np.linalg.eigvalsh(c), np.sqrt(np.diag(c))
-        rates = (es.sp.c1, es.sp.cmu)
+    rates = _rates(es)
     return CovarianceSummary(
         generation=int(es.countiter), n=int(es.N), cma="sep" if sep else "full",
         sigma=float(es.sigma), c1=float(rates[0]), cmu=float(rates[1]),
         eigenvalues=(float(eig.min()), float(np.median(eig)), float(eig.max())),
         std_range=(float(sd.min()), float(sd.max())))
+
+
+def _rates(es: cma.CMAEvolutionStrategy) -> tuple[float, float]:
+    """(c1, cmu) a generation as ``tell`` applies them: for full CMA the sampler's defaults
+    times ``CMA_rankone`` / ``CMA_rankmu`` (pycma's ``sp.cmu`` holds the multiplier once more
+    and is not what the update uses), for sep-CMA its own rates."""
+    if es.opts["CMA_diagonal"]:
+        return float(es.sp.c1_sep), float(es.sp.cmu_sep)
+    c1 = es.sm.parameters(mueff=es.sp.weights.mueff, lam=es.sp.weights.lambda_)["c1"]
+    cmu = es.sm.parameters()["cmu"]
+    return float(c1 * es.opts["CMA_rankone"]), float(cmu * es.opts["CMA_rankmu"])
+
+
+def _check_rates(es: cma.CMAEvolutionStrategy) -> None:
+    """pycma does not clip full CMA's multiplied rate: c1 + cmu >= 1 would make C indefinite."""
+    c1, cmu = _rates(es)
+    if not es.opts["CMA_diagonal"] and c1 + cmu >= 1.0:
+        raise ConfigError(f"evolution.rank_mu_rate {es.opts['CMA_rankmu']:g} makes c1 + cmu = "
+                          f"{c1 + cmu:.3g} at {es.N} parameters; it must stay below 1")
 
 
 def set_randn(es: cma.CMAEvolutionStrategy, randn: Any) -> None:
@@ -310,6 +328,8 @@ class Evolution:
             "verb_log": 0,
             "verb_filenameprefix": "",
         }
+        if cfg.rank_mu_rate != 1.0:
+            opts["CMA_rankmu"] = cfg.rank_mu_rate
         if cfg.mirrored:
             # Every candidate's antithetic twin, unconditionally (pycma's default mirrors only
             # populations under 6, selectively).
@@ -325,6 +345,7 @@ class Evolution:
         self._es = _without_archive(
             cma.CMAEvolutionStrategy(np.asarray(x0, np.float64), cfg.sigma0, opts))
         self._normals = _prefetching(self._es)
+        _check_rates(self._es)
 
     # -- ask / tell ------------------------------------------------------------------------------
     def ask(self) -> np.ndarray:

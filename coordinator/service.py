@@ -597,6 +597,7 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         train_stall_penalty=float(ev.train_stall_penalty), train_step_cost=float(ev.train_step_cost),
         held_out_every=ev.held_out_every,
         held_out_episodes=ev.held_out_episodes, mirrored=ev.mirrored,
+        rank_mu_rate=float(ev.rank_mu_rate),
         policy_base_gait=cfg.policy.base_gait, policy_lidar=cfg.policy.lidar,
         x0_sha256="" if cfg.x0 is None else file_sha256(cfg.x0),
     )

@@ -11,7 +11,7 @@ import threading
 import numpy as np
 import pytest
 
-from dualm.common.config import EvolutionConfig
+from dualm.common.config import ConfigError, EvolutionConfig
 from dualm.coordinator.checkpoint import (
     Checkpoint,
     CheckpointError,
@@ -294,6 +294,27 @@ def test_the_covariance_summary_starts_at_the_identity_and_sees_sep_adapt_its_di
     assert sep.cmu / full.cmu == pytest.approx((N + 2) / 3, rel=0.2)
     assert sep.std_range[0] < 0.5 * sep.std_range[1]
     assert sep.condition > full.condition > 1.0
+
+
+def test_rank_mu_rate_multiplies_full_cmas_cmu_and_lets_its_covariance_adapt():
+    scales = np.logspace(0, 2, N)
+    summaries = {}
+    for rate in (1.0, 20.0):
+        evo = Evolution(N, EvolutionConfig(popsize=8, sigma0=0.3, episodes=1, seed=3, cma="full",
+                                           rank_mu_rate=rate))
+        for _ in range(60):
+            x = evo.ask().astype(np.float64)
+            evo.tell(-((scales * (x - 0.3)) ** 2).sum(axis=1, keepdims=True))
+        summaries[rate] = evo.covariance()
+    plain, fast = summaries[1.0], summaries[20.0]
+    assert (fast.c1 / plain.c1, fast.cmu / plain.cmu) == pytest.approx((1, 20))
+    assert fast.condition > 10 * plain.condition
+    with pytest.raises(ConfigError, match="c1 \\+ cmu"):  # a rate pycma would not clip
+        Evolution(N, EvolutionConfig(popsize=8, sigma0=0.3, episodes=1, cma="full", rank_mu_rate=1000))
+    with pytest.raises(ConfigError, match="rank_mu_rate"):
+        EvolutionConfig(cma="full", rank_mu_rate=0.0)
+    with pytest.raises(ConfigError, match="needs cma 'full'"):
+        EvolutionConfig(cma="sep", rank_mu_rate=5.0)
 
 
 def test_mirrored_sampling_pairs_every_candidate_with_its_twin():
