@@ -136,6 +136,11 @@ class PolicyConfig:
     """Append gymnasium's 10 lidar values to the policy's inputs: privileged sight of the terrain
     ahead, which the paper replaces by the camera. A diagnostic (a deviation): does the walker
     learn faster when it sees the ground exactly, i.e. does perception or the search limit it?"""
+    skip: bool = False
+    """Add a linear path from the inputs to the actions beside the hidden layer: a = tanh(W2
+    tanh(W1 x + b1) + b2 + Ws x). With W2 = 0 it is a linear policy exactly, so a walker evolved
+    with ``hidden = 0`` can be continued with a hidden layer (``benchmarks/widen_policy.py``;
+    a deviation from the paper's two layers). Needs ``hidden`` > 0."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("dualm", "so"):
@@ -144,6 +149,9 @@ class PolicyConfig:
             raise ConfigError(f"policy.base_gait must be one of {BASE_GAITS}, got {self.base_gait!r}")
         if self.hidden < 0:
             raise ConfigError(f"policy.hidden must be 0 (linear) or positive, got {self.hidden}")
+        if self.skip and not self.hidden:
+            raise ConfigError("policy.skip (--policy-skip) needs a hidden layer (policy.hidden > 0); "
+                              "a linear policy is its own skip path")
         if self.lidar and self.standardise_inputs:
             # the bundle's input statistics were measured without the lidar
             raise ConfigError("policy.lidar and policy.standardise_inputs (--lidar, "

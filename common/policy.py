@@ -4,16 +4,21 @@
 observation models (Fig. 2). `SOPolicy` is the paper's "Control with S and O" ablation: (s, z) only.
 Both are two fully connected layers with tanh after each, so actions land in gymnasium's [-1, 1];
 ``hidden = 0`` makes either one layer, a = tanh(W x + b): the linear controller World Models
-evolves with CMA-ES (Ha & Schmidhuber 2018; a deviation from the paper's two layers).
+evolves with CMA-ES (Ha & Schmidhuber 2018; a deviation from the paper's two layers). ``skip``
+adds a linear path to the two layers, a = tanh(W2 tanh(W1 x + b1) + b2 + Ws x): with W2 = 0 it
+is a linear policy exactly, so a walker evolved as one can grow a hidden layer without changing
+(``widened_linear``; a deviation too).
 
 CMA-ES works on a flat float vector; the layout is [W1 (hidden x n_in, row-major), b1, W2 (4 x hidden),
-b2], or [W (4 x n_in), b] for a linear policy (stored as W1, b1 with W2, b2 empty). Many
+b2], then Ws (4 x n_in) for a ``skip`` policy; [W (4 x n_in), b] for a linear policy (stored as
+W1, b1 with W2, b2 empty). Many
 candidates are evaluated at once as a batch of weight sets (``BatchedWeights``), one per rollout
 slot.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -34,6 +39,9 @@ class PolicyShape:
     n_out: int = N_ACTION
     lidar: bool = False
     """The last N_LIDAR inputs are gymnasium's lidar values (``PolicyConfig.lidar``)."""
+    skip: bool = False
+    """A linear path Ws x from the inputs to the actions beside the hidden layer
+    (``PolicyConfig.skip``)."""
 
     @property
     def linear(self) -> bool:
@@ -49,7 +57,8 @@ class PolicyShape:
     def n_params(self) -> int:
         if self.linear:
             return self.n_in * self.n_out + self.n_out
-        return self.n_in * self.hidden + self.hidden + self.hidden * self.n_out + self.n_out
+        two_layers = self.n_in * self.hidden + self.hidden + self.hidden * self.n_out + self.n_out
+        return two_layers + (self.n_out * self.n_in if self.skip else 0)
 
     @property
     def uses_hidden_states(self) -> bool:
@@ -63,18 +72,20 @@ def policy_shape(policy: PolicyConfig, preset: Preset) -> PolicyShape:
         n_in += preset.models.state_hidden + preset.models.obs_hidden
     if policy.lidar:
         n_in += N_LIDAR
-    return PolicyShape(kind=policy.kind, n_in=n_in, hidden=policy.hidden, lidar=policy.lidar)
+    return PolicyShape(kind=policy.kind, n_in=n_in, hidden=policy.hidden, lidar=policy.lidar,
+                       skip=policy.skip)
 
 
 def fan_in_scales(shape: PolicyShape) -> np.ndarray:
     """Per-parameter 1 / sqrt(fan-in) in the flat layout: W1 and b1 get 1/sqrt(n_in), W2 and b2
-    1/sqrt(hidden) (``EvolutionConfig.init_scale = "fan_in"``); a linear policy's W and b get
-    1/sqrt(n_in)."""
+    1/sqrt(hidden) (``EvolutionConfig.init_scale = "fan_in"``); a linear policy's W and b, and a
+    skip policy's Ws, get 1/sqrt(n_in)."""
     h, n_in, n_out = shape.hidden, shape.n_in, shape.n_out
     first = np.full(shape.first_width * (n_in + 1), 1.0 / np.sqrt(n_in))
     if shape.linear:
         return first
-    return np.concatenate([first, np.full(n_out * h + n_out, 1.0 / np.sqrt(h))])
+    skip = np.full(n_out * n_in if shape.skip else 0, 1.0 / np.sqrt(n_in))
+    return np.concatenate([first, np.full(n_out * h + n_out, 1.0 / np.sqrt(h)), skip])
 
 
 def policy_param_count(policy: PolicyConfig, preset_or_bundle) -> int:
@@ -82,14 +93,20 @@ def policy_param_count(policy: PolicyConfig, preset_or_bundle) -> int:
     return policy_shape(policy, preset).n_params
 
 
+_NO_SKIP = np.empty((0, 0), np.float32)
+_NO_SKIP.flags.writeable = False
+
+
 class PolicyWeights(NamedTuple):
-    """One policy's weights: W1 (hidden, n_in), b1 (hidden,), W2 (n_out, hidden), b2 (n_out,);
-    for a linear policy W1 (n_out, n_in), b1 (n_out,) and W2, b2 empty."""
+    """One policy's weights: W1 (hidden, n_in), b1 (hidden,), W2 (n_out, hidden), b2 (n_out,)
+    and Ws (n_out, n_in) for a skip policy (else empty); for a linear policy W1 (n_out, n_in),
+    b1 (n_out,) and W2, b2, Ws empty."""
 
     w1: np.ndarray
     b1: np.ndarray
     w2: np.ndarray
     b2: np.ndarray
+    ws: np.ndarray = _NO_SKIP
 
 
 def check_params(params: np.ndarray, shape: PolicyShape) -> np.ndarray:
@@ -113,11 +130,27 @@ def unflatten(params: np.ndarray, shape: PolicyShape) -> PolicyWeights:
     if shape.linear:
         return PolicyWeights(p[:i1].reshape(f, n_in), p[i1:i2], p[i2:i2].reshape(0, 0), p[i2:])
     i3 = i2 + n_out * h
-    return PolicyWeights(p[:i1].reshape(h, n_in), p[i1:i2], p[i2:i3].reshape(n_out, h), p[i3:])
+    i4 = i3 + n_out
+    ws = p[i4:].reshape(n_out, n_in) if shape.skip else _NO_SKIP
+    return PolicyWeights(p[:i1].reshape(h, n_in), p[i1:i2], p[i2:i3].reshape(n_out, h), p[i3:i4], ws)
 
 
 def flatten(weights: PolicyWeights) -> np.ndarray:
     return np.concatenate([np.ravel(w) for w in weights]).astype(np.float32)
+
+
+def widened_linear(linear: np.ndarray, shape: PolicyShape, seed: int = 0) -> np.ndarray:
+    """A ``skip`` policy of ``shape`` that acts as the linear policy ``linear`` does: Ws and b2
+    are its W and b, W2 = 0. W1 is drawn N(0, 1 / n_in) (b1 = 0) so that the hidden units start
+    in tanh's working range: then a sample's change of W2 moves the actions at first order,
+    where a zero W1 would leave the hidden layer constant and give W2 no signal."""
+    if not shape.skip:
+        raise ValueError("widened_linear needs a skip shape (PolicyConfig.skip)")
+    lin = unflatten(linear, dataclasses.replace(shape, hidden=0, skip=False))
+    rng = np.random.default_rng(seed)
+    w1 = (rng.standard_normal((shape.hidden, shape.n_in)) / np.sqrt(shape.n_in)).astype(np.float32)
+    return flatten(PolicyWeights(w1, np.zeros(shape.hidden, np.float32),
+                                 np.zeros((shape.n_out, shape.hidden), np.float32), lin.b1, lin.w1))
 
 
 class DualMPolicy:
@@ -144,7 +177,9 @@ class DualMPolicy:
         if lidar is not None:
             x = np.concatenate([x, np.asarray(lidar, np.float32)])
         first = np.tanh(w.w1 @ x + w.b1)
-        return first if self.shape.linear else np.tanh(w.w2 @ first + w.b2)
+        if self.shape.linear:
+            return first
+        return np.tanh(w.w2 @ first + w.b2 + (w.ws @ x if self.shape.skip else 0.0))
 
 
 class SOPolicy(DualMPolicy):
@@ -174,6 +209,7 @@ class BatchedWeights:
         self.b1 = torch.zeros(rows, shape.first_width, 1)
         self.w2 = torch.zeros(rows, n_out, h)
         self.b2 = torch.zeros(rows, n_out, 1)
+        self.ws = torch.zeros(rows, n_out, n_in if shape.skip else 0)
 
     def load(self, row: int, params: np.ndarray) -> None:
         w = unflatten(params, self.shape)
@@ -182,10 +218,15 @@ class BatchedWeights:
         if not self.shape.linear:
             self.w2[row] = torch.from_numpy(w.w2)
             self.b2[row, :, 0] = torch.from_numpy(w.b2)
+        if self.shape.skip:
+            self.ws[row] = torch.from_numpy(w.ws)
 
     def forward(self, x: torch.Tensor, rows: slice) -> torch.Tensor:
         """x: (R', n_in) for the slots ``rows`` -> (R', n_out) actions in [-1, 1]."""
         first = torch.tanh(torch.baddbmm(self.b1[rows], self.w1[rows], x.unsqueeze(-1)))
         if self.shape.linear:
             return first.squeeze(-1)
-        return torch.tanh(torch.baddbmm(self.b2[rows], self.w2[rows], first)).squeeze(-1)
+        out = torch.baddbmm(self.b2[rows], self.w2[rows], first)
+        if self.shape.skip:
+            out = torch.baddbmm(out, self.ws[rows], x.unsqueeze(-1))
+        return torch.tanh(out).squeeze(-1)

@@ -41,13 +41,14 @@ import numpy as np
 from dualm.common.config import BASE_GAITS, STALL_PROGRESS_1CM, STALL_PROGRESS_MAX
 from dualm.common.errors import InvalidInput
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 """2: tasks carry their start and full-episode flag, results whether the walker fell and how far
 it got, the run info the input standardisation, summaries the held-out curve. 3: every task
 carries its lease token and every result echoes it; task and result batches name the
 coordinator instance. 4: the run info names the policy's base gait. 5: and whether it sees
 the lidar. 6: and the stall rule's minimum progress (a worker that did not know the field would
-run the 1-cm rule silently; a version-5 worker now refuses the run instead)."""
+run the 1-cm rule silently; a version-5 worker now refuses the run instead). 7: and whether
+the policy has a skip path (its parameter count alone could match another width's)."""
 MAX_TOKEN = (1 << 62) - 1
 """Lease tokens are random integers in [1, MAX_TOKEN]; 0 is "no token"."""
 PREFIX = "dualm"
@@ -300,6 +301,8 @@ class RunInfo:
     """``heuristic``: the policy corrects gymnasium's hand-written gait (``common/gait.py``)."""
     policy_lidar: bool = False
     """The policy also sees gymnasium's 10 lidar values (a diagnostic; ``PolicyConfig.lidar``)."""
+    policy_skip: bool = False
+    """The policy has a linear path beside its hidden layer (``PolicyConfig.skip``)."""
     max_episode_steps: int | None = None
     """Episode length cap for this run (None: the bundle preset's limit)."""
     early_stop_steps: int | None = None
@@ -333,6 +336,7 @@ class RunInfo:
             policy_standardise=_bool(d, "policy_standardise"),
             policy_base_gait=_base_gait(d),
             policy_lidar=_bool(d, "policy_lidar"),
+            policy_skip=_bool(d, "policy_skip"),
             max_episode_steps=_opt_int(d, "max_episode_steps", 1, MAX_STEPS),
             early_stop_steps=_opt_int(d, "early_stop_steps", 1, MAX_STEPS),
             stall_progress=_stall_progress(d),

@@ -83,6 +83,7 @@ class RunIdentity:
     rank_mu_rate: float = 1.0
     policy_base_gait: str = "none"
     policy_lidar: bool = False
+    policy_skip: bool = False
     x0_sha256: str = ""
     """sha256 of the ``--x0`` file the search started from ("": zeros)."""
 

@@ -160,3 +160,47 @@ def test_a_raw_input_policy_rewritten_for_standardised_inputs_gives_the_same_act
     w1s, b1s = standardised_first_layer(w1[:, :30], b1, inputs)
     torch.testing.assert_close(inputs(x[:, :30]) @ w1s.T + b1s, x[:, :30] @ w1[:, :30].T + b1,
                                rtol=1e-4, atol=1e-4)
+
+
+def test_a_skip_policy_adds_a_linear_path_and_a_widened_linear_policy_acts_as_it_did():
+    """``skip``: a = tanh(W2 tanh(W1 x + b1) + b2 + Ws x), Ws last in the flat layout; a linear
+    policy widened with W2 = 0 gives the same actions, single and batched."""
+    from dualm.common.config import ConfigError
+    from dualm.common.policy import fan_in_scales, widened_linear
+
+    preset = load_preset("fast")
+    shape = policy_shape(PolicyConfig(hidden=8, skip=True), preset)
+    assert shape.skip and shape.n_params == 90 * 8 + 8 + 8 * 4 + 4 + 4 * 90 == 1124
+    rng = np.random.default_rng(6)
+    params = rng.normal(size=(3, shape.n_params)).astype(np.float32) * 0.3
+    w = unflatten(params[0], shape)
+    assert w.ws.shape == (4, 90) and np.array_equal(w.ws.ravel(), params[0, -360:])
+    assert np.array_equal(flatten(w), params[0])
+    assert np.array_equal(fan_in_scales(shape)[-360:], np.full(360, 1 / np.sqrt(90)))
+    x = rng.normal(size=(3, 90)).astype(np.float32)
+    expected = np.tanh(w.w2 @ np.tanh(w.w1 @ x[0] + w.b1) + w.b2 + w.ws @ x[0])
+    s, z, h_sm, h_om = np.split(x[0], [14, 30, 58])
+    np.testing.assert_allclose(DualMPolicy(shape, params[0]).act(s, z, h_sm, h_om), expected, rtol=1e-5)
+
+    linear_shape = policy_shape(PolicyConfig(hidden=0), preset)
+    linear = rng.normal(size=linear_shape.n_params).astype(np.float32) * 0.3
+    wide = widened_linear(linear, shape, seed=1)
+    hidden = unflatten(wide, shape)
+    assert np.all(hidden.w2 == 0) and np.std(hidden.w1 @ x[0]) > 0.3  # live hidden units
+    batch = BatchedWeights(shape, rows=3)
+    for r, p in enumerate((wide, params[1], wide)):
+        batch.load(r, p)
+    out = batch.forward(torch.from_numpy(x), slice(0, 3)).numpy()
+    lin = DualMPolicy(linear_shape, linear)
+    for r in (0, 2):
+        parts = np.split(x[r], [14, 30, 58])
+        assert np.array_equal(DualMPolicy(shape, wide).act(*parts), lin.act(*parts))
+        np.testing.assert_allclose(out[r], lin.act(*parts), rtol=1e-5, atol=1e-6)
+    w1 = unflatten(params[1], shape)
+    np.testing.assert_allclose(
+        out[1], np.tanh(w1.w2 @ np.tanh(w1.w1 @ x[1] + w1.b1) + w1.b2 + w1.ws @ x[1]),
+        rtol=1e-5, atol=1e-6)
+    with pytest.raises(ConfigError, match="skip .*needs a hidden layer"):
+        PolicyConfig(hidden=0, skip=True)
+    with pytest.raises(ValueError, match="needs a skip shape"):
+        widened_linear(linear, policy_shape(PolicyConfig(hidden=8), preset))
