@@ -289,6 +289,25 @@ def test_the_lidar_diagnostic_sees_the_envs_lidar_and_stays_deterministic(bundle
         assert np.array_equal(engine._lidar[1], engine.envs[1].lidar_ranges())
 
 
+def test_a_linear_policy_widened_with_a_skip_path_replays_its_episodes_bit_for_bit(bundle):
+    import dataclasses
+
+    from dualm.common.policy import widened_linear
+
+    linear = dataclasses.replace(bundle.preset.policy, hidden=0)
+    skip = dataclasses.replace(bundle.preset.policy, hidden=4, skip=True)
+    params = candidates(bundle, 2, seed=9, policy=linear)
+    wide = np.stack([widened_linear(p, policy_shape(skip, bundle.preset), seed=i)
+                     for i, p in enumerate(params)])
+    seeds = [5, 9]
+    before = evaluate(bundle, params, seeds, slots=2, policy=linear, max_episode_steps=STEPS)
+    after = evaluate(bundle, wide, seeds, slots=3, policy=skip, max_episode_steps=STEPS)
+    assert np.array_equal(before.returns, after.returns)
+    wide[:, -8:] += 0.5  # the skip path (Ws, last in the vector) moves the walker
+    assert not np.array_equal(before.returns, evaluate(bundle, wide, seeds, slots=2, policy=skip,
+                                                       max_episode_steps=STEPS).returns)
+
+
 def test_a_zero_policy_on_the_base_gait_is_the_gait_and_a_correction_stays_deterministic(bundle):
     import dataclasses
 

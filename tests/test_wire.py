@@ -169,6 +169,9 @@ def test_bad_requests_and_info_are_rejected():
     assert _reason(msgpack.packb(dict(info, policy_lidar="yes")), "run_info", None) == "malformed"
     lidar = RunInfo("r1", "c", SHA, 10, "dualm", 32, 3364, 6, 1, policy_lidar=True)
     assert decode(encode(lidar), "run_info") == lidar
+    assert _reason(msgpack.packb(dict(info, policy_skip=1)), "run_info", None) == "malformed"
+    skip = RunInfo("r1", "c", SHA, 10, "dualm", 8, 1124, 6, 1, policy_skip=True)
+    assert decode(encode(skip), "run_info") == skip
     linear = RunInfo("r1", "c", SHA, 10, "dualm", 0, 364, 6, 1)  # policy.hidden = 0: linear
     assert decode(encode(linear), "run_info") == linear
     assert _reason(msgpack.packb(dict(info, policy_hidden=-1)), "run_info", None) == "range"
