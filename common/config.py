@@ -31,7 +31,7 @@ STALL_PROGRESS_1CM = 0.01
 STALL_PROGRESS_MAX = 10.0
 """The largest ``stall_progress`` accepted: more than any walker moves in one early-stop window."""
 RANK_MU_RATE_MAX = 1000.0
-"""The largest ``evolution.rank_mu_rate`` accepted (``Evolution`` also refuses c1 + cmu above 1)."""
+"""The largest ``evolution.rank_mu_rate`` accepted (``Evolution`` also refuses c1 + cmu of 1 or more)."""
 
 
 class ConfigError(InvalidInput):

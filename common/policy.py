@@ -43,6 +43,10 @@ class PolicyShape:
     """A linear path Ws x from the inputs to the actions beside the hidden layer
     (``PolicyConfig.skip``)."""
 
+    def __post_init__(self) -> None:
+        if self.skip and self.hidden == 0:
+            raise ValueError("a skip path needs a hidden layer (a linear policy is its own)")
+
     @property
     def linear(self) -> bool:
         """No hidden layer: a = tanh(W x + b) (``PolicyConfig.hidden = 0``)."""

@@ -48,7 +48,7 @@ carries its lease token and every result echoes it; task and result batches name
 coordinator instance. 4: the run info names the policy's base gait. 5: and whether it sees
 the lidar. 6: and the stall rule's minimum progress (a worker that did not know the field would
 run the 1-cm rule silently; a version-5 worker now refuses the run instead). 7: and whether
-the policy has a skip path (its parameter count alone could match another width's)."""
+the policy has a skip path (said outright, not left to the parameter count to refuse)."""
 MAX_TOKEN = (1 << 62) - 1
 """Lease tokens are random integers in [1, MAX_TOKEN]; 0 is "no token"."""
 PREFIX = "dualm"

@@ -165,6 +165,8 @@ def test_a_raw_input_policy_rewritten_for_standardised_inputs_gives_the_same_act
 def test_a_skip_policy_adds_a_linear_path_and_a_widened_linear_policy_acts_as_it_did():
     """``skip``: a = tanh(W2 tanh(W1 x + b1) + b2 + Ws x), Ws last in the flat layout; a linear
     policy widened with W2 = 0 gives the same actions, single and batched."""
+    import dataclasses
+
     from dualm.common.config import ConfigError
     from dualm.common.policy import fan_in_scales, widened_linear
 
@@ -202,5 +204,7 @@ def test_a_skip_policy_adds_a_linear_path_and_a_widened_linear_policy_acts_as_it
         rtol=1e-5, atol=1e-6)
     with pytest.raises(ConfigError, match="skip .*needs a hidden layer"):
         PolicyConfig(hidden=0, skip=True)
+    with pytest.raises(ValueError, match="skip path needs a hidden layer"):
+        dataclasses.replace(shape, hidden=0)
     with pytest.raises(ValueError, match="needs a skip shape"):
         widened_linear(linear, policy_shape(PolicyConfig(hidden=8), preset))

@@ -402,8 +402,8 @@ def _check_lengths(policies, policy: PolicyConfig, bundle: str) -> None:
     for p in policies:
         if len(p.params) != n:
             raise InvalidInput(f"{p.name}: {len(p.params)} parameters, but the {policy.kind} policy "
-                               f"of this bundle has {n} (another bundle, --policy, --policy-hidden or "
-                               "--lidar?)")
+                               f"of this bundle has {n} (another bundle, --policy, --policy-hidden, "
+                               "--policy-skip or --lidar?)")
 
 
 def _sb3_spec(spec: str) -> tuple[str, str]:
