@@ -105,8 +105,11 @@ def main() -> None:
     while True:
         stop = episodes >= a.budget_episodes or wall >= a.time_budget
         if episodes >= next_eval or (stop and episodes != scored):  # the final mean is scored too
+            cov = evo.covariance()  # how far C has moved from the identity (--rank-mu-rate)
             row = {"type": "eval", "episodes": episodes, "generation": evo.generation,
-                   "steps": steps, "wall": round(wall, 1), **held_out(scorer, evo.mean, a.eval_episodes, a.terrains)}
+                   "steps": steps, "wall": round(wall, 1), **held_out(scorer, evo.mean, a.eval_episodes, a.terrains),
+                   "cov_condition": round(cov.condition, 3),
+                   "cov_std_range": [round(v, 4) for v in cov.std_range]}
             np.save(out.with_name(f"{out.stem}_mean_{episodes}.npy"), evo.mean)
             with out.open("a") as f:
                 f.write(json.dumps(row) + "\n")
