@@ -2,10 +2,11 @@
 
     python benchmarks/widen_policy.py LINEAR.npy --bundle B --policy-hidden 8 --out SKIP.npy
 
-For standardised inputs, rewrite the linear policy first (``standardise_policy.py``), then widen
-it: the skip path and W1 see the same inputs. The output is a ``skip`` policy, a = tanh(W2 tanh(W1 x + b1) + b2 + Ws x), whose linear path is
+The output is a ``skip`` policy, a = tanh(W2 tanh(W1 x + b1) + b2 + Ws x), whose linear path is
 the given policy and whose W2 is zero (``widened_linear``): the same walker, which evolution can
-carry on with a hidden layer (``--x0 SKIP.npy --policy-hidden 8 --policy-skip on``).
+carry on with a hidden layer (``--x0 SKIP.npy --policy-hidden 8 --policy-skip on``). For
+standardised inputs, rewrite the linear policy first (``standardise_policy.py``), then widen it:
+the skip path and W1 see the same inputs.
 """
 
 from __future__ import annotations

@@ -183,7 +183,10 @@ class DualMPolicy:
         first = np.tanh(w.w1 @ x + w.b1)
         if self.shape.linear:
             return first
-        return np.tanh(w.w2 @ first + w.b2 + (w.ws @ x if self.shape.skip else 0.0))
+        pre = w.w2 @ first + w.b2
+        if self.shape.skip:
+            pre += w.ws @ x
+        return np.tanh(pre)
 
 
 class SOPolicy(DualMPolicy):
@@ -227,10 +230,11 @@ class BatchedWeights:
 
     def forward(self, x: torch.Tensor, rows: slice) -> torch.Tensor:
         """x: (R', n_in) for the slots ``rows`` -> (R', n_out) actions in [-1, 1]."""
-        first = torch.tanh(torch.baddbmm(self.b1[rows], self.w1[rows], x.unsqueeze(-1)))
+        column = x.unsqueeze(-1)
+        first = torch.tanh(torch.baddbmm(self.b1[rows], self.w1[rows], column))
         if self.shape.linear:
             return first.squeeze(-1)
         out = torch.baddbmm(self.b2[rows], self.w2[rows], first)
         if self.shape.skip:
-            out = torch.baddbmm(out, self.ws[rows], x.unsqueeze(-1))
+            out = torch.baddbmm(out, self.ws[rows], column)
         return torch.tanh(out).squeeze(-1)

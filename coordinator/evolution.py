@@ -234,10 +234,10 @@ def covariance_summary(es: cma.CMAEvolutionStrategy) -> CovarianceSummary:
     else:
         c = np.asarray(es.sm.C, np.float64)
         eig, sd = np.linalg.eigvalsh(c), np.sqrt(np.diag(c))
-    rates = _rates(es)
+    c1, cmu = _rates(es)
     return CovarianceSummary(
         generation=int(es.countiter), n=int(es.N), cma="sep" if sep else "full",
-        sigma=float(es.sigma), c1=float(rates[0]), cmu=float(rates[1]),
+        sigma=float(es.sigma), c1=c1, cmu=cmu,
         eigenvalues=(float(eig.min()), float(np.median(eig)), float(eig.max())),
         std_range=(float(sd.min()), float(sd.max())))
 
