@@ -31,7 +31,7 @@ from dualm.common.atomic import write_atomic
 from dualm.common.bundle import load_bundle
 from dualm.common.config import with_current_evolution
 from dualm.common.options import add_flags, given
-from dualm.common.policy import fan_in_scales, policy_shape
+from dualm.common.policy import initial_stds, policy_shape
 from dualm.common.run_dir import load_params
 from dualm.common.seeds import held_out_seeds, validation_seeds
 from dualm.coordinator.command import RUN_FLAGS
@@ -89,8 +89,7 @@ def main() -> None:
                  held_out_every=0)  # scored here instead, every --eval-every episodes
     shape = policy_shape(policy, preset)
     x0 = None if a.x0 is None else load_params(a.x0).astype(np.float64)
-    evo = Evolution(shape.n_params, ev, fan_in_scales(shape) if ev.init_scale == "fan_in" else None,
-                    x0)
+    evo = Evolution(shape.n_params, ev, initial_stds(shape, ev.init_scale, ev.block_sigma), x0)
     train = RolloutEngine(bundle, policy, slots=a.slots, early_stop_steps=ev.early_stop_steps or None,
                           max_episode_steps=ev.max_episode_steps or None,
                           stall_progress=ev.stall_progress)

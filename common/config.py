@@ -32,10 +32,32 @@ STALL_PROGRESS_MAX = 10.0
 """The largest ``stall_progress`` accepted: more than any walker moves in one early-stop window."""
 RANK_MU_RATE_MAX = 1000.0
 """The largest ``evolution.rank_mu_rate`` accepted (``Evolution`` also refuses c1 + cmu of 1 or more)."""
+POLICY_BLOCKS = ("W1", "b1", "W2", "b2", "Ws")
+"""The policy's parameter blocks, in the flat vector's order (``evolution.block_sigma`` names them)."""
 
 
 class ConfigError(InvalidInput):
     """A configuration value or file is wrong; the message names the entry."""
+
+
+def parse_block_sigma(spec: str) -> dict[str, float]:
+    """``"W2=10,b2=10"`` -> {"W2": 10.0, "b2": 10.0}: step-size multipliers per policy block;
+    ConfigError naming the bad entry."""
+    factors: dict[str, float] = {}
+    for entry in filter(None, (e.strip() for e in spec.split(","))):
+        name, eq, value = entry.partition("=")
+        name = name.strip()
+        if not eq or name not in POLICY_BLOCKS or name in factors:
+            raise ConfigError(f"evolution.block_sigma: {entry!r} is not BLOCK=FACTOR with BLOCK one "
+                              f"of {', '.join(POLICY_BLOCKS)}, each at most once")
+        try:
+            factor = float(value)
+        except ValueError:
+            factor = math.nan
+        if not (math.isfinite(factor) and factor > 0.0):
+            raise ConfigError(f"evolution.block_sigma: {entry!r} needs a finite factor > 0")
+        factors[name] = factor
+    return factors
 
 
 @dataclass(frozen=True)
@@ -300,6 +322,12 @@ class EvolutionConfig:
     value makes the pace count in every episode: the evolved walkers move 1-2.3 units per 100
     steps, and the 84-unit course needs 4.2 to fit the limit (a deviation: a training-only
     reward; evaluation never uses it)."""
+    block_sigma: str = ""
+    """Initial step-size multipliers per policy block, e.g. ``"W2=10,b2=10"`` (blocks W1, b1, W2,
+    b2, Ws; unnamed ones keep 1), on top of ``init_scale``: pycma's ``CMA_stds``. For a walker
+    widened from a linear one (``policy.skip``), whose linear weights are large and converged and
+    whose new output layer W2 starts at 0, it lets the new layer be searched at the scale the
+    actions need (a deviation; "" is the paper's single sigma0)."""
     held_out_every: int = 0
     """Every this many generations, also score the CMA mean on held-out terrains (0: never)."""
     held_out_episodes: int = 16
@@ -310,6 +338,7 @@ class EvolutionConfig:
             raise ConfigError(f"evolution.cma must be 'full' or 'sep', got {self.cma!r}")
         if self.init_scale not in ("uniform", "fan_in"):
             raise ConfigError(f"evolution.init_scale must be 'uniform' or 'fan_in', got {self.init_scale!r}")
+        parse_block_sigma(self.block_sigma)
         shares = (self.obstacle_starts, self.flat_starts, self.pit_starts)
         if not (min(shares) >= 0.0 and sum(shares) <= 1.0):
             raise ConfigError("evolution.obstacle_starts, flat_starts and pit_starts must be >= 0 "

@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from dualm.common.config import PolicyConfig, Preset
+from dualm.common.config import ConfigError, PolicyConfig, Preset, parse_block_sigma
 from dualm.common.spaces import N_ACTION, N_LIDAR, N_STATE
 
 
@@ -90,6 +90,35 @@ def fan_in_scales(shape: PolicyShape) -> np.ndarray:
         return first
     skip = np.full(n_out * n_in if shape.skip else 0, 1.0 / np.sqrt(n_in))
     return np.concatenate([first, np.full(n_out * h + n_out, 1.0 / np.sqrt(h)), skip])
+
+
+def block_sizes(shape: PolicyShape) -> dict[str, int]:
+    """Entries of each block of the flat vector, in its order (a linear policy's W and b are its
+    W1 and b1; blocks a shape lacks are absent)."""
+    h, n_in, n_out = shape.hidden, shape.n_in, shape.n_out
+    sizes = {"W1": shape.first_width * n_in, "b1": shape.first_width}
+    if not shape.linear:
+        sizes.update(W2=n_out * h, b2=n_out)
+    if shape.skip:
+        sizes["Ws"] = n_out * n_in
+    return sizes
+
+
+def initial_stds(shape: PolicyShape, init_scale: str, block_sigma: str) -> np.ndarray | None:
+    """Per-parameter multipliers of sigma0 (pycma's ``CMA_stds``): ``fan_in_scales`` for
+    ``init_scale = "fan_in"``, times ``block_sigma``'s factor per block; None where every one
+    is 1 (the paper's single sigma0). ConfigError for a block this policy does not have."""
+    factors = parse_block_sigma(block_sigma)
+    sizes = block_sizes(shape)
+    missing = sorted(set(factors) - set(sizes))
+    if missing:
+        raise ConfigError(f"evolution.block_sigma names {', '.join(missing)}, which this policy "
+                          f"(hidden {shape.hidden}, skip {shape.skip}) does not have; it has "
+                          f"{', '.join(sizes)}")
+    if init_scale != "fan_in" and not factors:
+        return None
+    base = fan_in_scales(shape) if init_scale == "fan_in" else np.ones(shape.n_params)
+    return base * np.concatenate([np.full(n, factors.get(b, 1.0)) for b, n in sizes.items()])
 
 
 def policy_param_count(policy: PolicyConfig, preset_or_bundle) -> int:

@@ -81,6 +81,7 @@ class RunIdentity:
     held_out_episodes: int = 16
     mirrored: bool = False
     rank_mu_rate: float = 1.0
+    block_sigma: str = ""
     policy_base_gait: str = "none"
     policy_lidar: bool = False
     policy_skip: bool = False

@@ -30,7 +30,7 @@ from dualm.coordinator.service import CoordinatorConfig, main
 
 EVOLUTION_FIELDS = ("popsize", "sigma0", "episodes", "generations", "seed", "cma",
                     "rank_mu_rate", "mirrored",
-                    "max_episode_steps", "early_stop_steps", "stall_progress", "init_scale",
+                    "max_episode_steps", "early_stop_steps", "stall_progress", "init_scale", "block_sigma",
                     "obstacle_starts", "flat_starts", "flat_starts_until", "pit_starts",
                     "train_fall_penalty", "train_stall_penalty", "train_step_cost",
                     "held_out_every", "held_out_episodes")

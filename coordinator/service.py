@@ -597,7 +597,7 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         train_stall_penalty=float(ev.train_stall_penalty), train_step_cost=float(ev.train_step_cost),
         held_out_every=ev.held_out_every,
         held_out_episodes=ev.held_out_episodes, mirrored=ev.mirrored,
-        rank_mu_rate=float(ev.rank_mu_rate),
+        rank_mu_rate=float(ev.rank_mu_rate), block_sigma=ev.block_sigma,
         policy_base_gait=cfg.policy.base_gait, policy_lidar=cfg.policy.lidar,
         policy_skip=cfg.policy.skip, x0_sha256="" if cfg.x0 is None else file_sha256(cfg.x0),
     )
@@ -679,7 +679,7 @@ def main(cfg: CoordinatorConfig, session: zenoh.Session | None = None,
 
 
 def _main_locked(cfg: CoordinatorConfig, session: zenoh.Session | None, on_ready: Any) -> RunOutcome:
-    from dualm.common.policy import fan_in_scales, policy_param_count, policy_shape
+    from dualm.common.policy import initial_stds, policy_param_count, policy_shape
 
     run_dir, files = cfg.run_dir, cfg.files
     existing = latest_checkpoint(run_dir)
@@ -695,8 +695,8 @@ def _main_locked(cfg: CoordinatorConfig, session: zenoh.Session | None, on_ready
         raise ConfigError(f"--pit-starts {cfg.evolution.pit_starts}: the bundle's terrain "
                           f"{list(bundle.preset.env.terrain)} has no pits")
     n_params = policy_param_count(cfg.policy, bundle)
-    stds = fan_in_scales(policy_shape(cfg.policy, bundle.preset)) \
-        if cfg.evolution.init_scale == "fan_in" else None
+    stds = initial_stds(policy_shape(cfg.policy, bundle.preset), cfg.evolution.init_scale,
+                        cfg.evolution.block_sigma)
     del bundle
     identity = _identity(cfg, sha, n_params)
     resumed: Checkpoint | None = None

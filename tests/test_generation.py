@@ -121,6 +121,32 @@ def test_fan_in_scales_give_every_layer_unit_scale():
         Evolution(shape.n_params, EvolutionConfig(popsize=8), stds=s[:-1])
 
 
+def test_block_sigma_scales_each_named_block_of_the_flat_vector_and_names_a_bad_entry():
+    """``evolution.block_sigma``: its factors land on their blocks of the flat layout [W1, b1, W2,
+    b2, Ws], on top of fan-in scaling, and the candidates CMA-ES samples spread by them."""
+    from dualm.common.config import ConfigError
+    from dualm.common.policy import block_sizes, initial_stds
+
+    shape = PolicyShape("dualm", n_in=90, hidden=8, skip=True)
+    assert list(block_sizes(shape).values()) == [720, 8, 32, 4, 360]
+    assert initial_stds(shape, "uniform", "") is None
+    assert np.array_equal(initial_stds(shape, "fan_in", ""), fan_in_scales(shape))
+    s = initial_stds(shape, "uniform", " W2=10, b2=10 ")
+    assert np.array_equal(s, np.r_[np.ones(728), np.full(36, 10.0), np.ones(360)])
+    f = initial_stds(shape, "fan_in", "Ws=0.5")
+    assert np.array_equal(f[:-360], fan_in_scales(shape)[:-360])
+    assert np.allclose(f[-360:], 0.5 / math.sqrt(90))
+    pop = Evolution(shape.n_params, EvolutionConfig(popsize=32, sigma0=0.25, cma="full"), stds=s).ask()
+    assert pop[:, 728:764].std() / pop[:, :728].std() == pytest.approx(10, rel=0.1)
+    with pytest.raises(ConfigError, match="names Ws, which this policy"):
+        initial_stds(PolicyShape("dualm", n_in=90, hidden=8), "uniform", "Ws=2")
+    with pytest.raises(ConfigError, match="names W2, b2"):
+        initial_stds(PolicyShape("dualm", n_in=90, hidden=0), "uniform", "W2=2,b2=2")
+    for bad in ("W3=2", "W2", "W2=0", "W2=nan", "W2=x", "W2=2,W2=3"):
+        with pytest.raises(ConfigError, match="evolution.block_sigma"):
+            EvolutionConfig(block_sigma=bad)
+
+
 def test_flat_starts_stop_after_their_episode_budget():
     cfg = EvolutionConfig(popsize=4, episodes=2, flat_starts=0.5, flat_starts_until=160)
     # 4 x 2 = 8 training episodes per generation: the curriculum covers generations 0-19
