@@ -60,6 +60,13 @@ def parse_block_sigma(spec: str) -> dict[str, float]:
     return factors
 
 
+def canonical_block_sigma(spec: str) -> str:
+    """One spelling per setting (blocks in the flat order, factors as Python floats), for a run's
+    identity: ``"b2=10, W2=10"`` and ``"W2=10.0,b2=10"`` are one setting."""
+    factors = parse_block_sigma(spec)
+    return ",".join(f"{b}={factors[b]!r}" for b in POLICY_BLOCKS if b in factors)
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """The image-observation walker (section IV.A)."""

@@ -80,18 +80,6 @@ def policy_shape(policy: PolicyConfig, preset: Preset) -> PolicyShape:
                        skip=policy.skip)
 
 
-def fan_in_scales(shape: PolicyShape) -> np.ndarray:
-    """Per-parameter 1 / sqrt(fan-in) in the flat layout: W1 and b1 get 1/sqrt(n_in), W2 and b2
-    1/sqrt(hidden) (``EvolutionConfig.init_scale = "fan_in"``); a linear policy's W and b, and a
-    skip policy's Ws, get 1/sqrt(n_in)."""
-    h, n_in, n_out = shape.hidden, shape.n_in, shape.n_out
-    first = np.full(shape.first_width * (n_in + 1), 1.0 / np.sqrt(n_in))
-    if shape.linear:
-        return first
-    skip = np.full(n_out * n_in if shape.skip else 0, 1.0 / np.sqrt(n_in))
-    return np.concatenate([first, np.full(n_out * h + n_out, 1.0 / np.sqrt(h)), skip])
-
-
 def block_sizes(shape: PolicyShape) -> dict[str, int]:
     """Entries of each block of the flat vector, in its order (a linear policy's W and b are its
     W1 and b1; blocks a shape lacks are absent)."""
@@ -102,6 +90,15 @@ def block_sizes(shape: PolicyShape) -> dict[str, int]:
     if shape.skip:
         sizes["Ws"] = n_out * n_in
     return sizes
+
+
+def fan_in_scales(shape: PolicyShape) -> np.ndarray:
+    """Per-parameter 1 / sqrt(fan-in) in the flat layout: W1 and b1 get 1/sqrt(n_in), W2 and b2
+    1/sqrt(hidden) (``EvolutionConfig.init_scale = "fan_in"``); a linear policy's W and b, and a
+    skip policy's Ws, get 1/sqrt(n_in)."""
+    fan_in = {"W1": shape.n_in, "b1": shape.n_in, "W2": shape.hidden, "b2": shape.hidden,
+              "Ws": shape.n_in}
+    return np.concatenate([np.full(n, 1.0 / np.sqrt(fan_in[b])) for b, n in block_sizes(shape).items()])
 
 
 def initial_stds(shape: PolicyShape, init_scale: str, block_sigma: str) -> np.ndarray | None:

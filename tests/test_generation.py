@@ -124,7 +124,7 @@ def test_fan_in_scales_give_every_layer_unit_scale():
 def test_block_sigma_scales_each_named_block_of_the_flat_vector_and_names_a_bad_entry():
     """``evolution.block_sigma``: its factors land on their blocks of the flat layout [W1, b1, W2,
     b2, Ws], on top of fan-in scaling, and the candidates CMA-ES samples spread by them."""
-    from dualm.common.config import ConfigError
+    from dualm.common.config import ConfigError, canonical_block_sigma
     from dualm.common.policy import block_sizes, initial_stds
 
     shape = PolicyShape("dualm", n_in=90, hidden=8, skip=True)
@@ -142,6 +142,7 @@ def test_block_sigma_scales_each_named_block_of_the_flat_vector_and_names_a_bad_
         initial_stds(PolicyShape("dualm", n_in=90, hidden=8), "uniform", "Ws=2")
     with pytest.raises(ConfigError, match="names W2, b2"):
         initial_stds(PolicyShape("dualm", n_in=90, hidden=0), "uniform", "W2=2,b2=2")
+    assert canonical_block_sigma("b2=10, W2=10") == canonical_block_sigma("W2=10.0,b2=10") == "W2=10.0,b2=10.0"
     for bad in ("W3=2", "W2", "W2=0", "W2=nan", "W2=x", "W2=2,W2=3"):
         with pytest.raises(ConfigError, match="evolution.block_sigma"):
             EvolutionConfig(block_sigma=bad)
