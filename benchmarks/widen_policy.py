@@ -1,24 +1,31 @@
-"""Grow a hidden layer on a linear policy without changing what it does (``--policy-skip on``).
+"""Grow a hidden layer (``--policy-skip on``) or a gate to the hand-written gait (``--base-gait
+gated``) on an evolved linear policy, without changing what it does (or next to nothing).
 
     python benchmarks/widen_policy.py LINEAR.npy --bundle B --policy-hidden 8 --out SKIP.npy
+    python benchmarks/widen_policy.py LINEAR.npy --bundle B --policy-hidden 0 --gate-bias -4 \\
+        --out GATED.npy
 
-The output is a ``skip`` policy, a = tanh(W2 tanh(W1 x + b1) + b2 + Ws x), whose linear path is
-the given policy and whose W2 is zero (``widened_linear``): the same walker, which evolution can
-carry on with a hidden layer (``--x0 SKIP.npy --policy-hidden 8 --policy-skip on``). For
-standardised inputs, rewrite the linear policy first (``standardise_policy.py``), then widen it:
-the skip path and W1 see the same inputs.
+With ``--policy-hidden N`` > 0 the output is a ``skip`` policy, a = tanh(W2 tanh(W1 x + b1) + b2 +
+Ws x), whose linear path is the given policy and whose W2 is zero (``widened_linear``): the same
+walker, which evolution can carry on with a hidden layer (``--x0 SKIP.npy --policy-hidden 8
+--policy-skip on``). With ``--gate-bias B`` it also gets a gate, g = sigmoid(Wg x + bg) with Wg =
+0 and bg = B (``with_gate``): the walker blends sigmoid(B) of gymnasium's gait into its actions
+(0.018 at -4), and evolution can open the gate where the gait does better (``--x0 GATED.npy
+--base-gait gated``). For standardised inputs, rewrite the linear policy first
+(``standardise_policy.py``), then widen it: the skip path and W1 see the same inputs.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 
 from dualm.common.bundle import load_bundle
 from dualm.common.config import ConfigError, PolicyConfig
-from dualm.common.policy import policy_shape, widened_linear
+from dualm.common.policy import policy_shape, widened_linear, with_gate
 
 
 def main() -> None:
@@ -26,20 +33,33 @@ def main() -> None:
     ap.add_argument("params", type=Path, help="a linear policy (--policy-hidden 0)")
     ap.add_argument("--bundle", required=True)
     ap.add_argument("--policy", choices=("dualm", "so"), default="dualm")
-    ap.add_argument("--policy-hidden", type=int, required=True, help="width of the new hidden layer")
+    ap.add_argument("--policy-hidden", type=int, required=True,
+                    help="width of the new hidden layer (0: none, with --gate-bias)")
+    ap.add_argument("--gate-bias", type=float, default=None,
+                    help="add a gate to the base gait with this bias (--base-gait gated)")
     ap.add_argument("--lidar", action="store_true", help="the policy sees the lidar (--lidar on)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the hidden layer's W1")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     bundle = load_bundle(a.bundle)
     try:
-        policy = PolicyConfig(kind=a.policy, hidden=a.policy_hidden, lidar=a.lidar, skip=True)
+        if a.policy_hidden == 0 and a.gate_bias is None:
+            raise ValueError("nothing to grow: give --policy-hidden N > 0, --gate-bias B or both")
+        gait = "gated" if a.gate_bias is not None else "none"
+        policy = PolicyConfig(kind=a.policy, hidden=a.policy_hidden, lidar=a.lidar,
+                              skip=a.policy_hidden > 0, base_gait=gait)
         shape = policy_shape(policy, bundle.preset)
-        out = widened_linear(np.load(a.params), shape, a.seed)
+        out = np.load(a.params)
+        if a.policy_hidden:
+            out = widened_linear(out, dataclasses.replace(shape, gate=False), a.seed)
+        if a.gate_bias is not None:
+            out = with_gate(out, shape, a.gate_bias)
     except (ConfigError, ValueError) as e:
         raise SystemExit(f"{a.params}: {e}") from None
     np.save(a.out, out)
-    print(f"{a.out}: {shape.n_params} parameters ({a.policy_hidden} hidden units, W2 = 0)")
+    print(f"{a.out}: {shape.n_params} parameters ({a.policy_hidden} hidden units"
+          f"{', W2 = 0' if a.policy_hidden else ''}"
+          f"{f', gate bias {a.gate_bias:g}' if a.gate_bias is not None else ''})")
 
 
 if __name__ == "__main__":

@@ -24,15 +24,16 @@ PAPER_TERRAIN = ("grass", "stairs_up", "stairs_down", "pit")
 
 COLLECT_POLICIES = ("uniform", "ou", "net")
 """The random policies data collection can mix (see CollectConfig.policies)."""
-BASE_GAITS = ("none", "heuristic")
-"""``none``: the paper's policy alone; ``heuristic``: a correction to gymnasium's gait."""
+BASE_GAITS = ("none", "heuristic", "gated")
+"""``none``: the paper's policy alone; ``heuristic``: a correction to gymnasium's gait;
+``gated``: a learned switch between the policy and gymnasium's gait."""
 STALL_PROGRESS_1CM = 0.01
 """The early-stop rule's default progress (world units): 1 cm, so only a walker that stands stalls."""
 STALL_PROGRESS_MAX = 10.0
 """The largest ``stall_progress`` accepted: more than any walker moves in one early-stop window."""
 RANK_MU_RATE_MAX = 1000.0
 """The largest ``evolution.rank_mu_rate`` accepted (``Evolution`` also refuses c1 + cmu of 1 or more)."""
-POLICY_BLOCKS = ("W1", "b1", "W2", "b2", "Ws")
+POLICY_BLOCKS = ("W1", "b1", "W2", "b2", "Ws", "Wg", "bg")
 """The policy's parameter blocks, in the flat vector's order (``evolution.block_sigma`` names them)."""
 
 
@@ -160,6 +161,11 @@ class PolicyConfig:
     base_gait: str = "none"
     """``heuristic``: the action is gymnasium's blind hand-written gait plus the policy's output,
     clipped, so evolution learns a correction to a walking gait (a deviation; ``common/gait.py``).
+    ``gated``: a = g gait(s) + (1 - g) policy(x) with a learned gate g = sigmoid(Wg x + bg) on
+    the policy's inputs, so the walker can hand over to the gait where the gait does better:
+    with the env's own knowledge of where the pits are, handing over from before a pit to just
+    past it crosses 76% of the pits that the 14.30 walker crosses 18% of
+    (``benchmarks/oracle_gait_switch.py``). Wg and bg come last in the flat vector (a deviation).
     ``none``: the policy alone, as in the paper."""
     lidar: bool = False
     """Append gymnasium's 10 lidar values to the policy's inputs: privileged sight of the terrain
@@ -331,7 +337,7 @@ class EvolutionConfig:
     reward; evaluation never uses it)."""
     block_sigma: str = ""
     """Initial step-size multipliers per policy block, e.g. ``"W2=10,b2=10"`` (blocks W1, b1, W2,
-    b2, Ws; unnamed ones keep 1), on top of ``init_scale``: pycma's ``CMA_stds``. For a walker
+    b2, Ws, Wg, bg; unnamed ones keep 1), on top of ``init_scale``: pycma's ``CMA_stds``. For a walker
     widened from a linear one (``policy.skip``), whose linear weights are large and converged and
     whose new output layer W2 starts at 0, it lets the new layer be searched at the scale the
     actions need (a deviation; "" is the paper's single sigma0)."""

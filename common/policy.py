@@ -42,6 +42,9 @@ class PolicyShape:
     skip: bool = False
     """A linear path Ws x from the inputs to the actions beside the hidden layer
     (``PolicyConfig.skip``)."""
+    gate: bool = False
+    """A gate g = sigmoid(Wg x + bg) between the policy and the base gait (``base_gait =
+    "gated"``): n_in + 1 more parameters, last in the flat vector."""
 
     def __post_init__(self) -> None:
         if self.skip and self.hidden == 0:
@@ -59,10 +62,7 @@ class PolicyShape:
 
     @property
     def n_params(self) -> int:
-        if self.linear:
-            return self.n_in * self.n_out + self.n_out
-        two_layers = self.n_in * self.hidden + self.hidden + self.hidden * self.n_out + self.n_out
-        return two_layers + (self.n_out * self.n_in if self.skip else 0)
+        return sum(block_sizes(self).values())
 
     @property
     def uses_hidden_states(self) -> bool:
@@ -77,7 +77,7 @@ def policy_shape(policy: PolicyConfig, preset: Preset) -> PolicyShape:
     if policy.lidar:
         n_in += N_LIDAR
     return PolicyShape(kind=policy.kind, n_in=n_in, hidden=policy.hidden, lidar=policy.lidar,
-                       skip=policy.skip)
+                       skip=policy.skip, gate=policy.base_gait == "gated")
 
 
 def block_sizes(shape: PolicyShape) -> dict[str, int]:
@@ -89,15 +89,17 @@ def block_sizes(shape: PolicyShape) -> dict[str, int]:
         sizes.update(W2=n_out * h, b2=n_out)
     if shape.skip:
         sizes["Ws"] = n_out * n_in
+    if shape.gate:
+        sizes.update(Wg=n_in, bg=1)
     return sizes
 
 
 def fan_in_scales(shape: PolicyShape) -> np.ndarray:
     """Per-parameter 1 / sqrt(fan-in) in the flat layout: W1 and b1 get 1/sqrt(n_in), W2 and b2
-    1/sqrt(hidden) (``EvolutionConfig.init_scale = "fan_in"``); a linear policy's W and b, and a
-    skip policy's Ws, get 1/sqrt(n_in)."""
+    1/sqrt(hidden) (``EvolutionConfig.init_scale = "fan_in"``); a linear policy's W and b, a
+    skip policy's Ws and a gate's Wg and bg get 1/sqrt(n_in)."""
     fan_in = {"W1": shape.n_in, "b1": shape.n_in, "W2": shape.hidden, "b2": shape.hidden,
-              "Ws": shape.n_in}
+              "Ws": shape.n_in, "Wg": shape.n_in, "bg": shape.n_in}
     return np.concatenate([np.full(n, 1.0 / np.sqrt(fan_in[b])) for b, n in block_sizes(shape).items()])
 
 
@@ -125,18 +127,22 @@ def policy_param_count(policy: PolicyConfig, preset_or_bundle) -> int:
 
 _NO_SKIP = np.empty((0, 0), np.float32)
 _NO_SKIP.flags.writeable = False
+_NO_GATE = np.empty(0, np.float32)
+_NO_GATE.flags.writeable = False
 
 
 class PolicyWeights(NamedTuple):
     """One policy's weights: W1 (hidden, n_in), b1 (hidden,), W2 (n_out, hidden), b2 (n_out,)
     and Ws (n_out, n_in) for a skip policy (else empty); for a linear policy W1 (n_out, n_in),
-    b1 (n_out,) and W2, b2, Ws empty."""
+    b1 (n_out,) and W2, b2, Ws empty; Wg (n_in,) and bg (1,) for a gated one (else empty)."""
 
     w1: np.ndarray
     b1: np.ndarray
     w2: np.ndarray
     b2: np.ndarray
     ws: np.ndarray = _NO_SKIP
+    wg: np.ndarray = _NO_GATE
+    bg: np.ndarray = _NO_GATE
 
 
 def check_params(params: np.ndarray, shape: PolicyShape) -> np.ndarray:
@@ -154,6 +160,10 @@ def check_params(params: np.ndarray, shape: PolicyShape) -> np.ndarray:
 
 def unflatten(params: np.ndarray, shape: PolicyShape) -> PolicyWeights:
     p = check_params(params, shape)
+    if shape.gate:  # the gate's block is last: the policy's own layout comes first
+        n = shape.n_params - shape.n_in - 1
+        core = unflatten(p[:n], dataclasses.replace(shape, gate=False))
+        return core._replace(wg=p[n:-1], bg=p[-1:])
     h, n_in, n_out = shape.hidden, shape.n_in, shape.n_out
     f = shape.first_width
     i1, i2 = f * n_in, f * n_in + f
@@ -181,6 +191,16 @@ def widened_linear(linear: np.ndarray, shape: PolicyShape, seed: int = 0) -> np.
     w1 = (rng.standard_normal((shape.hidden, shape.n_in)) / np.sqrt(shape.n_in)).astype(np.float32)
     return flatten(PolicyWeights(w1, np.zeros(shape.hidden, np.float32),
                                  np.zeros((shape.n_out, shape.hidden), np.float32), lin.b1, lin.w1))
+
+
+def with_gate(params: np.ndarray, shape: PolicyShape, bias: float) -> np.ndarray:
+    """A ``gate`` policy of ``shape`` whose own weights are ``params`` (the same shape without
+    the gate), with Wg = 0 and bg = ``bias``: the gait's share is sigmoid(bias) everywhere, e.g.
+    0.018 at -4, which a sample's change of Wg can open where the inputs call for it."""
+    if not shape.gate:
+        raise ValueError("with_gate needs a gate shape (PolicyConfig.base_gait 'gated')")
+    core = check_params(params, dataclasses.replace(shape, gate=False))
+    return np.concatenate([core, np.zeros(shape.n_in, np.float32), np.array([bias], np.float32)])
 
 
 class DualMPolicy:
@@ -243,6 +263,8 @@ class BatchedWeights:
         self.w2 = torch.zeros(rows, n_out, h)
         self.b2 = torch.zeros(rows, n_out, 1)
         self.ws = torch.zeros(rows, n_out, n_in if shape.skip else 0)
+        self.wg = torch.zeros(rows, 1, n_in if shape.gate else 0)
+        self.bg = torch.zeros(rows, 1, 1)
 
     def load(self, row: int, params: np.ndarray) -> None:
         w = unflatten(params, self.shape)
@@ -253,6 +275,9 @@ class BatchedWeights:
             self.b2[row, :, 0] = torch.from_numpy(w.b2)
         if self.shape.skip:
             self.ws[row] = torch.from_numpy(w.ws)
+        if self.shape.gate:
+            self.wg[row, 0] = torch.from_numpy(w.wg)
+            self.bg[row, 0, 0] = float(w.bg[0])
 
     def forward(self, x: torch.Tensor, rows: slice) -> torch.Tensor:
         """x: (R', n_in) for the slots ``rows`` -> (R', n_out) actions in [-1, 1]."""
@@ -264,3 +289,9 @@ class BatchedWeights:
         if self.shape.skip:
             out = torch.baddbmm(out, self.ws[rows], column)
         return torch.tanh(out).squeeze(-1)
+
+    def gate(self, x: torch.Tensor, rows: slice) -> torch.Tensor:
+        """x: (R', n_in) -> (R',) the share g = sigmoid(Wg x + bg) of the base gait in each row's
+        action (a ``gate`` shape only)."""
+        assert self.shape.gate
+        return torch.sigmoid(torch.baddbmm(self.bg[rows], self.wg[rows], x.unsqueeze(-1))).view(-1)

@@ -41,14 +41,16 @@ import numpy as np
 from dualm.common.config import BASE_GAITS, STALL_PROGRESS_1CM, STALL_PROGRESS_MAX
 from dualm.common.errors import InvalidInput
 
-SCHEMA_VERSION = 7
+SCHEMA_VERSION = 8
 """2: tasks carry their start and full-episode flag, results whether the walker fell and how far
 it got, the run info the input standardisation, summaries the held-out curve. 3: every task
 carries its lease token and every result echoes it; task and result batches name the
 coordinator instance. 4: the run info names the policy's base gait. 5: and whether it sees
 the lidar. 6: and the stall rule's minimum progress (a worker that did not know the field would
 run the 1-cm rule silently; a version-5 worker now refuses the run instead). 7: and whether
-the policy has a skip path (said outright, not left to the parameter count to refuse)."""
+the policy has a skip path (said outright, not left to the parameter count to refuse). 8: the
+base gait may be ``gated`` (a version-7 worker would call such a run info malformed; it now
+hears a version mismatch)."""
 MAX_TOKEN = (1 << 62) - 1
 """Lease tokens are random integers in [1, MAX_TOKEN]; 0 is "no token"."""
 PREFIX = "dualm"

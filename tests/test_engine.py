@@ -328,3 +328,34 @@ def test_a_zero_policy_on_the_base_gait_is_the_gait_and_a_correction_stays_deter
     plain = evaluate(bundle, params, seeds, slots=3, max_episode_steps=STEPS)
     assert np.array_equal(corrected.returns, again.returns[::-1])
     assert not np.array_equal(corrected.returns, plain.returns)
+
+
+def test_a_gated_policy_is_the_policy_with_its_gate_shut_the_gait_with_it_open_and_deterministic(bundle):
+    """``base_gait = "gated"``: a = g gait + (1 - g) policy, g = sigmoid(Wg x + bg) -- a shut gate
+    (bg = -100) replays the linear policy, an open one (bg = +30, g = 1 in float32) the gait alone,
+    and a gate that opens on the inputs stays independent of slots and order."""
+    import dataclasses
+
+    from dualm.common.policy import with_gate
+    from dualm.worker.evaluate import gait_episodes
+
+    linear = dataclasses.replace(bundle.preset.policy, hidden=0)
+    gated = dataclasses.replace(linear, base_gait="gated")
+    shape = policy_shape(gated, bundle.preset)
+    assert shape.gate and shape.n_params == policy_shape(linear, bundle.preset).n_params + shape.n_in + 1
+    params = candidates(bundle, 2, seed=11, policy=linear)
+    seeds = [5, 9]
+    alone = evaluate(bundle, params, seeds, slots=2, policy=linear, max_episode_steps=STEPS)
+    shut = np.stack([with_gate(p, shape, -100.0) for p in params])
+    assert np.array_equal(evaluate(bundle, shut, seeds, slots=3, policy=gated,
+                                   max_episode_steps=STEPS).returns, alone.returns)
+    wide_open = evaluate(bundle, np.stack([with_gate(p, shape, 30.0) for p in params]), seeds,
+                         slots=2, policy=gated)
+    for e, gait in enumerate(gait_episodes(bundle.preset.env, seeds)):
+        assert np.all(wide_open.returns[:, e] == gait["return"])
+    ajar = shut.copy()
+    ajar[:, -shape.n_in - 1:] = np.random.default_rng(3).normal(size=(2, shape.n_in + 1))
+    once = evaluate(bundle, ajar, seeds, slots=2, policy=gated, max_episode_steps=STEPS)
+    again = evaluate(bundle, ajar[::-1], seeds, slots=8, policy=gated, max_episode_steps=STEPS)
+    assert np.array_equal(once.returns, again.returns[::-1])
+    assert not np.array_equal(once.returns, alone.returns)

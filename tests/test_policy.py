@@ -208,3 +208,36 @@ def test_a_skip_policy_adds_a_linear_path_and_a_widened_linear_policy_acts_as_it
         dataclasses.replace(shape, hidden=0)
     with pytest.raises(ValueError, match="needs a skip shape"):
         widened_linear(linear, policy_shape(PolicyConfig(hidden=8), preset))
+
+
+def test_a_gated_policy_keeps_its_gate_last_and_the_batched_gate_is_sigmoid_of_wg_x_plus_bg():
+    import dataclasses
+
+    from dualm.common.config import ConfigError
+    from dualm.common.policy import with_gate
+
+    preset = load_preset("fast")
+    for hidden, skip, core in ((0, False, 364), (8, True, 1124), (32, False, 3044)):
+        shape = policy_shape(PolicyConfig(hidden=hidden, skip=skip, base_gait="gated"), preset)
+        assert shape.gate and shape.n_params == core + 91
+        rng = np.random.default_rng(hidden)
+        params = rng.normal(size=(2, shape.n_params)).astype(np.float32)
+        w = unflatten(params[0], shape)
+        assert np.array_equal(w.wg, params[0, -91:-1]) and np.array_equal(w.bg, params[0, -1:])
+        assert np.array_equal(flatten(w), params[0])
+        assert np.array_equal(flatten(unflatten(params[0, :core], dataclasses.replace(shape, gate=False))),
+                              params[0, :core])
+        batch = BatchedWeights(shape, rows=2)
+        for r in range(2):
+            batch.load(r, params[r])
+        x = rng.normal(size=(2, 90)).astype(np.float32)
+        g = batch.gate(torch.from_numpy(x), slice(0, 2)).numpy()
+        expected = [1 / (1 + np.exp(-(params[r, -91:-1] @ x[r] + params[r, -1]))) for r in range(2)]
+        np.testing.assert_allclose(g, expected, rtol=1e-5)
+        opened = with_gate(params[0, :core], shape, -4.0)
+        assert np.array_equal(opened[:core], params[0, :core]) and opened[-1] == -4.0
+        assert not opened[core:-1].any()
+    with pytest.raises(ValueError, match="gate shape"):
+        with_gate(params[0, :core], dataclasses.replace(shape, gate=False), -4.0)
+    with pytest.raises(ConfigError, match="base_gait"):
+        PolicyConfig(base_gait="gate")

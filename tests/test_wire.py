@@ -166,6 +166,8 @@ def test_bad_requests_and_info_are_rejected():
     assert _reason(msgpack.packb(dict(info, policy_base_gait="cpg")), "run_info", None) == "malformed"
     gait = RunInfo("r1", "c", SHA, 10, "dualm", 32, 3044, 6, 1, policy_base_gait="heuristic")
     assert decode(encode(gait), "run_info") == gait
+    gated = RunInfo("r1", "c", SHA, 10, "dualm", 0, 455, 6, 1, policy_base_gait="gated")
+    assert decode(encode(gated), "run_info") == gated
     assert _reason(msgpack.packb(dict(info, policy_lidar="yes")), "run_info", None) == "malformed"
     lidar = RunInfo("r1", "c", SHA, 10, "dualm", 32, 3364, 6, 1, policy_lidar=True)
     assert decode(encode(lidar), "run_info") == lidar

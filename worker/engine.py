@@ -5,6 +5,7 @@ The closed loop per environment step t, for every live slot at once:
     o_t --VAE encoder--> z_t                                   (one batched call)
     a_t = policy(s_t, z_t, h_sm_t, h_om_t)                      (one batched matmul per layer)
           [+ gait(s_t), clipped, with ``policy.base_gait``]     (one controller per slot)
+          [or g gait(s_t) + (1 - g) a_t, g = sigmoid(Wg x + bg): ``gated``]
           [inputs + lidar_t, with ``policy.lidar``]             (ten ray casts per slot)
     h_sm_{t+1} = StateModel.advance(s_t, a_t, h_sm_t)           (one batched LSTM step)
     h_om_{t+1} = ObservationModel.advance(z_t, a_t, h_om_t)     (one batched LSTM step)
@@ -153,7 +154,7 @@ class RolloutEngine:
         self.shape = policy_shape(policy, preset)
         self.standardise = policy.standardise_inputs
         self._gaits: list[HeuristicGait | None] | None = \
-            [None] * slots if policy.base_gait == "heuristic" else None
+            [None] * slots if policy.base_gait != "none" else None
         self.early_stop_steps = early_stop_steps
         self.stall_progress = stall_progress
         # The envs keep the preset's limit (full episodes); the training cap is the engine's.
@@ -290,7 +291,8 @@ class RolloutEngine:
                 x = b.policy_inputs(x)
             a = self._weights.forward(x, rows)
             if self._gaits is not None:
-                a = self._with_gait(a, rows.start, live)
+                gate = self._weights.gate(x, rows) if self.shape.gate else None
+                a = self._with_gait(a, rows.start, live, gate)
             if self.shape.uses_hidden_states:
                 # The hidden states the policy sees at t+1 summarise (s, z, a) up to t (Fig. 2).
                 h, c = b.state_model.advance(s, a, (self._h_sm[rows], self._c_sm[rows]))
@@ -299,15 +301,21 @@ class RolloutEngine:
                 self._h_om[rows], self._c_om[rows] = h, c
         return a.numpy()
 
-    def _with_gait(self, a: torch.Tensor, start: int, live: list[int]) -> torch.Tensor:
-        """The block's actions on top of the base gait; the LSTMs see the action the env gets.
-        Elementwise per row, so a row's action still depends on its own row alone."""
+    def _with_gait(self, a: torch.Tensor, start: int, live: list[int],
+                   gate: torch.Tensor | None = None) -> torch.Tensor:
+        """The block's actions on top of the base gait (``heuristic``), or the gate's mix of the
+        two (``gated``: g gait + (1 - g) policy, in [-1, 1] as both are); the LSTMs see the
+        action the env gets. Elementwise per row, so a row's action still depends on its own
+        row alone."""
         assert self._gaits is not None
         base = np.zeros(a.shape, np.float32)
         for i in live:
             gait = self._gaits[start + i]
             assert gait is not None  # started with the slot
             base[i] = gait.act(self._state[start + i])
+        if gate is not None:
+            g = gate.unsqueeze(-1)
+            return g * torch.from_numpy(base) + (1.0 - g) * a
         return torch.clamp(a + torch.from_numpy(base), -1.0, 1.0)
 
     def _env_step(self, row: int, action: np.ndarray) -> EpisodeResult | None:

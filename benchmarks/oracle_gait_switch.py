@@ -1,0 +1,107 @@
+"""A diagnostic for the pits: an evolved walker that hands control to gymnasium's hand-written
+gait near the obstacles the env says are ahead (an oracle switch, not a policy anyone could ship).
+
+    python benchmarks/oracle_gait_switch.py results/study/linear20/LIN_full_s2_mean_28928.npy \\
+        --bundle results/fast/bundle.pt --policy-hidden 0 --at pit --before 1.5 --after 1.0 \\
+        [--episodes 64 --json OUT.json]
+
+The evolved walkers climb most up-stairs and cross a fifth to a third of the pits they reach;
+the hand-written gait, fast and blind, crosses about two thirds of the pits and almost no
+up-stair. If the walker crossed more pits when the gait takes over from ``--before`` world units
+before a pit's edge to ``--after`` units past its far side, a policy that learned to switch
+between the two (a gate on what the camera sees) would be worth building; if it did not, the
+pits need more than the gait's stride. The gait's state machine runs at every step, so it
+takes over mid-stride in the phase the legs are in; the LSTMs see the action the env gets. The
+report is `dualm evaluate`'s, on the same test terrains.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from dualm.common.bundle import load_bundle
+from dualm.common.env import END_X
+from dualm.common.run_dir import load_params
+from dualm.common.seeds import held_out_seeds
+from dualm.worker.engine import EpisodeTask, RolloutEngine
+from dualm.worker.evaluate import course_of, format_report, summarise
+
+
+class SwitchingEngine(RolloutEngine):
+    """The engine with the base gait replacing the policy's action inside the oracle's zones."""
+
+    def __init__(self, *args, zones: tuple[str, ...], before: float, after: float,
+                 clear: float | None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.zones, self.before, self.after, self.clear = zones, before, after, clear
+        self.gait_steps = self.policy_steps = 0
+
+    def _in_zone(self, row: int) -> bool:
+        env = self.envs[row]
+        x, obstacles = env.hull_x, env.obstacles
+        for i, o in enumerate(obstacles):
+            if o.kind not in self.zones:
+                continue
+            start = o.start - self.before
+            if self.clear is not None and i > 0:  # not over the obstacle before it
+                start = max(start, obstacles[i - 1].end + self.clear)
+            if start <= x <= o.end + self.after:
+                return True
+        return False
+
+    def _with_gait(self, a: torch.Tensor, start: int, live: list[int]) -> torch.Tensor:
+        assert self._gaits is not None
+        out = a.clone()
+        for i in live:
+            gait = self._gaits[start + i]
+            assert gait is not None
+            base = gait.act(self._state[start + i])  # every step: its state machine keeps pace
+            if self._in_zone(start + i):
+                out[i] = torch.from_numpy(base)
+                self.gait_steps += 1
+            else:
+                self.policy_steps += 1
+        return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("params", help="the evolved policy (.npy)")
+    ap.add_argument("--bundle", default="results/fast/bundle.pt")
+    ap.add_argument("--policy-hidden", type=int, default=0)
+    ap.add_argument("--at", default="pit", help="obstacle kinds where the gait takes over, comma-separated")
+    ap.add_argument("--before", type=float, default=1.5, help="world units before an obstacle's start")
+    ap.add_argument("--after", type=float, default=1.0, help="world units past its end")
+    ap.add_argument("--clear", type=float, default=None,
+                    help="start the gait no earlier than this far past the previous obstacle's end")
+    ap.add_argument("--episodes", type=int, default=64)
+    ap.add_argument("--slots", type=int, default=16)
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args()
+    bundle = load_bundle(a.bundle)
+    policy = replace(bundle.preset.policy, hidden=a.policy_hidden, base_gait="heuristic")
+    params = load_params(a.params).astype(np.float32)
+    engine = SwitchingEngine(bundle, policy, slots=a.slots, zones=tuple(a.at.split(",")),
+                             before=a.before, after=a.after, clear=a.clear)
+    seeds = held_out_seeds(a.episodes)
+    results = engine.run([EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)])
+    episodes = [{"return": r.episode_return, "steps": r.steps, "fell": r.fell, "start_x": r.start_x,
+                 "max_x": r.max_x, "moving_steps": r.moving_steps} for r in results]
+    report = summarise(episodes, [course_of(bundle.preset.env, s) for s in seeds], END_X)
+    share = engine.gait_steps / max(engine.gait_steps + engine.policy_steps, 1)
+    print(format_report(f"{a.params} with the gait at {a.at} ({a.before:g} before, {a.after:g} after, clear "
+                        f"{a.clear}; "
+                        f"{share:.1%} of the steps)", report))
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"policy": a.params, "at": a.at, "before": a.before, "after": a.after,
+                       "clear": a.clear, "gait_share": share, "test": report}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
