@@ -2,8 +2,8 @@
 gait near the obstacles the env says are ahead (an oracle switch, not a policy anyone could ship).
 
     python benchmarks/oracle_gait_switch.py results/study/linear20/LIN_full_s2_mean_28928.npy \\
-        --bundle results/fast/bundle.pt --policy-hidden 0 --at pit --before 1.5 --after 1.0 \\
-        [--episodes 64 --json OUT.json]
+        --bundle results/fast/bundle.pt --policy-hidden 0 --at pit --before 6 --after 1 \\
+        --clear 0.5 [--episodes 64 --json OUT.json]
 
 The evolved walkers climb most up-stairs and cross a fifth to a third of the pits they reach;
 the hand-written gait, fast and blind, crosses about two thirds of the pits and almost no
@@ -26,6 +26,8 @@ import torch
 
 from dualm.common.bundle import load_bundle
 from dualm.common.env import END_X
+from dualm.common.gait import HeuristicGait
+from dualm.common.numerics import numerics_class
 from dualm.common.run_dir import load_params
 from dualm.common.seeds import held_out_seeds
 from dualm.worker.engine import EpisodeTask, RolloutEngine
@@ -36,10 +38,16 @@ class SwitchingEngine(RolloutEngine):
     """The engine with the base gait replacing the policy's action inside the oracle's zones."""
 
     def __init__(self, *args, zones: tuple[str, ...], before: float, after: float,
-                 clear: float | None, **kwargs):
+                 clear: float | None, fresh: bool = False, **kwargs):
         super().__init__(*args, **kwargs)
         self.zones, self.before, self.after, self.clear = zones, before, after, clear
+        self.fresh = fresh
         self.gait_steps = self.policy_steps = 0
+        self._inside = [False] * len(self.envs)
+
+    def _start(self, row: int, task: EpisodeTask) -> int:
+        self._inside[row] = False
+        return super()._start(row, task)
 
     def _in_zone(self, row: int) -> bool:
         env = self.envs[row]
@@ -54,14 +62,20 @@ class SwitchingEngine(RolloutEngine):
                 return True
         return False
 
-    def _with_gait(self, a: torch.Tensor, start: int, live: list[int]) -> torch.Tensor:
+    def _with_gait(self, a: torch.Tensor, start: int, live: list[int],
+                   gate: torch.Tensor | None = None) -> torch.Tensor:
         assert self._gaits is not None
         out = a.clone()
         for i in live:
             gait = self._gaits[start + i]
             assert gait is not None
+            inside = self._in_zone(start + i)
+            if self.fresh and inside and not self._inside[start + i]:
+                # a controller started at the hand-over, as from a standstill
+                gait = self._gaits[start + i] = HeuristicGait()
+            self._inside[start + i] = inside
             base = gait.act(self._state[start + i])  # every step: its state machine keeps pace
-            if self._in_zone(start + i):
+            if inside:
                 out[i] = torch.from_numpy(base)
                 self.gait_steps += 1
             else:
@@ -79,6 +93,9 @@ def main() -> None:
     ap.add_argument("--after", type=float, default=1.0, help="world units past its end")
     ap.add_argument("--clear", type=float, default=None,
                     help="start the gait no earlier than this far past the previous obstacle's end")
+    ap.add_argument("--fresh", action="store_true",
+                    help="start a new gait controller at each hand-over (its state machine from "
+                         "the start) instead of the one that ran beside the policy")
     ap.add_argument("--episodes", type=int, default=64)
     ap.add_argument("--slots", type=int, default=16)
     ap.add_argument("--json", default=None)
@@ -87,7 +104,7 @@ def main() -> None:
     policy = replace(bundle.preset.policy, hidden=a.policy_hidden, base_gait="heuristic")
     params = load_params(a.params).astype(np.float32)
     engine = SwitchingEngine(bundle, policy, slots=a.slots, zones=tuple(a.at.split(",")),
-                             before=a.before, after=a.after, clear=a.clear)
+                             before=a.before, after=a.after, clear=a.clear, fresh=a.fresh)
     seeds = held_out_seeds(a.episodes)
     results = engine.run([EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)])
     episodes = [{"return": r.episode_return, "steps": r.steps, "fell": r.fell, "start_x": r.start_x,
@@ -95,12 +112,18 @@ def main() -> None:
     report = summarise(episodes, [course_of(bundle.preset.env, s) for s in seeds], END_X)
     share = engine.gait_steps / max(engine.gait_steps + engine.policy_steps, 1)
     print(format_report(f"{a.params} with the gait at {a.at} ({a.before:g} before, {a.after:g} after, clear "
-                        f"{a.clear}; "
+                        f"{a.clear}{', fresh' if a.fresh else ''}; "
                         f"{share:.1%} of the steps)", report))
-    if a.json:
+    if a.json:  # `dualm evaluate --json`'s layout, so paired_compare.py reads it
         with open(a.json, "w") as f:
-            json.dump({"policy": a.params, "at": a.at, "before": a.before, "after": a.after,
-                       "clear": a.clear, "gait_share": share, "test": report}, f, indent=1)
+            json.dump({"bundle": a.bundle, "seeds": seeds, "seed_stream": "held-out",
+                       "numerics": numerics_class(),
+                       "switch": {"policy": a.params, "at": a.at, "before": a.before,
+                                  "after": a.after, "clear": a.clear, "fresh": a.fresh,
+                                  "gait_share": share},
+                       "policies": {"oracle": {**report,
+                                               "returns": [e["return"] for e in episodes]}}},
+                      f, indent=1)
 
 
 if __name__ == "__main__":
