@@ -164,7 +164,7 @@ class PolicyConfig:
     ``gated``: a = g gait(s) + (1 - g) policy(x) with a learned gate g = sigmoid(Wg x + bg) on
     the policy's inputs, so the walker can hand over to the gait where the gait does better:
     with the env's own knowledge of where the pits are, handing over from before a pit to just
-    past it crosses 76% of the pits that the 14.30 walker crosses 18% of
+    past it crosses three quarters of the pits where the 14.30 walker crosses a fifth
     (``benchmarks/oracle_gait_switch.py``). Wg and bg come last in the flat vector (a deviation).
     ``none``: the policy alone, as in the paper."""
     lidar: bool = False
