@@ -44,6 +44,8 @@ class SwitchingEngine(RolloutEngine):
         self.fresh = fresh
         self.gait_steps = self.policy_steps = 0
         self._inside = [False] * len(self.envs)
+        self.gates: dict[bool, list[float]] = {True: [], False: []}
+        """A gated policy's gate at each step, by whether the oracle would have handed over."""
 
     def _start(self, row: int, task: EpisodeTask) -> int:
         self._inside[row] = False
@@ -65,6 +67,10 @@ class SwitchingEngine(RolloutEngine):
     def _with_gait(self, a: torch.Tensor, start: int, live: list[int],
                    gate: torch.Tensor | None = None) -> torch.Tensor:
         assert self._gaits is not None
+        if gate is not None:  # a gated policy: watch its own gate against the oracle's zones
+            for i in live:
+                self.gates[self._in_zone(start + i)].append(float(gate[i]))
+            return super()._with_gait(a, start, live, gate)
         out = a.clone()
         for i in live:
             gait = self._gaits[start + i]
@@ -96,12 +102,16 @@ def main() -> None:
     ap.add_argument("--fresh", action="store_true",
                     help="start a new gait controller at each hand-over (its state machine from "
                          "the start) instead of the one that ran beside the policy")
+    ap.add_argument("--watch-gate", action="store_true",
+                    help="the policy is a --base-gait gated one: no oracle, report its own "
+                         "gate inside and outside the oracle's zones")
     ap.add_argument("--episodes", type=int, default=64)
     ap.add_argument("--slots", type=int, default=16)
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     bundle = load_bundle(a.bundle)
-    policy = replace(bundle.preset.policy, hidden=a.policy_hidden, base_gait="heuristic")
+    policy = replace(bundle.preset.policy, hidden=a.policy_hidden,
+                     base_gait="gated" if a.watch_gate else "heuristic")
     params = load_params(a.params).astype(np.float32)
     engine = SwitchingEngine(bundle, policy, slots=a.slots, zones=tuple(a.at.split(",")),
                              before=a.before, after=a.after, clear=a.clear, fresh=a.fresh)
@@ -111,6 +121,12 @@ def main() -> None:
                  "max_x": r.max_x, "moving_steps": r.moving_steps} for r in results]
     report = summarise(episodes, [course_of(bundle.preset.env, s) for s in seeds], END_X)
     share = engine.gait_steps / max(engine.gait_steps + engine.policy_steps, 1)
+    if a.watch_gate:
+        for inside, g in engine.gates.items():
+            v = np.array(g or [np.nan])
+            print(f"gate {'inside' if inside else 'outside'} the oracle's zones: {len(g)} steps, "
+                  f"mean {v.mean():.3f}, above 0.5 on {(v > 0.5).mean():.1%}, above 0.1 on "
+                  f"{(v > 0.1).mean():.1%}")
     print(format_report(f"{a.params} with the gait at {a.at} ({a.before:g} before, {a.after:g} after, clear "
                         f"{a.clear}{', fresh' if a.fresh else ''}; "
                         f"{share:.1%} of the steps)", report))
