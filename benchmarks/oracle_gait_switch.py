@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections import Counter
 from dataclasses import replace
 
 import numpy as np
@@ -31,7 +32,7 @@ from dualm.common.numerics import numerics_class
 from dualm.common.run_dir import load_params
 from dualm.common.seeds import held_out_seeds
 from dualm.worker.engine import EpisodeTask, RolloutEngine
-from dualm.worker.evaluate import course_of, format_report, summarise
+from dualm.worker.evaluate import PASS_MARGIN, course_of, format_report, summarise
 
 
 class SwitchingEngine(RolloutEngine):
@@ -89,6 +90,20 @@ class SwitchingEngine(RolloutEngine):
         return out
 
 
+def where_they_ended(results, courses) -> Counter:
+    """(the obstacle after the furthest point, 'before' or 'on' it, 'fell' or 'stood', whether
+    the walker had just crossed a pit) -> episodes."""
+    ends: Counter = Counter()
+    for r, course in zip(results, courses, strict=True):
+        ahead = [o for o in course if o.end + PASS_MARGIN > r.max_x]
+        behind = [o for o in course if o.end + PASS_MARGIN <= r.max_x]
+        at = "the end" if not ahead else \
+            f"{'before' if r.max_x < ahead[0].start else 'on'} {ahead[0].kind}"
+        ends[(at, "fell" if r.fell else "stood",
+              "after a pit" if behind and behind[-1].kind == "pit" else "")] += 1
+    return ends
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("params", help="the evolved policy (.npy)")
@@ -119,7 +134,8 @@ def main() -> None:
     results = engine.run([EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)])
     episodes = [{"return": r.episode_return, "steps": r.steps, "fell": r.fell, "start_x": r.start_x,
                  "max_x": r.max_x, "moving_steps": r.moving_steps} for r in results]
-    report = summarise(episodes, [course_of(bundle.preset.env, s) for s in seeds], END_X)
+    courses = [course_of(bundle.preset.env, s) for s in seeds]
+    report = summarise(episodes, courses, END_X)
     share = engine.gait_steps / max(engine.gait_steps + engine.policy_steps, 1)
     if a.watch_gate:
         for inside, g in engine.gates.items():
@@ -130,6 +146,9 @@ def main() -> None:
     print(format_report(f"{a.params} with the gait at {a.at} ({a.before:g} before, {a.after:g} after, clear "
                         f"{a.clear}{', fresh' if a.fresh else ''}; "
                         f"{share:.1%} of the steps)", report))
+    print("where the episodes ended:")
+    for (at, how, after), n in where_they_ended(results, courses).most_common():
+        print(f"  {n:3d}  {how} {at}{', ' + after if after else ''}")
     if a.json:  # `dualm evaluate --json`'s layout, so paired_compare.py reads it
         with open(a.json, "w") as f:
             json.dump({"bundle": a.bundle, "seeds": seeds, "seed_stream": "held-out",
