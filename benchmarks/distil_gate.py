@@ -70,6 +70,9 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, steps: int = 500) -> t
     xt = torch.from_numpy((x - mu) / sd).double()
     yt = torch.from_numpy(y.astype(np.float64))
     pos = float(yt.mean())
+    if not 0.0 < pos < 1.0:
+        raise SystemExit(f"distil_gate: {pos:.0%} of the steps are in a zone: nothing to tell apart "
+                         "(more --episodes, or other --before/--after)")
     weight = torch.where(yt > 0, 0.5 / pos, 0.5 / (1 - pos))
     w = torch.zeros(x.shape[1], dtype=torch.float64, requires_grad=True)
     b = torch.zeros((), dtype=torch.float64, requires_grad=True)
@@ -94,6 +97,8 @@ def _columns(bundle, groups: list[str]) -> np.ndarray:
 
     m = bundle.preset.models
     sizes = {"s": N_STATE, "z": bundle.preset.vae.n_z, "h_sm": m.state_hidden, "h_om": m.obs_hidden}
+    if bundle.preset.policy.kind == "so":  # the S-and-O policy sees (s, z) only
+        sizes = {k: sizes[k] for k in ("s", "z")}
     bounds = np.cumsum([0, *sizes.values()])
     spans = dict(zip(sizes, zip(bounds[:-1], bounds[1:])))
     unknown = set(groups) - set(spans)
@@ -125,6 +130,10 @@ def main() -> None:
     bundle = load_bundle(a.bundle)
     switch = replace(bundle.preset.policy, hidden=a.policy_hidden, base_gait="heuristic")
     params = load_params(a.params).astype(np.float32)
+    if params.size != policy_shape(switch, bundle.preset).n_params:
+        raise SystemExit(f"distil_gate: {a.params} has {params.size} parameters, the policy "
+                         f"(--policy-hidden {a.policy_hidden}, no skip path) "
+                         f"{policy_shape(switch, bundle.preset).n_params}")
     engine = RecordingEngine(bundle, switch, slots=a.slots, zones=tuple(a.at.split(",")),
                              before=a.before, after=a.after, clear=a.clear)
     seeds = episode_seeds(a.seed, 0, a.episodes)

@@ -124,6 +124,8 @@ def main() -> None:
     ap.add_argument("--slots", type=int, default=16)
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
+    if a.watch_gate and a.fresh:
+        raise SystemExit("oracle_gait_switch: --fresh hands over to the gait; --watch-gate does not")
     bundle = load_bundle(a.bundle)
     policy = replace(bundle.preset.policy, hidden=a.policy_hidden,
                      base_gait="gated" if a.watch_gate else "heuristic")
@@ -143,9 +145,10 @@ def main() -> None:
             print(f"gate {'inside' if inside else 'outside'} the oracle's zones: {len(g)} steps, "
                   f"mean {v.mean():.3f}, above 0.5 on {(v > 0.5).mean():.1%}, above 0.1 on "
                   f"{(v > 0.1).mean():.1%}")
-    print(format_report(f"{a.params} with the gait at {a.at} ({a.before:g} before, {a.after:g} after, clear "
-                        f"{a.clear}{', fresh' if a.fresh else ''}; "
-                        f"{share:.1%} of the steps)", report))
+    title = f"{a.params}, its own gate" if a.watch_gate else \
+        (f"{a.params} with the gait at {a.at} ({a.before:g} before, {a.after:g} after, clear "
+         f"{a.clear}{', fresh' if a.fresh else ''}; {share:.1%} of the steps)")
+    print(format_report(title, report))
     print("where the episodes ended:")
     for (at, how, after), n in where_they_ended(results, courses).most_common():
         print(f"  {n:3d}  {how} {at}{', ' + after if after else ''}")
@@ -156,7 +159,7 @@ def main() -> None:
                        "switch": {"policy": a.params, "at": a.at, "before": a.before,
                                   "after": a.after, "clear": a.clear, "fresh": a.fresh,
                                   "gait_share": share},
-                       "policies": {"oracle": {**report,
+                       "policies": {"gated" if a.watch_gate else "oracle": {**report,
                                                "returns": [e["return"] for e in episodes]}}},
                       f, indent=1)
 

@@ -48,9 +48,11 @@ def parse_block_sigma(spec: str) -> dict[str, float]:
     for entry in filter(None, (e.strip() for e in spec.split(","))):
         name, eq, value = entry.partition("=")
         name = name.strip()
-        if not eq or name not in POLICY_BLOCKS or name in factors:
+        if name in factors:
+            raise ConfigError(f"evolution.block_sigma: {name} is given twice")
+        if not eq or name not in POLICY_BLOCKS:
             raise ConfigError(f"evolution.block_sigma: {entry!r} is not BLOCK=FACTOR with BLOCK one "
-                              f"of {', '.join(POLICY_BLOCKS)}, each at most once")
+                              f"of {', '.join(POLICY_BLOCKS)}")
         try:
             factor = float(value)
         except ValueError:
@@ -62,10 +64,11 @@ def parse_block_sigma(spec: str) -> dict[str, float]:
 
 
 def canonical_block_sigma(spec: str) -> str:
-    """One spelling per setting (blocks in the flat order, factors as Python floats), for a run's
-    identity: ``"b2=10, W2=10"`` and ``"W2=10.0,b2=10"`` are one setting."""
+    """One spelling per setting (blocks in the flat order, factors as Python floats, factors of
+    1 left out): ``"b2=10, W2=10"``, ``"W2=10.0,b2=10,W1=1"`` are one setting, and ``"W2=1"`` is
+    ``""``. ``EvolutionConfig`` keeps this form, so a run's identity and a resume compare it."""
     factors = parse_block_sigma(spec)
-    return ",".join(f"{b}={factors[b]!r}" for b in POLICY_BLOCKS if b in factors)
+    return ",".join(f"{b}={factors[b]!r}" for b in POLICY_BLOCKS if factors.get(b, 1.0) != 1.0)
 
 
 @dataclass(frozen=True)
@@ -337,7 +340,8 @@ class EvolutionConfig:
     reward; evaluation never uses it)."""
     block_sigma: str = ""
     """Initial step-size multipliers per policy block, e.g. ``"W2=10,b2=10"`` (blocks W1, b1, W2,
-    b2, Ws, Wg, bg; unnamed ones keep 1), on top of ``init_scale``: pycma's ``CMA_stds``. For a walker
+    b2, Ws, Wg, bg; a linear policy's W and b are W1 and b1; unnamed ones keep 1), on top of
+    ``init_scale``: pycma's ``CMA_stds``. Kept in one spelling (``canonical_block_sigma``). For a walker
     widened from a linear one (``policy.skip``), whose linear weights are large and converged and
     whose new output layer W2 starts at 0, it lets the new layer be searched at the scale the
     actions need (a deviation; "" is the paper's single sigma0)."""
@@ -351,7 +355,8 @@ class EvolutionConfig:
             raise ConfigError(f"evolution.cma must be 'full' or 'sep', got {self.cma!r}")
         if self.init_scale not in ("uniform", "fan_in"):
             raise ConfigError(f"evolution.init_scale must be 'uniform' or 'fan_in', got {self.init_scale!r}")
-        parse_block_sigma(self.block_sigma)
+        # frozen: the one spelling of the setting, so identities and resumes compare it
+        object.__setattr__(self, "block_sigma", canonical_block_sigma(self.block_sigma))
         shares = (self.obstacle_starts, self.flat_starts, self.pit_starts)
         if not (min(shares) >= 0.0 and sum(shares) <= 1.0):
             raise ConfigError("evolution.obstacle_starts, flat_starts and pit_starts must be >= 0 "

@@ -1,5 +1,7 @@
 """A hand-written gait under the evolved policy (``policy.base_gait``; a deviation, off by default).
 
+With ``base_gait = "gated"`` the action is ``g gait(s_t) + (1 - g) policy(...)`` instead, with a
+learned gate ``g`` on the policy's inputs (the engine runs this gait in every slot either way).
 With ``base_gait = "heuristic"`` the walker's action is ``clip(gait(s_t) + policy(...), -1, 1)``:
 gymnasium's state-machine walking controller (``BipedalWalkerHeuristics``) proposes the torques
 and the evolved network adds a correction (residual policy learning). At x0 = 0 the policy

@@ -11,7 +11,8 @@ is a linear policy exactly, so a walker evolved as one can grow a hidden layer w
 
 CMA-ES works on a flat float vector; the layout is [W1 (hidden x n_in, row-major), b1, W2 (4 x hidden),
 b2], then Ws (4 x n_in) for a ``skip`` policy; [W (4 x n_in), b] for a linear policy (stored as
-W1, b1 with W2, b2 empty). Many
+W1, b1 with W2, b2 empty); a ``gated`` policy (``base_gait``) appends its gate, Wg (n_in) and bg.
+Many
 candidates are evaluated at once as a batch of weight sets (``BatchedWeights``), one per rollout
 slot.
 """
@@ -25,7 +26,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from dualm.common.config import ConfigError, PolicyConfig, Preset, parse_block_sigma
+from dualm.common.config import POLICY_BLOCKS, ConfigError, PolicyConfig, Preset, parse_block_sigma
 from dualm.common.spaces import N_ACTION, N_LIDAR, N_STATE
 
 
@@ -105,15 +106,16 @@ def fan_in_scales(shape: PolicyShape) -> np.ndarray:
 
 def initial_stds(shape: PolicyShape, init_scale: str, block_sigma: str) -> np.ndarray | None:
     """Per-parameter multipliers of sigma0 (pycma's ``CMA_stds``): ``fan_in_scales`` for
-    ``init_scale = "fan_in"``, times ``block_sigma``'s factor per block; None where every one
-    is 1 (the paper's single sigma0). ConfigError for a block this policy does not have."""
+    ``init_scale = "fan_in"``, times ``block_sigma``'s factor per block; None for ``uniform``
+    without factors (the paper's single sigma0). ConfigError for a block this policy does not
+    have."""
     factors = parse_block_sigma(block_sigma)
     sizes = block_sizes(shape)
-    missing = sorted(set(factors) - set(sizes))
+    missing = [b for b in POLICY_BLOCKS if b in factors and b not in sizes]
     if missing:
         raise ConfigError(f"evolution.block_sigma names {', '.join(missing)}, which this policy "
-                          f"(hidden {shape.hidden}, skip {shape.skip}) does not have; it has "
-                          f"{', '.join(sizes)}")
+                          f"does not have (it has {', '.join(sizes)}; W2 and b2 need a hidden "
+                          "layer, Ws --policy-skip on, Wg and bg --base-gait gated)")
     if init_scale != "fan_in" and not factors:
         return None
     base = fan_in_scales(shape) if init_scale == "fan_in" else np.ones(shape.n_params)
@@ -199,6 +201,8 @@ def with_gate(params: np.ndarray, shape: PolicyShape, bias: float) -> np.ndarray
     0.018 at -4, which a sample's change of Wg can open where the inputs call for it."""
     if not shape.gate:
         raise ValueError("with_gate needs a gate shape (PolicyConfig.base_gait 'gated')")
+    if not np.isfinite(bias):
+        raise ValueError(f"the gate's bias must be a finite number, got {bias}")
     core = check_params(params, dataclasses.replace(shape, gate=False))
     return np.concatenate([core, np.zeros(shape.n_in, np.float32), np.array([bias], np.float32)])
 
@@ -211,6 +215,9 @@ class DualMPolicy:
     def __init__(self, shape: PolicyShape, params: np.ndarray):
         if shape.kind != self.kind:
             raise ValueError(f"{type(self).__name__} needs a {self.kind!r} shape, got {shape.kind!r}")
+        if shape.gate:  # its action mixes in the gait's, which only the engine runs
+            raise ValueError("a gated policy acts through the engine (its gait runs per slot); "
+                             "the single policy has no gait")
         self.shape = shape
         self.weights = unflatten(params, shape)
 

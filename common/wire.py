@@ -300,7 +300,8 @@ class RunInfo:
     policy_standardise: bool = False
     """The policy sees standardised inputs (the bundle's measured mean and std)."""
     policy_base_gait: str = "none"
-    """``heuristic``: the policy corrects gymnasium's hand-written gait (``common/gait.py``)."""
+    """``heuristic``: the policy corrects gymnasium's hand-written gait (``common/gait.py``);
+    ``gated``: a learned gate mixes the two (since schema 8)."""
     policy_lidar: bool = False
     """The policy also sees gymnasium's 10 lidar values (a diagnostic; ``PolicyConfig.lidar``)."""
     policy_skip: bool = False

@@ -34,7 +34,7 @@ import numpy as np
 import zenoh
 
 from dualm.common.cli import on_stop_signals
-from dualm.common.config import ConfigError, EvolutionConfig, PolicyConfig, canonical_block_sigma
+from dualm.common.config import ConfigError, EvolutionConfig, PolicyConfig
 from dualm.common.errors import InvalidInput, MissingFile, StorageError
 from dualm.common.events import Event, Results, Stop, TaskQuery, WorkerLiveliness
 from dualm.common.run_dir import RunDir, file_sha256
@@ -597,7 +597,7 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         train_stall_penalty=float(ev.train_stall_penalty), train_step_cost=float(ev.train_step_cost),
         held_out_every=ev.held_out_every,
         held_out_episodes=ev.held_out_episodes, mirrored=ev.mirrored,
-        rank_mu_rate=float(ev.rank_mu_rate), block_sigma=canonical_block_sigma(ev.block_sigma),
+        rank_mu_rate=float(ev.rank_mu_rate), block_sigma=ev.block_sigma,
         policy_base_gait=cfg.policy.base_gait, policy_lidar=cfg.policy.lidar,
         policy_skip=cfg.policy.skip, x0_sha256="" if cfg.x0 is None else file_sha256(cfg.x0),
     )

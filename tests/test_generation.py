@@ -140,9 +140,13 @@ def test_block_sigma_scales_each_named_block_of_the_flat_vector_and_names_a_bad_
     assert pop[:, 728:764].std() / pop[:, :728].std() == pytest.approx(10, rel=0.1)
     with pytest.raises(ConfigError, match="names Ws, which this policy"):
         initial_stds(PolicyShape("dualm", n_in=90, hidden=8), "uniform", "Ws=2")
+    with pytest.raises(ConfigError, match="names Wg, bg, which this policy does not have.*gated"):
+        initial_stds(shape, "uniform", "bg=4,Wg=2")
     with pytest.raises(ConfigError, match="names W2, b2"):
         initial_stds(PolicyShape("dualm", n_in=90, hidden=0), "uniform", "W2=2,b2=2")
-    assert canonical_block_sigma("b2=10, W2=10") == canonical_block_sigma("W2=10.0,b2=10") == "W2=10.0,b2=10.0"
+    assert canonical_block_sigma("b2=10, W2=10") == canonical_block_sigma("W2=10.0,b2=10,W1=1") == "W2=10.0,b2=10.0"
+    assert EvolutionConfig(block_sigma="b2=10, W2=10").block_sigma == "W2=10.0,b2=10.0"
+    assert EvolutionConfig(block_sigma="W2=1").block_sigma == ""  # a factor of 1 is no setting
     for bad in ("W3=2", "W2", "W2=0", "W2=nan", "W2=x", "W2=2,W2=3"):
         with pytest.raises(ConfigError, match="evolution.block_sigma"):
             EvolutionConfig(block_sigma=bad)

@@ -239,5 +239,9 @@ def test_a_gated_policy_keeps_its_gate_last_and_the_batched_gate_is_sigmoid_of_w
         assert not opened[core:-1].any()
     with pytest.raises(ValueError, match="gate shape"):
         with_gate(params[0, :core], dataclasses.replace(shape, gate=False), -4.0)
+    with pytest.raises(ValueError, match="finite"):
+        with_gate(params[0, :core], shape, float("nan"))
+    with pytest.raises(ValueError, match="acts through the engine"):
+        DualMPolicy(shape, params[0])
     with pytest.raises(ConfigError, match="base_gait"):
         PolicyConfig(base_gait="gate")
