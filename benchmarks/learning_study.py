@@ -15,12 +15,19 @@ a 2-core machine, one per core. Every ``--eval-every`` training episodes the CMA
 by default, ``--terrains test`` for its test terrains as rounds 1-3 were) and a line is
 appended to ``--out``; the mean is saved beside it (``<out>_mean_<episodes>.npy``). Wall-clock
 counts training only (the scoring is not part of the learning budget).
+
+After every generation the run's state is written beside ``--out`` (``<out>.ckpt``: the CMA
+state with its RNG, the counters, the length of ``--out`` then). ``--resume`` with the same
+flags continues a run that was stopped or killed, bit for bit as if it had not been (the lines
+written after the last checkpoint are dropped and computed again); ``--budget-episodes`` and
+``--time-budget`` may change on a resume and count the whole run.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import pickle
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -74,6 +81,8 @@ def main() -> None:
     ap.add_argument("--save-means", default=None, metavar="FILE.npy",
                     help="also keep the CMA mean after every generation, stacked (float32 rows; "
                          "rewritten every 10 generations): for averaging the mean's trajectory")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue the run of --out from its checkpoint (<out>.ckpt), same flags")
     ap.add_argument("--terrains", choices=("test", "validation"), default="validation",
                     help="score on the validation stream (default: choosing a setting then does "
                          "not look at the terrains results are reported on) or on the test "
@@ -95,12 +104,17 @@ def main() -> None:
                           stall_progress=ev.stall_progress)
     scorer = RolloutEngine(bundle, policy, slots=a.slots)
     out = Path(a.out)
-    out.write_text(json.dumps({"type": "config", "bundle": a.bundle, "terrains": a.terrains, "x0": a.x0,
-                               "policy": policy.__dict__,
-                               "evolution": ev.__dict__}) + "\n")
-    wall = episodes = steps = 0
+    config = json.dumps({"type": "config", "bundle": a.bundle, "terrains": a.terrains, "x0": a.x0,
+                         "policy": policy.__dict__, "evolution": ev.__dict__}) + "\n"
+    ckpt = out.with_name(out.name + ".ckpt")
+    run = {"wall": 0.0, "episodes": 0, "steps": 0, "next_eval": 0, "scored": -1}
     means: list[np.ndarray] = []
-    next_eval, scored = 0, -1
+    if a.resume:
+        evo, run, means = resume(out, ckpt, config, shape.n_params, ev)
+    else:
+        out.write_text(config)
+    wall, episodes, steps = run["wall"], run["episodes"], run["steps"]
+    next_eval, scored = run["next_eval"], run["scored"]
     while True:
         stop = episodes >= a.budget_episodes or wall >= a.time_budget
         if episodes >= next_eval or (stop and episodes != scored):  # the final mean is scored too
@@ -141,6 +155,32 @@ def main() -> None:
                                 "fell": round(float(np.mean([r.fell for r in results])), 3),
                                 "stalled": round(float(np.mean([r.stalled for r in results])), 3)})
                     + "\n")
+        checkpoint(ckpt, out, evo, dict(wall=wall, episodes=episodes, steps=steps,
+                                        next_eval=next_eval, scored=scored), means)
+
+
+def checkpoint(ckpt: Path, out: Path, evo: Evolution, run: dict, means: list[np.ndarray]) -> None:
+    """The run's state after a generation, with the length ``out`` had then (atomic)."""
+    state = {"evolution": evo.state_bytes(), "run": run, "out_bytes": out.stat().st_size,
+             "means": means}
+    write_atomic(ckpt, pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def resume(out: Path, ckpt: Path, config: str, n_params: int, ev) -> tuple[Evolution, dict, list]:
+    """The state of the run in ``out`` at its last checkpoint; ``out`` cut back to that point.
+    SystemExit with one line when there is nothing to resume or the flags differ."""
+    try:
+        state = pickle.loads(ckpt.read_bytes())
+        with out.open("rb") as f:
+            first = f.readline().decode()
+    except (OSError, pickle.UnpicklingError, EOFError) as e:
+        raise SystemExit(f"--resume: cannot read {ckpt} or {out}: {e}") from None
+    if first != config:
+        raise SystemExit(f"--resume: the flags differ from the run's in {out} (its first line); "
+                         "give the same ones (only the budgets may change)")
+    with out.open("r+b") as f:  # the lines written after the checkpoint come again
+        f.truncate(state["out_bytes"])
+    return Evolution.from_state_bytes(state["evolution"], n_params, ev), state["run"], state["means"]
 
 
 if __name__ == "__main__":
