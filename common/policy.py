@@ -162,19 +162,16 @@ def check_params(params: np.ndarray, shape: PolicyShape) -> np.ndarray:
 
 def unflatten(params: np.ndarray, shape: PolicyShape) -> PolicyWeights:
     p = check_params(params, shape)
-    if shape.gate:  # the gate's block is last: the policy's own layout comes first
-        n = shape.n_params - shape.n_in - 1
-        core = unflatten(p[:n], dataclasses.replace(shape, gate=False))
-        return core._replace(wg=p[n:-1], bg=p[-1:])
-    h, n_in, n_out = shape.hidden, shape.n_in, shape.n_out
-    f = shape.first_width
-    i1, i2 = f * n_in, f * n_in + f
-    if shape.linear:
-        return PolicyWeights(p[:i1].reshape(f, n_in), p[i1:i2], p[i2:i2].reshape(0, 0), p[i2:])
-    i3 = i2 + n_out * h
-    i4 = i3 + n_out
-    ws = p[i4:].reshape(n_out, n_in) if shape.skip else _NO_SKIP
-    return PolicyWeights(p[:i1].reshape(h, n_in), p[i1:i2], p[i2:i3].reshape(n_out, h), p[i3:i4], ws)
+    sizes = block_sizes(shape)
+    block = dict(zip(sizes, np.split(p, np.cumsum(list(sizes.values()))[:-1]), strict=True))
+    n_in, n_out, f = shape.n_in, shape.n_out, shape.first_width
+    empty = p[:0]
+    return PolicyWeights(
+        block["W1"].reshape(f, n_in), block["b1"],
+        block["W2"].reshape(n_out, shape.hidden) if "W2" in block else empty.reshape(0, 0),
+        block.get("b2", empty),
+        block["Ws"].reshape(n_out, n_in) if "Ws" in block else _NO_SKIP,
+        block.get("Wg", _NO_GATE), block.get("bg", _NO_GATE))
 
 
 def flatten(weights: PolicyWeights) -> np.ndarray:
