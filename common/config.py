@@ -149,6 +149,10 @@ class DualModelConfig:
     """Observation-model hidden size N_ho (2 x N_z; the paper's text says 28, see docs)."""
 
 
+MAX_ACTION_REPEAT = 16
+"""Most env steps one decision may be held (a third of a second at 50 steps/s)."""
+
+
 @dataclass(frozen=True)
 class PolicyConfig:
     """The evolved policy network (section III.B)."""
@@ -179,6 +183,12 @@ class PolicyConfig:
     tanh(W1 x + b1) + b2 + Ws x). With W2 = 0 it is a linear policy exactly, so a walker evolved
     with ``hidden = 0`` can be continued with a hidden layer (``benchmarks/widen_policy.py``;
     a deviation from the paper's two layers). Needs ``hidden`` > 0."""
+    action_repeat: int = 1
+    """The policy decides every k-th env step and the walker holds that action for k steps
+    (frame skip, common practice on BipedalWalkerHardcore; a deviation from the paper, which acts
+    every step). The camera, the encoder, the policy and both dual models run only on the
+    decision steps, so the LSTMs advance once per decision, with the held action, and a step
+    costs little more than its physics on the k - 1 steps between. 1: act every step."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("dualm", "so"):
@@ -190,6 +200,13 @@ class PolicyConfig:
         if self.skip and not self.hidden:
             raise ConfigError("policy.skip (--policy-skip) needs a hidden layer (policy.hidden > 0); "
                               "a linear policy is its own skip path")
+        if not 1 <= self.action_repeat <= MAX_ACTION_REPEAT:
+            raise ConfigError(f"policy.action_repeat (--action-repeat) must be 1 to "
+                              f"{MAX_ACTION_REPEAT}, got {self.action_repeat}")
+        if self.action_repeat > 1 and self.base_gait != "none":
+            # the gait is a state machine on every step's contacts: it cannot hold an action
+            raise ConfigError("policy.action_repeat > 1 (--action-repeat) needs policy.base_gait "
+                              f"'none', got {self.base_gait!r}")
         if self.lidar and self.standardise_inputs:
             # the bundle's input statistics were measured without the lidar
             raise ConfigError("policy.lidar and policy.standardise_inputs (--lidar, "

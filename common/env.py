@@ -448,6 +448,17 @@ class DualMWalker(gym.Env):
         return self._observation(full), self._info(fell=False)
 
     def step(self, action):
+        full, reward, terminated, truncated, info = self._advance(action)
+        return self._observation(full), reward, terminated, truncated, info
+
+    def step_blind(self, action) -> tuple[float, bool, bool, dict]:
+        """``step`` without the observation: the physics, the reward and the ends, but no camera
+        image. For the steps on which a policy with ``action_repeat`` holds its action and looks
+        at nothing; the next ``step`` observes as usual."""
+        _, reward, terminated, truncated, info = self._advance(action)
+        return reward, terminated, truncated, info
+
+    def _advance(self, action):
         full, _, _, _, _ = self.walker.step(np.asarray(action, dtype=np.float32))
         self._steps += 1
         x = float(self.walker.hull.position.x)
@@ -457,7 +468,7 @@ class DualMWalker(gym.Env):
             reward += FALL_PENALTY
         terminated = fell or x > END_X
         truncated = not terminated and self._steps >= self.max_episode_steps
-        return self._observation(full), float(reward), terminated, truncated, self._info(fell)
+        return full, float(reward), terminated, truncated, self._info(fell)
 
     def render(self):
         if self.render_mode != "rgb_array":

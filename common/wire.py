@@ -38,10 +38,15 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from dualm.common.config import BASE_GAITS, STALL_PROGRESS_1CM, STALL_PROGRESS_MAX
+from dualm.common.config import (
+    BASE_GAITS,
+    MAX_ACTION_REPEAT,
+    STALL_PROGRESS_1CM,
+    STALL_PROGRESS_MAX,
+)
 from dualm.common.errors import InvalidInput
 
-SCHEMA_VERSION = 8
+SCHEMA_VERSION = 9
 """2: tasks carry their start and full-episode flag, results whether the walker fell and how far
 it got, the run info the input standardisation, summaries the held-out curve. 3: every task
 carries its lease token and every result echoes it; task and result batches name the
@@ -50,7 +55,8 @@ the lidar. 6: and the stall rule's minimum progress (a worker that did not know 
 run the 1-cm rule silently; a version-5 worker now refuses the run instead). 7: and whether
 the policy has a skip path (said outright, not left to the parameter count to refuse). 8: the
 base gait may be ``gated`` (a version-7 worker would call such a run info malformed; it now
-hears a version mismatch)."""
+hears a version mismatch). 9: the run info names the policy's action repeat (a version-8 worker
+would act on every step of a run whose policy holds each action for k)."""
 MAX_TOKEN = (1 << 62) - 1
 """Lease tokens are random integers in [1, MAX_TOKEN]; 0 is "no token"."""
 PREFIX = "dualm"
@@ -306,6 +312,8 @@ class RunInfo:
     """The policy also sees gymnasium's 10 lidar values (a diagnostic; ``PolicyConfig.lidar``)."""
     policy_skip: bool = False
     """The policy has a linear path beside its hidden layer (``PolicyConfig.skip``)."""
+    policy_action_repeat: int = 1
+    """Env steps each decision of the policy is held (``PolicyConfig.action_repeat``)."""
     max_episode_steps: int | None = None
     """Episode length cap for this run (None: the bundle preset's limit)."""
     early_stop_steps: int | None = None
@@ -340,6 +348,7 @@ class RunInfo:
             policy_base_gait=_base_gait(d),
             policy_lidar=_bool(d, "policy_lidar"),
             policy_skip=_bool(d, "policy_skip"),
+            policy_action_repeat=_int(d, "policy_action_repeat", 1, MAX_ACTION_REPEAT),
             max_episode_steps=_opt_int(d, "max_episode_steps", 1, MAX_STEPS),
             early_stop_steps=_opt_int(d, "early_stop_steps", 1, MAX_STEPS),
             stall_progress=_stall_progress(d),

@@ -85,6 +85,7 @@ class RunIdentity:
     policy_base_gait: str = "none"
     policy_lidar: bool = False
     policy_skip: bool = False
+    policy_action_repeat: int = 1
     x0_sha256: str = ""
     """sha256 of the ``--x0`` file the search started from ("": zeros)."""
 

@@ -211,7 +211,8 @@ class Coordinator:
             policy_hidden=cfg.policy.hidden, n_params=n_params, popsize=cfg.evolution.popsize,
             episodes=cfg.evolution.episodes, policy_standardise=cfg.policy.standardise_inputs,
             policy_base_gait=cfg.policy.base_gait, policy_lidar=cfg.policy.lidar,
-            policy_skip=cfg.policy.skip, max_episode_steps=cfg.max_episode_steps,
+            policy_skip=cfg.policy.skip, policy_action_repeat=cfg.policy.action_repeat,
+            max_episode_steps=cfg.max_episode_steps,
             early_stop_steps=cfg.early_stop_steps,
             stall_progress=float(cfg.evolution.stall_progress),
         )
@@ -599,7 +600,8 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         held_out_episodes=ev.held_out_episodes, mirrored=ev.mirrored,
         rank_mu_rate=float(ev.rank_mu_rate), block_sigma=ev.block_sigma,
         policy_base_gait=cfg.policy.base_gait, policy_lidar=cfg.policy.lidar,
-        policy_skip=cfg.policy.skip, x0_sha256="" if cfg.x0 is None else file_sha256(cfg.x0),
+        policy_skip=cfg.policy.skip, policy_action_repeat=cfg.policy.action_repeat,
+        x0_sha256="" if cfg.x0 is None else file_sha256(cfg.x0),
     )
 
 

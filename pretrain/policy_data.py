@@ -129,6 +129,7 @@ def recording_engine(bundle, policy: PolicyConfig | None, slots: int, settings: 
     from dualm.worker.engine import RolloutEngine
 
     class RecordingEngine(RolloutEngine):
+        OBSERVE_EVERY_STEP = True  # the dual models train on every step's frame
         def __init__(self) -> None:
             super().__init__(bundle, policy, slots=slots,
                              early_stop_steps=settings.early_stop_steps or None,

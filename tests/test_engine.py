@@ -143,16 +143,21 @@ def reference_return(bundle, params: np.ndarray, seed: int, policy: PolicyConfig
             if shape.uses_hidden_states:
                 _, hc_sm = sm.step(s, a, hc_sm)
                 _, hc_om = om.step(z, a, hc_om)
-        obs, reward, terminated, truncated, _ = env.step(a[0].numpy())
-        total += reward
-        steps += 1
-        done = terminated or truncated
+        for _ in range(policy.action_repeat):  # the decision is held for k steps
+            obs, reward, terminated, truncated, _ = env.step(a[0].numpy())
+            total += reward
+            steps += 1
+            done = terminated or truncated
+            if done:
+                break
     return total, steps
 
 
-@pytest.mark.parametrize("kind,hidden", [("dualm", None), ("so", None), ("dualm", 0)])
-def test_engine_matches_a_plain_one_episode_loop(bundle, kind, hidden):
-    policy = PolicyConfig(kind=kind, hidden=bundle.preset.policy.hidden if hidden is None else hidden)
+@pytest.mark.parametrize("kind,hidden,repeat", [("dualm", None, 1), ("so", None, 1), ("dualm", 0, 1),
+                                                ("dualm", None, 3), ("dualm", 0, 2)])
+def test_engine_matches_a_plain_one_episode_loop(bundle, kind, hidden, repeat):
+    policy = PolicyConfig(kind=kind, hidden=bundle.preset.policy.hidden if hidden is None else hidden,
+                          action_repeat=repeat)
     params = candidates(bundle, 3, seed=3, policy=policy)
     got = evaluate(bundle, params, [21, 22], slots=4, policy=policy, max_episode_steps=STEPS)
     for k in range(3):
@@ -359,3 +364,31 @@ def test_a_gated_policy_is_the_policy_with_its_gate_shut_the_gait_with_it_open_a
     again = evaluate(bundle, ajar[::-1], seeds, slots=8, policy=gated, max_episode_steps=STEPS)
     assert np.array_equal(once.returns, again.returns[::-1])
     assert not np.array_equal(once.returns, alone.returns)
+
+
+def test_a_policy_that_holds_its_actions_is_independent_of_slots_phase_and_neighbours(bundle):
+    """Slots of one block decide on different steps (their episodes started at different times):
+    a task's return still depends on its own episode alone, and holding changes the walk."""
+    policy = PolicyConfig(action_repeat=3)
+    params = candidates(bundle, 6, seed=4, policy=policy)
+    seeds = [31, 32]
+    alone = evaluate(bundle, params, seeds, slots=1, policy=policy, max_episode_steps=STEPS)
+    many = evaluate(bundle, params[::-1], seeds, slots=5, policy=policy, max_episode_steps=STEPS)
+    assert np.array_equal(alone.returns, many.returns[::-1]) and np.array_equal(alone.steps, many.steps[::-1])
+    engine = RolloutEngine(bundle, policy, slots=8, max_episode_steps=STEPS)
+    engine.submit(EpisodeTask("early", params[1], seed=33))
+    engine.step()  # "early" is one step into its hold when the target starts beside it
+    target = one_task(engine, EpisodeTask("t", params[0], seed=seeds[0]), row=6)
+    assert (target.episode_return, target.steps) == (alone.returns[0, 0], alone.steps[0, 0])
+    every_step = evaluate(bundle, params[:1], seeds[:1], slots=1, max_episode_steps=STEPS)
+    assert every_step.returns[0, 0] != alone.returns[0, 0]
+
+
+def test_action_repeat_is_checked_and_refuses_the_gait():
+    from dualm.common.config import ConfigError
+
+    for bad in (0, 17):
+        with pytest.raises(ConfigError, match="action_repeat"):
+            PolicyConfig(action_repeat=bad)
+    with pytest.raises(ConfigError, match="base_gait 'none'"):
+        PolicyConfig(action_repeat=2, base_gait="heuristic")

@@ -353,7 +353,8 @@ def test_checkpoints_are_atomic_kept_and_reloaded(tmp_path):
 
 @pytest.mark.parametrize("field,value", [("bundle_sha256", "cd" * 32), ("popsize", 8),
                                           ("cma", "full"), ("max_episode_steps", None),
-                                          ("block_sigma", "W2=10,b2=10")])
+                                          ("block_sigma", "W2=10,b2=10"),
+                                          ("policy_action_repeat", 2)])
 def test_resume_refuses_other_bundle_or_settings(tmp_path, field, value):
     path = save_checkpoint(tmp_path, checkpoint(2, identity()))
     with pytest.raises(CheckpointError) as exc:

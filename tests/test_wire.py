@@ -174,6 +174,11 @@ def test_bad_requests_and_info_are_rejected():
     assert _reason(msgpack.packb(dict(info, policy_skip=1)), "run_info", None) == "malformed"
     skip = RunInfo("r1", "c", SHA, 10, "dualm", 8, 1124, 6, 1, policy_skip=True)
     assert decode(encode(skip), "run_info") == skip
+    held = RunInfo("r1", "c", SHA, 10, "dualm", 0, 364, 6, 1, policy_action_repeat=3)
+    assert decode(encode(held), "run_info") == held
+    for bad in (0, 17):
+        assert _reason(msgpack.packb(dict(info, policy_action_repeat=bad)), "run_info", None) == "range"
+    assert _reason(msgpack.packb(dict(info, policy_action_repeat="2")), "run_info", None) == "malformed"
     linear = RunInfo("r1", "c", SHA, 10, "dualm", 0, 364, 6, 1)  # policy.hidden = 0: linear
     assert decode(encode(linear), "run_info") == linear
     assert _reason(msgpack.packb(dict(info, policy_hidden=-1)), "run_info", None) == "range"

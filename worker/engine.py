@@ -11,6 +11,11 @@ The closed loop per environment step t, for every live slot at once:
     h_om_{t+1} = ObservationModel.advance(z_t, a_t, h_om_t)     (one batched LSTM step)
     s_{t+1}, o_{t+1}, r_t = env.step(a_t)                       (one env per slot)
 
+With ``policy.action_repeat`` k > 1 a slot runs that loop on its decision steps only (the first
+of every k of its episode) and steps the physics alone, blind, with the held a_t on the k - 1
+steps between: its LSTMs advance once per decision. A slot's phase is its own episode's step
+count, so a block's decision rows are the ones computed and the others keep their states.
+
 Slots are filled from a task queue and refilled as soon as an episode ends (continuous batching),
 so episodes of different lengths don't leave the batch idle.
 
@@ -38,7 +43,7 @@ from dualm.common.config import STALL_PROGRESS_1CM, PolicyConfig
 from dualm.common.env import N_STATE, DualMWalker, make_env
 from dualm.common.gait import HeuristicGait
 from dualm.common.policy import BatchedWeights, check_params, policy_shape
-from dualm.common.spaces import N_LIDAR
+from dualm.common.spaces import N_ACTION, N_LIDAR
 from dualm.common.wire import Result, TaskKey
 
 KERNEL_BATCH = 8
@@ -107,7 +112,7 @@ class _Slot:
     """Book-keeping of the episode running in one slot (the tensors live in the engine)."""
 
     __slots__ = ("task", "episode_return", "steps", "start_x", "max_x", "best_x", "stalled",
-                 "anchor_x", "short")
+                 "anchor_x", "short", "hold")
 
     def __init__(self, task: EpisodeTask, x0: float):
         self.task = task
@@ -119,6 +124,7 @@ class _Slot:
         self.stalled = 0  # steps since the walker last moved 1 cm past best_x
         self.anchor_x = x0
         self.short = 0  # steps since it last moved stall_progress past anchor_x: the early stop
+        self.hold = 0  # env steps left on the current action; 0: the next step decides
 
 
 class RolloutEngine:
@@ -127,6 +133,10 @@ class RolloutEngine:
     ``submit`` a task into a free slot, call ``step`` until results come back. Not thread-safe;
     one engine per process, and torch runs single-threaded (one worker process per core).
     """
+
+    OBSERVE_EVERY_STEP = False
+    """Render and keep every step's observation, also where an ``action_repeat`` policy holds
+    its action and would not look (a recording engine keeps every frame)."""
 
     def __init__(
         self,
@@ -153,6 +163,7 @@ class RolloutEngine:
         policy = policy or preset.policy
         self.shape = policy_shape(policy, preset)
         self.standardise = policy.standardise_inputs
+        self.action_repeat = policy.action_repeat
         self._gaits: list[HeuristicGait | None] | None = \
             [None] * slots if policy.base_gait != "none" else None
         self.early_stop_steps = early_stop_steps
@@ -172,6 +183,7 @@ class RolloutEngine:
         # The lidar diagnostic's values, cast per step only when the policy sees them.
         self._lidar = np.ones((rows, N_LIDAR), np.float32) if self.shape.lidar else None
         self._lidar_t = None if self._lidar is None else torch.from_numpy(self._lidar)
+        self._held = np.zeros((rows, N_ACTION), np.float32)  # each slot's action while it holds it
         m = preset.models
         self._h_sm = torch.zeros(rows, m.state_hidden)
         self._c_sm = torch.zeros(rows, m.state_hidden)
@@ -252,22 +264,25 @@ class RolloutEngine:
         """Advance every live episode by one environment step; return the episodes that ended."""
         finished: list[EpisodeResult] = []
         features = None
-        live_rows = [r for r, s in enumerate(self._slots) if s is not None] \
-            if self._convs_at_once else []
-        if live_rows:
+        deciding = [r for r, s in enumerate(self._slots) if s is not None and s.hold == 0]
+        if self._convs_at_once and deciding:
             with torch.inference_mode():
-                whole = len(live_rows) == len(self._image)
-                features = self.bundle.vae.conv_features(self._image_t, None if whole else live_rows)
+                whole = len(deciding) == len(self._image)
+                features = self.bundle.vae.conv_features(self._image_t, None if whole else deciding)
         for start in range(0, len(self._slots), KERNEL_BATCH):
             block = range(start, min(start + KERNEL_BATCH, len(self._slots)))
             live = [r - start for r in block if self._slots[r] is not None]
-            if live:
+            decide = [i for i in live if cast(_Slot, self._slots[start + i]).hold == 0]
+            if decide:
                 rows = slice(start, start + KERNEL_BATCH)
-                actions = self._act(rows, live, None if features is None else features[rows])
-                for i in live:
-                    result = self._env_step(start + i, actions[i])
-                    if result is not None:
-                        finished.append(result)
+                actions = self._act(rows, decide, None if features is None else features[rows])
+                for i in decide:
+                    self._held[start + i] = actions[i]
+                    cast(_Slot, self._slots[start + i]).hold = self.action_repeat
+            for i in live:
+                result = self._env_step(start + i, self._held[start + i])
+                if result is not None:
+                    finished.append(result)
         return finished
 
     def _act(self, rows: slice, live: list[int], features: torch.Tensor | None) -> np.ndarray:
@@ -295,11 +310,23 @@ class RolloutEngine:
                 a = self._with_gait(a, rows.start, live, gate)
             if self.shape.uses_hidden_states:
                 # The hidden states the policy sees at t+1 summarise (s, z, a) up to t (Fig. 2).
-                h, c = b.state_model.advance(s, a, (self._h_sm[rows], self._c_sm[rows]))
-                self._h_sm[rows], self._c_sm[rows] = h, c
-                h, c = b.obs_model.advance(z, a, (self._h_om[rows], self._c_om[rows]))
-                self._h_om[rows], self._c_om[rows] = h, c
+                sm = b.state_model.advance(s, a, (self._h_sm[rows], self._c_sm[rows]))
+                om = b.obs_model.advance(z, a, (self._h_om[rows], self._c_om[rows]))
+                self._keep(rows, live, (self._h_sm, self._c_sm, self._h_om, self._c_om), sm + om)
         return a.numpy()
+
+    def _keep(self, rows: slice, live: list[int], into: tuple[torch.Tensor, ...],
+              new: tuple[torch.Tensor, ...]) -> None:
+        """The block's new LSTM states into the engine's, for its ``live`` (deciding) rows: all
+        rows when no slot holds an action (idle rows' states are reset at their next start), only
+        the deciding ones otherwise, so a holding slot keeps its states."""
+        if self.action_repeat == 1:
+            for old, value in zip(into, new):
+                old[rows] = value
+            return
+        idx = torch.tensor(live) + rows.start
+        for old, value in zip(into, new):
+            old[idx] = value[live]
 
     def _with_gait(self, a: torch.Tensor, start: int, live: list[int],
                    gate: torch.Tensor | None = None) -> torch.Tensor:
@@ -322,10 +349,14 @@ class RolloutEngine:
         slot = self._slots[row]
         assert slot is not None  # step() only steps live slots
         env = self.envs[row]
-        obs, reward, terminated, truncated, info = env.step(action)
+        slot.hold -= 1
+        if slot.hold == 0 or self.OBSERVE_EVERY_STEP:  # the next step decides: it needs o, s
+            obs, reward, terminated, truncated, info = env.step(action)
+            self._observe(row, obs)
+        else:
+            reward, terminated, truncated, info = env.step_blind(action)
         slot.episode_return += reward
         slot.steps += 1
-        self._observe(row, obs)
         stalled = self._progress(slot, info["hull_x"])
         ended_by_stall = False
         if not (terminated or truncated or slot.task.full):

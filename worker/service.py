@@ -305,7 +305,7 @@ class Worker:
         policy = PolicyConfig(kind=info.policy_kind, hidden=info.policy_hidden,
                               standardise_inputs=info.policy_standardise,
                               base_gait=info.policy_base_gait, lidar=info.policy_lidar,
-                              skip=info.policy_skip)
+                              skip=info.policy_skip, action_repeat=info.policy_action_repeat)
         engine = RolloutEngine(bundle, policy, slots=self.cfg.slots,
                                early_stop_steps=info.early_stop_steps,
                                max_episode_steps=info.max_episode_steps,
