@@ -1,6 +1,7 @@
 """Env-steps/s of the full DualM closed loop against the physics-only ceiling, in one run.
 
     python benchmarks/rollout_throughput.py [--bundle FILE] [--steps N] [--presets fast paper]
+                                            [--action-repeat K]
 
 Prints env-steps/s of gymnasium's BipedalWalkerHardcore-v3 without rendering (random actions:
 the ceiling), and of the rollout engine (render -> VAE encoder -> both LSTMs -> policy -> physics)
@@ -9,6 +10,8 @@ ceiling; "random" candidates (short episodes) and "long" ones (near a standing p
 as they are in evolution. Without --bundle, freshly initialised networks of each preset are
 used (the same cost as trained ones). After each preset: where the time goes per step at B = 32
 (physics / course build / terrain strip / render / encoder / LSTMs / policy / overhead).
+``--action-repeat K``: the policy holds each decision for K steps (``policy.action_repeat``, a
+learning setting): the networks and the camera run on one step in K.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import argparse
 import cProfile
 import pstats
 import time
+from dataclasses import replace
 
 import gymnasium as gym
 import numpy as np
@@ -34,7 +38,8 @@ def ceiling(steps: int) -> float:
     return steps_per_second(env, actions)
 
 
-def closed_loop(bundle, slots: int, steps: int, long: bool = False) -> tuple[float, float]:
+def closed_loop(bundle, slots: int, steps: int, long: bool = False,
+                action_repeat: int = 1) -> tuple[float, float]:
     """(env-steps/s, mean episode length) of the engine over at least ``steps`` env steps.
 
     Tasks look like a generation's: random candidates, 2 episode seeds shared by 32 candidates
@@ -42,7 +47,8 @@ def closed_loop(bundle, slots: int, steps: int, long: bool = False) -> tuple[flo
     ``long`` uses candidates near a standing policy (output bias only), whose episodes run long,
     as they do once evolution has taught the walker not to fall.
     """
-    engine = RolloutEngine(bundle, slots=slots)
+    policy = replace(bundle.preset.policy, action_repeat=action_repeat)
+    engine = RolloutEngine(bundle, policy, slots=slots)
     rng = np.random.default_rng(0)
     n = engine.n_params
     steps = max(steps, 150 * slots)  # every slot runs several episodes, not just its first
@@ -122,6 +128,8 @@ def main() -> None:
     parser.add_argument("--bundle", default=None, help="a trained bundle (default: untrained nets)")
     parser.add_argument("--steps", type=int, default=3000, help="env steps per measurement")
     parser.add_argument("--presets", nargs="+", default=["fast", "paper"])
+    parser.add_argument("--action-repeat", type=int, default=1,
+                        help="env steps each policy decision is held (policy.action_repeat)")
     args = parser.parse_args()
     # This machine is shared and noisy: each measurement is bracketed by two ceiling runs and
     # reported as a ratio to their mean; the spread of the two is printed beside it.
@@ -132,11 +140,12 @@ def main() -> None:
             bundle = build_untrained_bundle(preset, seed=0)
         for long, slots in ((False, 1), (False, 8), (False, 32), (True, 8), (True, 32)):
             before = ceiling(args.steps)
-            rate, length = closed_loop(bundle, slots, args.steps, long)
+            rate, length = closed_loop(bundle, slots, args.steps, long, args.action_repeat)
             after = ceiling(args.steps)
             top = (before + after) / 2
             kind = "long" if long else "random"
-            print(f"DualM closed loop {name:5s} B={slots:<3d} {kind:6s} {rate:7.0f} steps/s   ceiling "
+            held = f" K={args.action_repeat}" if args.action_repeat > 1 else ""
+            print(f"DualM closed loop {name:5s}{held} B={slots:<3d} {kind:6s} {rate:7.0f} steps/s   ceiling "
                   f"{top:6.0f} steps/s (runs {min(before, after):.0f}-{max(before, after):.0f})   "
                   f"ratio {rate / top:4.2f}x   (mean episode {length:.0f} steps)", flush=True)
         shares = time_split(bundle, 32, args.steps)
