@@ -286,8 +286,9 @@ class RolloutEngine:
         return finished
 
     def _act(self, rows: slice, live: list[int], features: torch.Tensor | None) -> np.ndarray:
-        """Networks for one block of KERNEL_BATCH rows (``live``: the busy ones, block-relative):
-        encoder, policy, both LSTM steps. ``features``: the block's convolution outputs when the
+        """Networks for one block of KERNEL_BATCH rows (``live``: the busy rows that decide this
+        step, block-relative; all busy ones without ``action_repeat``): encoder, policy, both
+        LSTM steps. ``features``: the block's convolution outputs when the
         step computed them for all slots at once."""
         b = self.bundle
         with torch.inference_mode():
