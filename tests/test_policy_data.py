@@ -241,3 +241,31 @@ def test_a_grown_data_set_keeps_the_vae_split_and_splits_the_new_episodes_alike(
     assert sorted([*t2, *v2]) == list(range(both.n_episodes))
     same = train_models.split_like_the_vae(random, seen, cfg)  # the VAE's own data: its split
     assert np.array_equal(same[0], train) and np.array_equal(same[1], val)
+
+
+def test_a_recording_engine_keeps_every_frame_of_a_policy_that_holds_its_actions(tiny_bundle_path):
+    """With ``action_repeat`` the engine looks only on decision steps; a recording engine keeps
+    every step's frame (the dual models train on single steps), and the actions come in pairs."""
+    from dualm.worker.engine import EpisodeTask, RolloutEngine
+
+    bundle = load_bundle(tiny_bundle_path)
+    policy = PolicyConfig(action_repeat=2)
+    params = (np.random.default_rng(5).normal(size=policy_param_count(policy, bundle)) * 0.3).astype(np.float32)
+    engine = policy_data.recording_engine(bundle, policy, 1, SETTINGS)
+    engine.submit(EpisodeTask(0, params, 77))
+    while engine.live:
+        engine.step()
+    tape = engine.tapes[0]
+    actions, images = np.stack(tape["actions"]), np.stack(tape["images"])
+    assert len(images) == len(actions) + 1 == tape["result"].steps + 1
+    env = make_env(bundle.preset.env)
+    obs, _ = env.reset(seed=77)
+    for t, a in enumerate(actions):
+        if t % 2:
+            assert np.array_equal(a, actions[t - 1])  # held for its second step
+        obs, *_ = env.step(a)
+        assert np.array_equal(obs["image"], images[t + 1]), t
+    plain = RolloutEngine(bundle, policy, slots=1, early_stop_steps=SETTINGS.early_stop_steps,
+                          max_episode_steps=SETTINGS.max_steps)
+    result, = plain.run([EpisodeTask(0, params, 77)])
+    assert (result.steps, result.episode_return) == (tape["result"].steps, tape["result"].episode_return)
