@@ -264,21 +264,21 @@ class RolloutEngine:
         """Advance every live episode by one environment step; return the episodes that ended."""
         finished: list[EpisodeResult] = []
         features = None
-        deciding = [r for r, s in enumerate(self._slots) if s is not None and s.hold == 0]
-        if self._convs_at_once and deciding:
+        deciding = [r for r, s in enumerate(self._slots) if s is not None and s.hold == 0] \
+            if self._convs_at_once else []
+        if deciding:
             with torch.inference_mode():
                 whole = len(deciding) == len(self._image)
                 features = self.bundle.vae.conv_features(self._image_t, None if whole else deciding)
         for start in range(0, len(self._slots), KERNEL_BATCH):
-            block = range(start, min(start + KERNEL_BATCH, len(self._slots)))
-            live = [r - start for r in block if self._slots[r] is not None]
-            decide = [i for i in live if cast(_Slot, self._slots[start + i]).hold == 0]
+            block = self._slots[start:start + KERNEL_BATCH]
+            live = [i for i, s in enumerate(block) if s is not None]
+            decide = [i for i, s in enumerate(block) if s is not None and s.hold == 0]
             if decide:
                 rows = slice(start, start + KERNEL_BATCH)
                 actions = self._act(rows, decide, None if features is None else features[rows])
                 for i in decide:
                     self._held[start + i] = actions[i]
-                    cast(_Slot, self._slots[start + i]).hold = self.action_repeat
             for i in live:
                 result = self._env_step(start + i, self._held[start + i])
                 if result is not None:
@@ -350,6 +350,8 @@ class RolloutEngine:
         slot = self._slots[row]
         assert slot is not None  # step() only steps live slots
         env = self.envs[row]
+        if slot.hold == 0:  # step() has just decided this slot's action: hold it for k steps
+            slot.hold = self.action_repeat
         slot.hold -= 1
         if slot.hold == 0 or self.OBSERVE_EVERY_STEP:  # the next step decides: it needs o, s
             obs, reward, terminated, truncated, info = env.step(action)
