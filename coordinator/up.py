@@ -87,7 +87,7 @@ def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
     else:
         bundle = _bundle_path(cfg)
         given = ["--bundle", bundle]
-    slots = cfg.slots or _measured_slots(bundle) if cfg.workers else 1
+    slots = cfg.slots or _measured_slots(bundle, _run_policy(cfg, given)) if cfg.workers else 1
     endpoint = loopback_endpoint(cfg.port or free_port())
     cli = [sys.executable, "-m", "dualm.common.cli"]
     env = {**os.environ, **cfg.extra_env}
@@ -175,10 +175,23 @@ def _recorded_bundle(run_dir: Path) -> str:
     return recorded["bundle"]
 
 
-def _measured_slots(bundle: str) -> int:
+def _run_policy(cfg: UpConfig, given: list[str]):
+    """The policy the coordinator will evolve: its own flags read as it reads them (preset,
+    overrides, or a resumed run's run.json), so the calibration measures that workload."""
+    from dualm.coordinator import command
+
+    parser = argparse.ArgumentParser(add_help=False)
+    command.add_arguments(parser)
+    preset = ["--preset", cfg.preset] if cfg.preset else []
+    args = parser.parse_args([*given, "--run", cfg.run, "--runs-dir", cfg.runs_dir, *preset,
+                              *cfg.coordinator_args])
+    return command.config_from_args(args).policy
+
+
+def _measured_slots(bundle: str, policy) -> int:
     from dualm.worker.calibrate import fastest_slots
 
-    best, rates = fastest_slots(bundle)
+    best, rates = fastest_slots(bundle, policy=policy)
     shown = ", ".join(f"{s}: {r:.0f}" for s, r in rates.items())
     print(f"dualm up: {best} slots per worker (env-steps/s measured here by slot count: {shown})",
           file=sys.stderr, flush=True)

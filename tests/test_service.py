@@ -353,7 +353,9 @@ def test_auto_slots_are_measured_once_per_bundle_and_change_no_return(
     assert "slots (measured: 8:" in logs[0] and "env-steps/s" in logs[0]
     assert "slots (kept in" in logs[1] and "slots (measured" not in logs[1]
     kept = json.loads(next((tmp_path / "cache").glob("*.slots.json")).read_text())
-    assert kept["numerics"] == numerics_class() and kept["slots"] in (8, 16, 32)
+    assert kept["numerics"] == numerics_class()
+    [choice] = kept["choices"].values()  # one entry: the run's policy
+    assert choice["slots"] in (8, 16, 32)
 
 
 def test_results_go_out_together_while_the_queue_is_long(tiny_bundle_path, tmp_path, procs):

@@ -6,28 +6,36 @@ depends on the CPU and the image size, so `dualm up` (and the pipeline) measure 
 candidate slot count runs the closed loop on a generation-like workload for a short while, and the
 one with the most env-steps/s wins. Slot counts never change returns (the kernel blocks are fixed,
 ``worker/engine.py``), so the choice is free to differ between machines.
+
+The workload is the run's own policy: with held actions (``policy.action_repeat``) the networks run
+on every K-th step only, and a lidar or a hidden layer adds to each step, so the share of a step
+that more slots amortise differs. A cached choice is kept per bundle, CPU class and policy.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from dualm.common.atomic import write_atomic
+from dualm.common.config import PolicyConfig
 
 CANDIDATES = (8, 16, 32)
 SECONDS = 1.5
 """Wall seconds each candidate runs (after one warm-up step per slot)."""
 
 
-def steps_per_second(bundle, slots: int, seconds: float = SECONDS, seed: int = 0) -> float:
-    """Env-steps/s of the engine with ``slots`` slots on random candidates sharing 2 seeds."""
+def steps_per_second(bundle, slots: int, seconds: float = SECONDS, seed: int = 0,
+                     policy: PolicyConfig | None = None) -> float:
+    """Env-steps/s of the engine with ``slots`` slots on random candidates of ``policy`` (None:
+    the bundle preset's) sharing 2 seeds."""
     from dualm.worker.engine import EpisodeTask, RolloutEngine
 
-    engine = RolloutEngine(bundle, slots=slots)
+    engine = RolloutEngine(bundle, policy, slots=slots)
     rng = np.random.default_rng(seed)
     n, next_id, steps = engine.n_params, 0, 0
 
@@ -49,29 +57,42 @@ def steps_per_second(bundle, slots: int, seconds: float = SECONDS, seed: int = 0
     return steps / (time.perf_counter() - start)
 
 
-def fastest_slots(bundle_path: str, candidates=CANDIDATES, seconds: float = SECONDS) -> tuple[int, dict]:
-    """(slot count with the most env-steps/s, {slots: steps/s}) for this bundle on this CPU."""
+def fastest_slots(bundle_path: str, candidates=CANDIDATES, seconds: float = SECONDS,
+                  policy: PolicyConfig | None = None) -> tuple[int, dict]:
+    """(slot count with the most env-steps/s, {slots: steps/s}) for this bundle and policy on
+    this CPU."""
     from dualm.common.bundle import load_bundle
 
-    return fastest_slots_of(load_bundle(bundle_path), candidates, seconds)
+    return fastest_slots_of(load_bundle(bundle_path), candidates, seconds, policy)
 
 
-def fastest_slots_of(bundle, candidates=CANDIDATES, seconds: float = SECONDS) -> tuple[int, dict]:
+def fastest_slots_of(bundle, candidates=CANDIDATES, seconds: float = SECONDS,
+                     policy: PolicyConfig | None = None) -> tuple[int, dict]:
     """:func:`fastest_slots` for a loaded bundle."""
-    rates = {s: steps_per_second(bundle, s, seconds) for s in candidates}
+    rates = {s: steps_per_second(bundle, s, seconds, policy=policy) for s in candidates}
     return max(rates, key=lambda s: rates[s]), rates
 
 
-def cached_fastest_slots(bundle, cache: Path, numerics: str) -> tuple[int, dict | None]:
-    """:func:`fastest_slots_of`, measured once per bundle and CPU class: the choice is kept in
-    ``cache`` (JSON) and reused while its numerics class matches; rates are None when reused."""
+def workload(policy: PolicyConfig | None) -> str:
+    """The cache's name for a policy's workload (every field: each may change a step's cost)."""
+    return "preset" if policy is None else json.dumps(asdict(policy), sort_keys=True)
+
+
+def cached_fastest_slots(bundle, cache: Path, numerics: str,
+                         policy: PolicyConfig | None = None) -> tuple[int, dict | None]:
+    """:func:`fastest_slots_of`, measured once per bundle, CPU class and policy: the choices are
+    kept in ``cache`` (JSON, one per policy) and reused while the numerics class matches; rates
+    are None when reused."""
+    key, choices = workload(policy), {}
     try:
         kept = json.loads(cache.read_text())
-        if kept["numerics"] == numerics and int(kept["slots"]) in CANDIDATES:
-            return int(kept["slots"]), None
-    except (OSError, ValueError, KeyError, TypeError):
-        pass  # none yet, or unreadable: measure (again)
-    best, rates = fastest_slots_of(bundle)
-    write_atomic(cache, json.dumps({"numerics": numerics, "slots": best,
-                                    "rates": {str(s): round(r, 1) for s, r in rates.items()}}).encode())
+        if kept["numerics"] == numerics:
+            choices = {k: v for k, v in kept["choices"].items() if int(v["slots"]) in CANDIDATES}
+        if key in choices:
+            return int(choices[key]["slots"]), None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        choices = {}  # none yet, unreadable, or of an older layout: measure (again)
+    best, rates = fastest_slots_of(bundle, policy=policy)
+    choices[key] = {"slots": best, "rates": {str(s): round(r, 1) for s, r in rates.items()}}
+    write_atomic(cache, json.dumps({"numerics": numerics, "choices": choices}).encode())
     return best, rates

@@ -207,7 +207,7 @@ class Worker:
             info = self._fetch_info(keys)
             bundle = self._obtain_bundle(keys, info)
             if self.cfg.auto_slots:  # this run's count; the loop reads it from cfg
-                self.cfg = replace(self.cfg, slots=self._measured_slots(bundle, info.bundle_sha256))
+                self.cfg = replace(self.cfg, slots=self._measured_slots(bundle, info))
             engine = self._build_engine(bundle, info)
         except (ValueError, OSError) as exc:
             log.error("worker %s: cannot join run %s: %s", self.worker_id, run, exc)
@@ -288,25 +288,20 @@ class Worker:
                  self.worker_id, sha[:12], len(data), path)
         return bundle
 
-    def _measured_slots(self, bundle, sha: str) -> int:
+    def _measured_slots(self, bundle, info: RunInfo) -> int:
         from dualm.worker.calibrate import cached_fastest_slots
 
-        cache = Path(os.path.expanduser(self.cfg.cache_dir)) / f"{sha}.slots.json"
-        best, rates = cached_fastest_slots(bundle, cache, self.numerics)
+        cache = Path(os.path.expanduser(self.cfg.cache_dir)) / f"{info.bundle_sha256}.slots.json"
+        best, rates = cached_fastest_slots(bundle, cache, self.numerics, _policy_of(info))
         how = ("measured: " + ", ".join(f"{s}: {r:.0f}" for s, r in rates.items()) + " env-steps/s"
                if rates else f"kept in {cache}")
         log.info("worker %s: %d slots (%s)", self.worker_id, best, how)
         return best
 
     def _build_engine(self, bundle, info: RunInfo):
-        from dualm.common.config import PolicyConfig
         from dualm.worker.engine import RolloutEngine
 
-        policy = PolicyConfig(kind=info.policy_kind, hidden=info.policy_hidden,
-                              standardise_inputs=info.policy_standardise,
-                              base_gait=info.policy_base_gait, lidar=info.policy_lidar,
-                              skip=info.policy_skip, action_repeat=info.policy_action_repeat)
-        engine = RolloutEngine(bundle, policy, slots=self.cfg.slots,
+        engine = RolloutEngine(bundle, _policy_of(info), slots=self.cfg.slots,
                                early_stop_steps=info.early_stop_steps,
                                max_episode_steps=info.max_episode_steps,
                                stall_progress=info.stall_progress)
@@ -314,6 +309,16 @@ class Worker:
             raise InvalidInput(f"the bundle's policy has {engine.n_params} parameters, the run "
                              f"info says {info.n_params}")
         return engine
+
+
+def _policy_of(info: RunInfo):
+    """The run's evolved network, as its run info describes it."""
+    from dualm.common.config import PolicyConfig
+
+    return PolicyConfig(kind=info.policy_kind, hidden=info.policy_hidden,
+                        standardise_inputs=info.policy_standardise, base_gait=info.policy_base_gait,
+                        lidar=info.policy_lidar, skip=info.policy_skip,
+                        action_repeat=info.policy_action_repeat)
 
 
 class _RunLoop:
