@@ -128,7 +128,24 @@ def test_evaluate_seed_file_and_worker_count_do_not_change_returns(tiny_run, tmp
     assert reports[0]["policies"]["mean"]["returns"] == reports[1]["policies"]["mean"]["returns"]
 
 
-def test_bare_params_baselines_and_bad_input(tiny_bundle_path, tmp_path):
+def in_process(capsys, *args: str) -> subprocess.CompletedProcess:
+    """``dualm ARGS`` run here rather than in a child (no interpreter and torch start-up per
+    call), with the child's exit code, stdout and stderr."""
+    from dualm.common.cli import main
+
+    capsys.readouterr()
+    try:
+        code = main(list(args))
+    except SystemExit as exc:  # argparse's own errors
+        code = exc.code if isinstance(exc.code, int) else 2
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(list(args), code, out.out, out.err)
+
+
+def test_bare_params_baselines_and_bad_input(tiny_bundle_path, tmp_path, capsys):
+    def cli(*args: str) -> subprocess.CompletedProcess:
+        return in_process(capsys, *args)
+
     params = tmp_path / "zero.npy"
     np.save(params, np.zeros(3044, np.float32))
     out = cli("evaluate", "--params", str(params), "--bundle", str(tiny_bundle_path),
