@@ -13,6 +13,12 @@ walker, which evolution can carry on with a hidden layer (``--x0 SKIP.npy --poli
 (0.018 at -4), and evolution can open the gate where the gait does better (``--x0 GATED.npy
 --base-gait gated``). For standardised inputs, rewrite the linear policy first
 (``standardise_policy.py``), then widen it: the skip path and W1 see the same inputs.
+
+``--add-lidar`` gives a policy evolved blind gymnasium's 10 lidar values as inputs with zero weights
+(``with_lidar``), the same walker, to carry on with ``--lidar on``:
+
+    python benchmarks/widen_policy.py LINEAR.npy --bundle B --policy-hidden 0 --add-lidar \
+        --out LIDAR.npy
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ import numpy as np
 
 from dualm.common.bundle import load_bundle
 from dualm.common.config import ConfigError, PolicyConfig
-from dualm.common.policy import policy_shape, widened_linear, with_gate
+from dualm.common.policy import policy_shape, widened_linear, with_gate, with_lidar
 
 
 def main() -> None:
@@ -38,18 +44,27 @@ def main() -> None:
     ap.add_argument("--gate-bias", type=float, default=None,
                     help="add a gate to the base gait with this bias (--base-gait gated)")
     ap.add_argument("--lidar", action="store_true", help="the policy sees the lidar (--lidar on)")
+    ap.add_argument("--add-lidar", action="store_true",
+                    help="give the blind policy the lidar, with zero weights (the output has --lidar on)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the hidden layer's W1")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     bundle = load_bundle(a.bundle)
     try:
-        if a.policy_hidden == 0 and a.gate_bias is None:
-            raise ValueError("nothing to grow: give --policy-hidden N > 0, --gate-bias B or both")
+        if a.policy_hidden == 0 and a.gate_bias is None and not a.add_lidar:
+            raise ValueError("nothing to grow: give --policy-hidden N > 0, --gate-bias B, "
+                             "--add-lidar or several")
+        if a.add_lidar and a.lidar:
+            raise ValueError("--add-lidar is for a policy without the lidar; --lidar says it has it")
         gait = "gated" if a.gate_bias is not None else "none"
-        policy = PolicyConfig(kind=a.policy, hidden=a.policy_hidden, lidar=a.lidar,
+        policy = PolicyConfig(kind=a.policy, hidden=a.policy_hidden, lidar=a.lidar or a.add_lidar,
                               skip=a.policy_hidden > 0, base_gait=gait)
         shape = policy_shape(policy, bundle.preset)
         out = np.load(a.params)
+        if a.add_lidar:  # first: the input's columns, then what grows on them
+            blind = policy_shape(dataclasses.replace(policy, lidar=False, skip=False, hidden=0,
+                                                     base_gait="none"), bundle.preset)
+            out = with_lidar(out, dataclasses.replace(blind, lidar=True, n_in=shape.n_in))
         if a.policy_hidden:
             out = widened_linear(out, dataclasses.replace(shape, gate=False), a.seed)
         if a.gate_bias is not None:
@@ -58,7 +73,7 @@ def main() -> None:
         raise SystemExit(f"{a.params}: {e}") from None
     np.save(a.out, out)
     print(f"{a.out}: {shape.n_params} parameters ({a.policy_hidden} hidden units"
-          f"{', W2 = 0' if a.policy_hidden else ''}"
+          f"{', W2 = 0' if a.policy_hidden else ''}{', lidar weights 0' if a.add_lidar else ''}"
           f"{f', gate bias {a.gate_bias:g}' if a.gate_bias is not None else ''})")
 
 

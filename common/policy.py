@@ -204,6 +204,22 @@ def with_gate(params: np.ndarray, shape: PolicyShape, bias: float) -> np.ndarray
     return np.concatenate([core, np.zeros(shape.n_in, np.float32), np.array([bias], np.float32)])
 
 
+def with_lidar(params: np.ndarray, shape: PolicyShape) -> np.ndarray:
+    """A policy of ``shape`` (``lidar``) that acts as ``params`` does, the same shape without the
+    lidar: zero weights on the N_LIDAR inputs appended last (W1's, Ws's and Wg's new columns), so
+    an evolved walker can carry on with exact sight and selection decides what the rays are
+    worth."""
+    if not shape.lidar:
+        raise ValueError("with_lidar needs a lidar shape (PolicyConfig.lidar)")
+    w = unflatten(params, dataclasses.replace(shape, lidar=False, n_in=shape.n_in - N_LIDAR))
+
+    def wider(m: np.ndarray) -> np.ndarray:  # a zero column per lidar value, on every row
+        return np.concatenate([m, np.zeros((*m.shape[:-1], N_LIDAR), np.float32)], axis=-1)
+
+    return flatten(w._replace(w1=wider(w.w1), ws=wider(w.ws) if shape.skip else w.ws,
+                              wg=wider(w.wg) if shape.gate else w.wg))
+
+
 class DualMPolicy:
     """Two FC layers with tanh after each, on (s, z, h_sm, h_om): 90 -> 32 -> 4, 3,044 parameters."""
 

@@ -245,3 +245,39 @@ def test_a_gated_policy_keeps_its_gate_last_and_the_batched_gate_is_sigmoid_of_w
         DualMPolicy(shape, params[0])
     with pytest.raises(ConfigError, match="base_gait"):
         PolicyConfig(base_gait="gate")
+
+
+def test_a_walker_given_the_lidar_with_zero_weights_acts_as_it_did_blind():
+    """``with_lidar``: new zero columns for the 10 lidar inputs (last) in W1, Ws and Wg; the
+    batched actions and gate on any lidar values are the blind policy's."""
+    import dataclasses
+
+    from dualm.common.policy import with_lidar
+
+    preset = load_preset("fast")
+    rng = np.random.default_rng(11)
+    x = rng.normal(size=(2, 90)).astype(np.float32)
+    rays = rng.uniform(size=(2, 10)).astype(np.float32)
+    for cfg in (PolicyConfig(hidden=0), PolicyConfig(hidden=8, skip=True),
+                PolicyConfig(hidden=0, base_gait="gated")):
+        blind = policy_shape(cfg, preset)
+        seeing = policy_shape(dataclasses.replace(cfg, lidar=True), preset)
+        params = rng.normal(size=blind.n_params).astype(np.float32)
+        wide = with_lidar(params, seeing)
+        assert wide.shape == (seeing.n_params,) == (blind.n_params + 10 * (
+            blind.first_width + 4 * blind.skip + blind.gate),)
+        w = unflatten(wide, seeing)
+        assert not w.w1[:, 90:].any() and np.array_equal(w.w1[:, :90], unflatten(params, blind).w1)
+        before, after = BatchedWeights(blind, rows=2), BatchedWeights(seeing, rows=2)
+        for r in range(2):
+            before.load(r, params)
+            after.load(r, wide)
+        seen = torch.from_numpy(np.concatenate([x, rays], axis=1))
+        np.testing.assert_allclose(after.forward(seen, slice(0, 2)).numpy(),
+                                   before.forward(torch.from_numpy(x), slice(0, 2)).numpy(),
+                                   rtol=1e-5, atol=1e-6)  # sums of 100 terms, not 90
+        if cfg.base_gait == "gated":
+            np.testing.assert_allclose(after.gate(seen, slice(0, 2)).numpy(),
+                                       before.gate(torch.from_numpy(x), slice(0, 2)).numpy(), rtol=1e-5)
+    with pytest.raises(ValueError, match="needs a lidar shape"):
+        with_lidar(params, blind)
