@@ -220,6 +220,27 @@ def with_lidar(params: np.ndarray, shape: PolicyShape) -> np.ndarray:
                               wg=wider(w.wg) if shape.gate else w.wg))
 
 
+def standardised_weights(w: PolicyWeights, shape: PolicyShape, inputs) -> PolicyWeights:
+    """A policy fed raw inputs, rewritten for standardised ones (``PolicyInputs``): every matrix
+    that reads the inputs absorbs their shift and scale into the bias added after it, W1 into b1,
+    a skip path's Ws into b2, a gate's Wg into bg (``standardised_first_layer`` for each)."""
+    from dualm.common.policy_inputs import standardised_first_layer
+
+    def rewrite(m: np.ndarray, bias: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        m2, b2 = standardised_first_layer(torch.from_numpy(m), torch.from_numpy(bias), inputs)
+        return m2.numpy(), b2.numpy()
+
+    w1, b1 = rewrite(w.w1, w.b1)
+    w = w._replace(w1=w1, b1=b1)
+    if shape.skip:
+        ws, b2 = rewrite(w.ws, w.b2)
+        w = w._replace(ws=ws, b2=b2)
+    if shape.gate:
+        wg, bg = rewrite(w.wg[None, :], w.bg)
+        w = w._replace(wg=wg[0], bg=bg)
+    return w
+
+
 class DualMPolicy:
     """Two FC layers with tanh after each, on (s, z, h_sm, h_om): 90 -> 32 -> 4, 3,044 parameters."""
 

@@ -281,3 +281,32 @@ def test_a_walker_given_the_lidar_with_zero_weights_acts_as_it_did_blind():
                                        before.gate(torch.from_numpy(x), slice(0, 2)).numpy(), rtol=1e-5)
     with pytest.raises(ValueError, match="needs a lidar shape"):
         with_lidar(params, blind)
+
+
+def test_a_skip_or_gated_policy_rewritten_for_standardised_inputs_acts_as_it_did():
+    """``standardised_weights`` rewrites W1 and also a skip path's Ws and a gate's Wg."""
+    from dualm.common.policy import standardised_weights
+    from dualm.common.policy_inputs import PolicyInputs
+
+    g = torch.Generator().manual_seed(9)
+    inputs = PolicyInputs(90)
+    inputs.fit(torch.randn(500, 90, generator=g) * torch.rand(90, generator=g) * 3 + 0.7)
+    x = inputs.shift + inputs.scale * torch.randn(4, 90, generator=g).clamp(-3, 3)  # no clip
+    preset = load_preset("fast")
+    rng = np.random.default_rng(9)
+    for cfg in (PolicyConfig(hidden=8, skip=True, base_gait="gated"), PolicyConfig(hidden=0)):
+        shape = policy_shape(cfg, preset)
+        raw = (rng.normal(size=shape.n_params) * 0.1).astype(np.float32)
+        std = flatten(standardised_weights(unflatten(raw, shape), shape, inputs))
+        assert std.shape == raw.shape and not np.array_equal(std, raw)
+        before, after = BatchedWeights(shape, rows=4), BatchedWeights(shape, rows=4)
+        for r in range(4):
+            before.load(r, raw)
+            after.load(r, std)
+        torch.testing.assert_close(after.forward(inputs(x), slice(0, 4)),
+                                   before.forward(x, slice(0, 4)), rtol=1e-4, atol=1e-4)
+        if shape.gate:
+            torch.testing.assert_close(after.gate(inputs(x), slice(0, 4)),
+                                       before.gate(x, slice(0, 4)), rtol=1e-4, atol=1e-4)
+        if shape.skip:  # the skip path was rewritten too: its Ws moved
+            assert not np.array_equal(unflatten(std, shape).ws, unflatten(raw, shape).ws)
