@@ -60,18 +60,33 @@ def floor_report(a: np.ndarray, b: np.ndarray, per_candidate=(1, 2, 4, 8, 16)) -
 
 def selection_snr(rows: np.ndarray, sigma: float, per_candidate=(1, 2, 4, 8, 16)) -> dict:
     """Two-way split of ``rows[c, t]`` (candidates x common terrains): the spread of the
-    candidates' true means and the noise of an E-episode estimate of one."""
+    candidates' true means and the noise of an E-episode estimate of one (with an upper 95%
+    bound from resampling the terrains)."""
+    true_var, resid_var = _split(rows)
+    # Candidates and terrains are both samples: resampling both gives the upper 95% bound.
+    rng = np.random.default_rng(0)
+    n_c, n_t = rows.shape
+    boot = [_split(rows[rng.integers(0, n_c, n_c)][:, rng.integers(0, n_t, n_t)])[0]
+            for _ in range(2000)]
+    upper = float(np.quantile(boot, 0.95))
+    return {
+        "candidates": rows.shape[0], "sigma": sigma, "returns": rows.tolist(),
+        "candidate_means": rows.mean(axis=1).tolist(),
+        "candidate_means_range": [float(rows.mean(axis=1).min()), float(rows.mean(axis=1).max())],
+        "candidate_std": true_var ** 0.5, "candidate_std_upper95": upper ** 0.5,
+        "resid_std": resid_var ** 0.5,
+        "snr": {str(e): (true_var ** 0.5) / (resid_var ** 0.5 / np.sqrt(e)) for e in per_candidate},
+        "snr_upper95": {str(e): (upper ** 0.5) / (resid_var ** 0.5 / np.sqrt(e)) for e in per_candidate},
+    }
+
+
+def _split(rows: np.ndarray) -> tuple[float, float]:
+    """(variance of the candidates' true means, residual variance per episode) of rows[c, t]."""
     n_c, n_t = rows.shape
     cand = rows.mean(axis=1) - rows.mean()
     resid = rows - rows.mean(axis=1, keepdims=True) - rows.mean(axis=0, keepdims=True) + rows.mean()
     resid_var = float((resid ** 2).sum() / ((n_c - 1) * (n_t - 1)))
-    true_var = max(float(cand.var(ddof=1)) - resid_var / n_t, 0.0)  # a row mean carries resid/T
-    return {
-        "candidates": n_c, "sigma": sigma, "candidate_means": rows.mean(axis=1).tolist(),
-        "candidate_means_range": [float(rows.mean(axis=1).min()), float(rows.mean(axis=1).max())],
-        "candidate_std": true_var ** 0.5, "resid_std": resid_var ** 0.5,
-        "snr": {str(e): (true_var ** 0.5) / (resid_var ** 0.5 / np.sqrt(e)) for e in per_candidate},
-    }
+    return max(float(cand.var(ddof=1)) - resid_var / n_t, 0.0), resid_var  # a row mean carries resid/T
 
 
 def main() -> None:
@@ -115,9 +130,10 @@ def main() -> None:
         sel = report["selection"]
         print(f"  {a.candidates} candidates at sigma {a.sigma:g}: means {sel['candidate_means_range'][0]:.2f}"
               f" to {sel['candidate_means_range'][1]:.2f} (the policy's {report['mean'][0]:.2f}); true "
-              f"spread {sel['candidate_std']:.2f}, residual per episode {sel['resid_std']:.2f}")
-        print("  signal-to-noise of a ranking on E episodes: " + ", ".join(
-            f"E={e}: {r:.2f}" for e, r in sel["snr"].items()))
+              f"spread {sel['candidate_std']:.2f} (upper 95% bound {sel['candidate_std_upper95']:.2f}), "
+              f"residual per episode {sel['resid_std']:.2f}")
+        print("  signal-to-noise of a ranking on E episodes (upper 95% bound): " + ", ".join(
+            f"E={e}: {r:.2f} ({sel['snr_upper95'][e]:.2f})" for e, r in sel["snr"].items()))
     if a.json:
         a.json.write_text(json.dumps(report, indent=1))
 
