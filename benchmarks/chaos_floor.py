@@ -24,11 +24,14 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from dualm.common.config import ConfigError, PolicyConfig
+from dualm.common.bundle import load_bundle
+from dualm.common.config import ConfigError
+from dualm.common.options import POLICY_FLAGS, add_flags, given
 from dualm.common.seeds import held_out_seeds
 from dualm.worker.evaluate import run_episodes
 
@@ -93,9 +96,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("params", type=Path)
     ap.add_argument("--bundle", required=True)
-    ap.add_argument("--policy-hidden", type=int, default=32)
-    ap.add_argument("--action-repeat", type=int, default=1)
-    ap.add_argument("--lidar", action="store_true")
+    add_flags(ap, POLICY_FLAGS)  # --policy-hidden, --action-repeat, --lidar, ...: of the vector
     ap.add_argument("--episodes", type=int, default=64)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--candidates", type=int, default=0,
@@ -105,7 +106,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     try:
-        policy = PolicyConfig(hidden=a.policy_hidden, action_repeat=a.action_repeat, lidar=a.lidar)
+        policy = replace(load_bundle(a.bundle).preset.policy, **given(a, POLICY_FLAGS).get("policy", {}))
     except ConfigError as e:
         raise SystemExit(f"chaos_floor: {e}") from None
     params = np.load(a.params)

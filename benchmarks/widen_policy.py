@@ -61,10 +61,9 @@ def main() -> None:
                               skip=a.policy_hidden > 0, base_gait=gait)
         shape = policy_shape(policy, bundle.preset)
         out = np.load(a.params)
-        if a.add_lidar:  # first: the input's columns, then what grows on them
-            blind = policy_shape(dataclasses.replace(policy, lidar=False, skip=False, hidden=0,
-                                                     base_gait="none"), bundle.preset)
-            out = with_lidar(out, dataclasses.replace(blind, lidar=True, n_in=shape.n_in))
+        if a.add_lidar:  # first the inputs' new columns on the linear policy, then what grows
+            linear = policy_shape(PolicyConfig(kind=a.policy, hidden=0, lidar=True), bundle.preset)
+            out = with_lidar(out, linear)
         if a.policy_hidden:
             out = widened_linear(out, dataclasses.replace(shape, gate=False), a.seed)
         if a.gate_bias is not None:
