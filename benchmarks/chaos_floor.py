@@ -33,6 +33,7 @@ from dualm.common.bundle import load_bundle
 from dualm.common.config import ConfigError
 from dualm.common.options import POLICY_FLAGS, add_flags, given
 from dualm.common.seeds import held_out_seeds
+from dualm.coordinator.selection import split
 from dualm.worker.evaluate import run_episodes
 
 
@@ -65,11 +66,11 @@ def selection_snr(rows: np.ndarray, sigma: float, per_candidate=(1, 2, 4, 8, 16)
     """Two-way split of ``rows[c, t]`` (candidates x common terrains): the spread of the
     candidates' true means and the noise of an E-episode estimate of one (with an upper 95%
     bound from resampling the terrains)."""
-    true_var, resid_var = _split(rows)
+    true_var, resid_var = split(rows)
     # Candidates and terrains are both samples: resampling both gives the upper 95% bound.
     rng = np.random.default_rng(0)
     n_c, n_t = rows.shape
-    boot = [_split(rows[rng.integers(0, n_c, n_c)][:, rng.integers(0, n_t, n_t)])[0]
+    boot = [split(rows[rng.integers(0, n_c, n_c)][:, rng.integers(0, n_t, n_t)])[0]
             for _ in range(2000)]
     upper = float(np.quantile(boot, 0.95))
     return {
@@ -81,15 +82,6 @@ def selection_snr(rows: np.ndarray, sigma: float, per_candidate=(1, 2, 4, 8, 16)
         "snr": {str(e): (true_var ** 0.5) / (resid_var ** 0.5 / np.sqrt(e)) for e in per_candidate},
         "snr_upper95": {str(e): (upper ** 0.5) / (resid_var ** 0.5 / np.sqrt(e)) for e in per_candidate},
     }
-
-
-def _split(rows: np.ndarray) -> tuple[float, float]:
-    """(variance of the candidates' true means, residual variance per episode) of rows[c, t]."""
-    n_c, n_t = rows.shape
-    cand = rows.mean(axis=1) - rows.mean()
-    resid = rows - rows.mean(axis=1, keepdims=True) - rows.mean(axis=0, keepdims=True) + rows.mean()
-    resid_var = float((resid ** 2).sum() / ((n_c - 1) * (n_t - 1)))
-    return max(float(cand.var(ddof=1)) - resid_var / n_t, 0.0), resid_var  # a row mean carries resid/T
 
 
 def main() -> None:

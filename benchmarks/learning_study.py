@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pickle
 import time
 from dataclasses import replace
@@ -44,6 +45,7 @@ from dualm.common.seeds import held_out_seeds, validation_seeds
 from dualm.coordinator.command import RUN_FLAGS
 from dualm.coordinator.evolution import Evolution
 from dualm.coordinator.generation import Generation
+from dualm.coordinator.selection import ranking_signal
 from dualm.worker.engine import EpisodeTask, RolloutEngine
 from dualm.worker.evaluate import pace
 
@@ -152,11 +154,18 @@ def main() -> None:
             f.write(json.dumps({"type": "gen", "generation": stats.generation, "episodes": episodes,
                                 "steps": steps, "wall": round(wall, 1), "mean": stats.mean,
                                 "best": stats.best, "sigma": stats.sigma,
+                                **ranking_fields(gen.training_returns()),
                                 "fell": round(float(np.mean([r.fell for r in results])), 3),
                                 "stalled": round(float(np.mean([r.stalled for r in results])), 3)})
                     + "\n")
         checkpoint(ckpt, out, evo, dict(wall=wall, episodes=episodes, steps=steps,
                                         next_eval=next_eval, scored=scored), means)
+
+
+def ranking_fields(returns: np.ndarray) -> dict:
+    """The generation's ranking signal (coordinator/selection.py), None where undefined."""
+    return {k: (round(v, 4) if math.isfinite(v) else None)
+            for k, v in ranking_signal(returns).fields().items()}
 
 
 def checkpoint(ckpt: Path, out: Path, evo: Evolution, run: dict, means: list[np.ndarray]) -> None:

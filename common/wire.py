@@ -603,6 +603,17 @@ class GenerationSummary:
     """Share of those episodes that fell."""
     held_out_distance: float = math.nan
     """Their mean distance walked (world units)."""
+    ranking_snr: float = math.nan
+    """Signal-to-noise of this generation's ranking on its own training returns
+    (``coordinator/selection.py``); NaN with one episode per candidate. Absent in summaries of
+    coordinators before it (decoded as NaN: the field is optional, not a schema change)."""
+    ranking_f: float = math.nan
+    """The same split's ratio of mean squares, 1 + ranking_snr^2 in expectation and 1 (on
+    average) without signal: unbiased where ranking_snr, which cannot go below 0, is not."""
+    candidate_std: float = math.nan
+    """Spread of the candidates' true mean training returns, the SNR's numerator."""
+    episode_noise: float = math.nan
+    """Residual std of one training episode's return (chaos and candidate-by-terrain)."""
     final: bool = False
     """The run stops after this generation."""
     stop_reason: str = ""
@@ -612,7 +623,8 @@ class GenerationSummary:
 
     _FLOATS = ("best", "mean", "median", "std", "worst", "sigma", "best_so_far", "seconds",
                "evaluations_per_s", "env_steps_per_s", "eta_s", "overhead_s", "time", "elapsed_s",
-               "held_out_mean", "held_out_ci95", "held_out_fell", "held_out_distance")
+               "held_out_mean", "held_out_ci95", "held_out_fell", "held_out_distance",
+               "ranking_snr", "ranking_f", "candidate_std", "episode_noise")
     _INTS = ("generation", "evaluations", "env_steps", "live_workers", "duplicates", "rejected",
              "reissued", "total_episodes", "held_out_episodes")
 

@@ -1,8 +1,9 @@
 """`dualm plot RUN_DIR`: the evolution curves of a run, from ``RUN_DIR/generations.jsonl``, as PNG.
 
 Top: best, mean and median of the candidates' mean (training) returns per generation (mean +- std
-shaded) and the best so far. Middle: CMA's step size sigma, and evaluations/s on a second axis.
-Bottom, when the run scores its CMA mean on held-out terrains (``held_out_every``): that held-out
+shaded) and the best so far. Middle: CMA's step size sigma, and evaluations/s on a second axis;
+below it, with two or more episodes per candidate, the signal-to-noise of each generation's
+ranking (``coordinator/selection.py``) and its value over 10 generations, against 1. Bottom, when the run scores its CMA mean on held-out terrains (``held_out_every``): that held-out
 return (+- 95% CI) against training episodes, with wall-clock minutes on the top axis.
 """
 
@@ -93,9 +94,10 @@ def main(cfg: PlotConfig) -> Path:
     g = [r["generation"] for r in rows]
     held = [r for r in rows if r.get("held_out_episodes")]
     mean, std = np.array(_col(rows, "mean")), np.array(_col(rows, "std"))
-    n_panels = 3 if held else 2
-    fig, axes = plt.subplots(n_panels, 1, figsize=(8, 3.2 * n_panels),
-                             gridspec_kw={"height_ratios": [3, 1.4, 3][:n_panels]})
+    snr = np.array(_col(rows, "ranking_snr"))
+    ratios = [3, 1.4] + ([1.4] if np.isfinite(snr).any() else []) + ([3] if held else [])
+    fig, axes = plt.subplots(len(ratios), 1, figsize=(8, 3.2 * len(ratios)),
+                             gridspec_kw={"height_ratios": ratios})
     ax, ax2 = axes[0], axes[1]
     ax.fill_between(g, mean - std, mean + std, alpha=0.2, label="mean ± std")
     ax.plot(g, _col(rows, "best"), label="best")
@@ -113,14 +115,44 @@ def main(cfg: PlotConfig) -> Path:
     ax3 = ax2.twinx()
     ax3.plot(g, _col(rows, "evaluations_per_s"), color="tab:gray", linewidth=0.8)
     ax3.set_ylabel("evaluations/s", color="tab:gray")
+    if np.isfinite(snr).any():
+        _ranking_panel(axes[2], g, snr, _col(rows, "ranking_f"))
     if held:
-        _held_out_panel(axes[2], held)
+        _held_out_panel(axes[-1], held)
     fig.tight_layout()
     out = cfg.out_path
     out.parent.mkdir(parents=True, exist_ok=True)
     save_plot(fig, out)
     plt.close(fig)
     return out
+
+
+def running_median(x, window: int = 10):
+    """The median of the finite values among the last ``window`` (NaN where there are none)."""
+    import numpy as np
+
+    out = np.full(len(x), np.nan)
+    for i in range(len(x)):
+        w = x[max(0, i - window + 1):i + 1]
+        w = w[np.isfinite(w)]
+        if w.size:
+            out[i] = np.median(w)
+    return out
+
+
+def _ranking_panel(ax, g: list[int], snr, f_ratio) -> None:
+    """Each generation's ranking SNR (noisy alone, and never below 0) and a running value over 10
+    generations from the median of its unbiased square (f_ratio - 1)."""
+    import numpy as np
+
+    ax.plot(g, snr, ".", color="tab:orange", markersize=2, alpha=0.5)
+    smooth = np.sqrt(np.clip(running_median(np.asarray(f_ratio) - 1.0), 0.0, None))
+    ax.plot(g, smooth, color="tab:orange", label="ranking SNR (over 10 generations)")
+    ax.axhline(1.0, color="k", linewidth=0.6, linestyle="--")
+    ax.set_ylabel("ranking SNR")
+    ax.set_ylim(0, max(1.5, float(np.nanquantile(snr, 0.95)) * 1.1))
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
 
 
 def held_out_curve(rows: list[dict]) -> tuple[list[float], list[float], list[float], list[float]]:

@@ -68,6 +68,7 @@ from dualm.coordinator.dispatch import DispatchConfig, Dispatcher, Outcome
 from dualm.coordinator.evolution import Evolution
 from dualm.coordinator.run import Closed, EvolutionRun
 from dualm.coordinator.run_lock import RunLock, refuse_if_served
+from dualm.coordinator.selection import ranking_signal
 
 log = logging.getLogger("dualm.coordinator")
 
@@ -503,7 +504,8 @@ class Coordinator:
             eta_s=self._eta() if self._stop_reason is None else 0.0, overhead_s=overhead,
             duplicates=st.duplicates + st.stale, rejected=sum(self._rejected_counts().values()),
             reissued=st.reissued, total_episodes=self.run.evaluations, elapsed_s=self._elapsed(),
-            **_held_out_fields(closed.held_out), final=self._stop_reason is not None,
+            **_held_out_fields(closed.held_out), **ranking_signal(gen.training_returns()).fields(),
+            final=self._stop_reason is not None,
             stop_reason=self._stop_reason or "", time=time.time(),
         )
 

@@ -44,6 +44,7 @@ def test_run_records_a_held_out_curve(tiny_run):
     assert all(r["held_out_episodes"] == 2 for r in rows)
     assert all(np.isfinite(r["held_out_mean"]) and 0 <= r["held_out_fell"] <= 1 for r in rows)
     assert [r["total_episodes"] for r in rows] == [4, 8, 12]  # held-out episodes are not training
+    assert all(r["ranking_snr"] is None for r in rows)  # one episode per candidate: no split
     assert json.loads((tiny_run / "mean_params.json").read_text())["generation"] == 3
     from dualm.coordinator.plot import held_out_curve
 

@@ -380,6 +380,9 @@ def test_results_go_out_together_while_the_queue_is_long(tiny_bundle_path, tmp_p
     assert out.generation == 2 and st.completed == 64 == sum(batches)
     assert st.duplicates == 0 and st.reissued == 0
     assert len(batches) < 64 * 0.75, batches  # one message per episode without the hold
+    # Two episodes per candidate: each generation's line carries its ranking signal-to-noise.
+    rows = history(tmp_path / "hold")
+    assert all(r["ranking_snr"] >= 0 and r["episode_noise"] > 0 for r in rows), rows
 
 
 def test_kill_9_of_a_worker_mid_generation_loses_nothing(
