@@ -33,7 +33,7 @@ from dualm.common.bundle import load_bundle
 from dualm.common.config import ConfigError
 from dualm.common.options import POLICY_FLAGS, add_flags, given
 from dualm.common.seeds import held_out_seeds
-from dualm.coordinator.selection import split
+from dualm.coordinator.selection import no_difference_test, ranking_signal, split
 from dualm.worker.evaluate import run_episodes
 
 
@@ -73,7 +73,11 @@ def selection_snr(rows: np.ndarray, sigma: float, per_candidate=(1, 2, 4, 8, 16)
     boot = [split(rows[rng.integers(0, n_c, n_c)][:, rng.integers(0, n_t, n_t)])[0]
             for _ in range(2000)]
     upper = float(np.quantile(boot, 0.95))
+    # The spread above is a variance that cannot go below 0, so it reads above 0 by chance: the
+    # permutation test says whether the candidates differ at all.
+    p, f_null95 = no_difference_test(rows)
     return {
+        "f_ratio": ranking_signal(rows).f_ratio, "f_null95": f_null95, "p_no_difference": p,
         "candidates": rows.shape[0], "sigma": sigma, "returns": rows.tolist(),
         "candidate_means": rows.mean(axis=1).tolist(),
         "candidate_means_range": [float(rows.mean(axis=1).min()), float(rows.mean(axis=1).max())],
@@ -82,6 +86,13 @@ def selection_snr(rows: np.ndarray, sigma: float, per_candidate=(1, 2, 4, 8, 16)
         "snr": {str(e): (true_var ** 0.5) / (resid_var ** 0.5 / np.sqrt(e)) for e in per_candidate},
         "snr_upper95": {str(e): (upper ** 0.5) / (resid_var ** 0.5 / np.sqrt(e)) for e in per_candidate},
     }
+
+
+def no_difference_line(sel: dict) -> str:
+    """The permutation test's verdict on a selection report."""
+    return (f"  do the candidates differ at all? ratio of mean squares {sel['f_ratio']:.3f} (1: no "
+            f"difference; 95% of shuffled tables below {sel['f_null95']:.3f}), "
+            f"p = {sel['p_no_difference']:.3f}")
 
 
 def main() -> None:
@@ -127,6 +138,7 @@ def main() -> None:
               f"residual per episode {sel['resid_std']:.2f}")
         print("  signal-to-noise of a ranking on E episodes (upper 95% bound): " + ", ".join(
             f"E={e}: {r:.2f} ({sel['snr_upper95'][e]:.2f})" for e, r in sel["snr"].items()))
+        print(no_difference_line(sel))
     if a.json:
         a.json.write_text(json.dumps(report, indent=1))
 

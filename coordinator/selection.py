@@ -78,3 +78,19 @@ def ranking_signal(returns: np.ndarray) -> RankingSignal:
                              f if true_var > 0 else math.nan)
     noise = math.sqrt(resid_var)
     return RankingSignal(math.sqrt(true_var), noise, math.sqrt(true_var) / (noise / math.sqrt(n_t)), f)
+
+
+def no_difference_test(returns: np.ndarray, permutations: int = 2000,
+                       seed: int = 0) -> tuple[float, float]:
+    """(p, 95th percentile of f_ratio) under the hypothesis that no candidate is truly better
+    than another: the candidates are then exchangeable on each terrain, so shuffling each
+    terrain's column gives tables as likely as the observed one. p is the share of shuffled
+    tables whose f_ratio reaches the observed one's. A diagnostic for a large table (e.g. 32
+    candidates x 32 terrains, ``benchmarks/chaos_floor.py``), not for a generation's 4 episodes."""
+    r = np.asarray(returns, np.float64)
+    r = r[np.isfinite(r).all(axis=1)]
+    observed = ranking_signal(r).f_ratio
+    rng = np.random.default_rng(seed)
+    null = np.array([ranking_signal(np.take_along_axis(r, rng.random(r.shape).argsort(axis=0), 0)).f_ratio
+                     for _ in range(permutations)])
+    return float(np.mean(null >= observed)), float(np.quantile(null, 0.95))

@@ -86,3 +86,11 @@ def test_the_plot_shows_the_ranking_signal_when_the_run_has_it(tmp_path, monkeyp
     assert axes == [4, 3]  # returns, sigma (+ its eval/s axis), ranking SNR; no SNR panel for e1
     smooth = plot.running_median(np.array([np.nan, 1.0, 3.0, np.nan, 2.0]), window=2)
     assert np.isnan(smooth[0]) and list(smooth[1:]) == [1.0, 2.0, 3.0, 2.0]
+
+
+def test_the_permutation_test_tells_no_difference_from_a_small_one():
+    from dualm.coordinator.selection import no_difference_test
+
+    p_none, null95 = no_difference_test(table(n_c=32, n_t=32, spread=0.0, seed=6), permutations=300)
+    p_some, _ = no_difference_test(table(n_c=32, n_t=32, spread=1.5, seed=6), permutations=300)
+    assert p_none > 0.05 and 1.0 < null95 < 2.0 and p_some < 0.01
