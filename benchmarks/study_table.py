@@ -7,7 +7,9 @@ the CMA mean (mean over the evaluation episodes, share that fell) after 1,500 an
 episodes and at the end, with the training wall-clock to each (one core each, two runs sharing
 the 2-core machine). A run directory of `dualm up` (or its `generations.jsonl`) counts too: its
 validation curve (the held-out episodes it scored every K generations) against the training
-episodes summed over its generations.
+episodes summed over its generations. With ``--plot``, runs that recorded each generation's
+ranking signal (``coordinator/selection.py``) get a third panel: its signal-to-noise over 10
+generations, against training episodes.
 """
 
 from __future__ import annotations
@@ -66,6 +68,13 @@ def evals_of(path: Path) -> list[dict]:
     return [x for x in lines if x.get("type") == "eval"]
 
 
+def ranking_of(path: Path) -> tuple[list[float], list[float]]:
+    """(training episodes, ranking_f) of every generation that recorded its ranking signal."""
+    pairs = [(x.get("total_episodes", x.get("episodes")), x["ranking_f"]) for x in _lines(path)
+             if x.get("type", "gen") == "gen" and x.get("ranking_f") is not None]
+    return [float(e) for e, _ in pairs], [float(f) for _, f in pairs]
+
+
 def label_of(path: Path) -> str:
     config = next((x for x in _lines(path) if x.get("type") == "config"), {})
     return config.get("label") or (path.name if path.is_dir() else path.stem)
@@ -83,8 +92,14 @@ def plot(paths: list[Path], out: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import numpy as np
 
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(12, 4.5))
+    from dualm.coordinator.plot import running_mean
+
+    signals = {p: ranking_of(p) for p in paths}
+    with_signal = any(f for _, f in signals.values())
+    fig, axes = plt.subplots(1, 3 if with_signal else 2, figsize=(18 if with_signal else 12, 4.5))
+    ax, ax2 = axes[0], axes[1]
     for p in paths:
         ev = evals_of(p)
         eps = [e["episodes"] for e in ev]
@@ -95,7 +110,15 @@ def plot(paths: list[Path], out: Path) -> None:
     ax.set_ylabel("held-out return of the CMA mean")
     ax2.set_xlabel("training episodes")
     ax2.set_ylabel("held-out distance walked (world units)")
-    for a in (ax, ax2):
+    if with_signal:  # the ranking's signal-to-noise over 10 generations (coordinator/selection.py)
+        for p, (eps, f) in signals.items():
+            if f:
+                axes[2].plot(eps, np.sqrt(np.clip(running_mean(np.array(f) - 1.0), 0, None)),
+                             label=label_of(p))
+        axes[2].axhline(1.0, color="k", linewidth=0.6, linestyle="--")
+        axes[2].set_xlabel("training episodes")
+        axes[2].set_ylabel("ranking SNR on the run's own episodes (10 generations)")
+    for a in axes:
         a.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.suptitle("learning study: the CMA mean on held-out terrains (full episodes; 32 per point "

@@ -127,8 +127,10 @@ def main(cfg: PlotConfig) -> Path:
     return out
 
 
-def running_median(x, window: int = 10):
-    """The median of the finite values among the last ``window`` (NaN where there are none)."""
+def running_mean(x, window: int = 10):
+    """The mean of the finite values among the last ``window`` (NaN where there are none): of
+    ``ranking_f - 1`` an unbiased estimate of the squared SNR, which a median is not (the ratio's
+    distribution is skewed)."""
     import numpy as np
 
     out = np.full(len(x), np.nan)
@@ -136,17 +138,17 @@ def running_median(x, window: int = 10):
         w = x[max(0, i - window + 1):i + 1]
         w = w[np.isfinite(w)]
         if w.size:
-            out[i] = np.median(w)
+            out[i] = w.mean()
     return out
 
 
 def _ranking_panel(ax, g: list[int], snr, f_ratio) -> None:
     """Each generation's ranking SNR (noisy alone, and never below 0) and a running value over 10
-    generations from the median of its unbiased square (f_ratio - 1)."""
+    generations from the mean of its unbiased square (f_ratio - 1)."""
     import numpy as np
 
     ax.plot(g, snr, ".", color="tab:orange", markersize=2, alpha=0.5)
-    smooth = np.sqrt(np.clip(running_median(np.asarray(f_ratio) - 1.0), 0.0, None))
+    smooth = np.sqrt(np.clip(running_mean(np.asarray(f_ratio) - 1.0), 0.0, None))
     ax.plot(g, smooth, color="tab:orange", label="ranking SNR (over 10 generations)")
     ax.axhline(1.0, color="k", linewidth=0.6, linestyle="--")
     ax.set_ylabel("ranking SNR")

@@ -84,8 +84,8 @@ def test_the_plot_shows_the_ranking_signal_when_the_run_has_it(tmp_path, monkeyp
     plot.main(plot.PlotConfig(run_dir=run_dir("e2", True)))
     plot.main(plot.PlotConfig(run_dir=run_dir("e1", False)))  # one episode per candidate
     assert axes == [4, 3]  # returns, sigma (+ its eval/s axis), ranking SNR; no SNR panel for e1
-    smooth = plot.running_median(np.array([np.nan, 1.0, 3.0, np.nan, 2.0]), window=2)
-    assert np.isnan(smooth[0]) and list(smooth[1:]) == [1.0, 2.0, 3.0, 2.0]
+    smooth = plot.running_mean(np.array([np.nan, 1.0, 3.0, np.nan, 2.0]), window=2)
+    assert np.isnan(smooth[0]) and list(smooth[1:]) == [1.0, 2.0, 3.0, 2.0]  # means of <= 2
 
 
 def test_the_permutation_test_tells_no_difference_from_a_small_one():
