@@ -779,3 +779,39 @@ def test_a_damaged_newest_checkpoint_falls_back_and_the_resume_is_identical(
     assert out.generation == EVO.generations
     assert np.array_equal(out.mean, reference_means[-1])
     assert [r["generation"] for r in history(tmp_path / "fb")] == list(range(EVO.generations))
+
+
+def test_a_waiting_worker_asks_which_coordinators_are_up_when_the_events_mislead_it(monkeypatch):
+    """After a transport outage the old session's delete of a coordinator's token can arrive
+    after the new session's put (seen under load in the suspend fault test): a worker that
+    trusted the events alone waited for ever for a coordinator that was up. With no event for
+    LIVELINESS_POLL_S it asks Zenoh instead."""
+    from dualm.common.events import CoordinatorLiveliness
+    from dualm.worker import service as worker_service
+
+    monkeypatch.setattr(worker_service, "LIVELINESS_POLL_S", 0.2)
+    endpoint = loopback_endpoint(free_port())
+    coordinator = open_session(ZenohConfig(mode="peer", listen=(endpoint,)))
+    token = coordinator.liveliness().declare_token("dualm/up-r/coordinator")
+    session = open_session(ZenohConfig(mode="client", connect=(endpoint,)))
+    try:
+        worker = worker_service.Worker(WorkerConfig(run="up-r"), session)
+        deadline = time.monotonic() + 20
+        while "up-r" not in worker.coordinators and time.monotonic() < deadline:
+            worker._next_event()  # the subscriber's history: the token is there
+        assert worker.coordinators == {"up-r"}
+        worker.inbox.put(CoordinatorLiveliness("up-r", False))  # the late, stale delete
+        worker._next_event()
+        assert worker.coordinators == set()
+        worker._next_event()  # nothing more comes: it asks
+        assert worker.coordinators == {"up-r"}
+        token.undeclare()  # and a coordinator that is really gone stays gone
+        time.sleep(0.5)
+        while not worker.inbox.empty():
+            worker._next_event()
+        worker._next_event()
+        assert worker.coordinators == set()
+        worker._coord_sub.undeclare()
+    finally:
+        session.close()
+        coordinator.close()

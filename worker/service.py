@@ -120,6 +120,10 @@ class WorkerConfig:
         return self.prefetch if self.prefetch is not None else max(1, self.slots // 2)
 
 
+LIVELINESS_POLL_S = 5.0
+"""How long a waiting worker trusts the coordinators' liveliness events before asking Zenoh."""
+
+
 def default_worker_id() -> str:
     host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:48] or "host"
     return f"{host}-{os.getpid()}-{secrets.token_hex(3)}"
@@ -147,9 +151,9 @@ class Worker:
         self.stopping = False
         self.completed = 0
         self.runs_joined = 0
-        pattern = Keys(cfg.run).coordinator if cfg.run else ALL_COORDINATORS
+        self._coord_pattern = Keys(cfg.run).coordinator if cfg.run else ALL_COORDINATORS
         self._coord_sub = session.liveliness().declare_subscriber(
-            pattern, self._on_coordinator, history=True)
+            self._coord_pattern, self._on_coordinator, history=True)
 
     # -- Zenoh callbacks ------------------------------------------------------------------------
     def _on_coordinator(self, sample: zenoh.Sample) -> None:
@@ -198,7 +202,7 @@ class Worker:
                 log.info("worker %s: waiting for a coordinator%s", self.worker_id,
                          f" of run {self.cfg.run}" if self.cfg.run else "")
                 announced = True
-            self._event(self.inbox.get())
+            self._next_event()
         return None
 
     def _join_and_work(self, run: str) -> bool:
@@ -229,13 +233,36 @@ class Worker:
 
     def _wait_gone(self, run: str) -> None:
         while not self.stopping and run in self.coordinators:
-            self._event(self.inbox.get())
+            self._next_event()
 
     def _wait_coordinator_change(self, run: str) -> None:
         """After a failed join: wait until that coordinator restarts or another one appears."""
         self.coordinators.discard(run)
         while not self.stopping and not self.coordinators:
-            self._event(self.inbox.get())
+            self._next_event()
+
+    def _next_event(self) -> None:
+        """Book-keep the next event; with none for ``LIVELINESS_POLL_S``, ask Zenoh which
+        coordinators are up instead. The events alone can leave a worker waiting for a coordinator
+        that is up: after a transport outage (a suspended worker), the old session's delete of
+        the coordinator's token was seen to arrive seconds after the new session's put
+        (``tests/faults/test_kills.py``, under load)."""
+        try:
+            self._event(self.inbox.get(timeout=LIVELINESS_POLL_S))
+        except queue.Empty:
+            self.coordinators = self._coordinators_up()
+
+    def _coordinators_up(self) -> set[str]:
+        """The runs whose coordinator token is alive now (a liveliness query)."""
+        up = set()
+        for reply in self.session.liveliness().get(self._coord_pattern, timeout=2.0):
+            if reply.ok is None:
+                continue
+            try:
+                up.add(run_of_key(str(reply.ok.key_expr)))
+            except ValueError as exc:
+                self.rejects.note("malformed", str(exc))
+        return up
 
     # -- joining --------------------------------------------------------------------------------
     def _fetch_info(self, keys: Keys) -> RunInfo:

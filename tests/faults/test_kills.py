@@ -179,4 +179,6 @@ def test_a_worker_suspended_past_the_transport_lease_rejoins_and_the_run_ends_id
     assert np.array_equal(out.mean, kill_reference[-1])
     log = worker.log_path.read_text()
     assert "left run suspend (coordinator gone)" in log, log[-2000:]
-    assert log.count("joined run suspend") == 2, log[-2000:]
+    # twice at least: a late delete of the coordinator's old token can make it leave once more
+    # and rejoin when it asks who is up (worker/service.py LIVELINESS_POLL_S)
+    assert log.count("joined run suspend") >= 2, log[-2000:]
