@@ -484,9 +484,10 @@ class Coordinator:
         if self._stop_reason is None:
             self._begin_generation()  # resets self._busy for the new generation
         self._writer.submit(self._write_generation, summary, closed)
-        log.info("gen %d: best %.2f mean %.2f sigma %.4f | %.1f eval/s, %d workers%s",
+        log.info("gen %d: best %.2f mean %.2f sigma %.4f | %.1f eval/s, %d workers%s%s",
                  gen.index, stats.best, stats.mean, stats.sigma, summary.evaluations_per_s,
-                 len(self.live_workers), f" | held-out {held.mean:.2f}" if held else "")
+                 len(self.live_workers), f" | held-out {held.mean:.2f}" if held else "",
+                 f" | rank-snr {summary.ranking_snr:.2f}" if math.isfinite(summary.ranking_snr) else "")
         self._busy += time.perf_counter() - t1
 
     def _summary(self, closed: Closed, seconds: float, overhead: float) -> GenerationSummary:
