@@ -3,16 +3,18 @@
 Every candidate of a generation plays the same E training terrains (common random numbers), so
 its returns form a table ``returns[c, t]``. A two-way split of it,
 return[c, t] = mu + cand[c] + terr[t] + resid[c, t], separates what selection is after, the
-spread of the candidates' true means (std of cand, corrected for the share of the residual that
-a row mean over E episodes still carries), from what hides it: the residual per episode, which is
-the simulation's chaos plus the candidate-by-terrain interaction (both are noise for a ranking on
-E terrains). Their ratio over sqrt(E) is the signal-to-noise of the generation's ranking. Near 0
-the CMA mean moves at random (the learning study's round 29 found 0.07-0.35 at its plateau, on 4
-episodes); the remedy is more episodes per candidate (the SNR grows with sqrt(E)), not another
-step size. One generation's estimate is itself noisy, and since a spread cannot be negative it
-reads above 0 even where there is no signal (with 32 candidates, up to about 0.5 by chance): read
-it over many generations. ``f_ratio``, the candidates' mean square over the residual's (1 where
-there is no signal), averages without that bias; ``dualm plot`` smooths it.
+spread of the candidates' true means, from what hides it: the residual per episode, which is the
+simulation's chaos plus the candidate-by-terrain interaction (both are noise for a ranking on E
+terrains). The ratio of the two mean squares, E var(row means) / var(resid), is 1 + SNR^2 in
+expectation (after a small correction for its degrees of freedom, below), where SNR, the spread
+over the residual / sqrt(E), is the signal-to-noise of the generation's ranking. Near 0 the CMA
+mean moves at random and more generations will not help; the SNR grows with sqrt(E).
+
+One generation's estimate is itself noisy, and the SNR, a square root of a spread that cannot go
+below 0, reads above 0 even where there is no signal (with 32 candidates x 4 episodes, 0.23 on
+average and up to 0.75 in 5% of the generations): read it over many generations. ``f_ratio``
+averages to exactly 1 there (for normal residuals) and to 1 + SNR^2 elsewhere, so the mean of
+``f_ratio - 1`` over generations is an unbiased square of the SNR; ``dualm plot`` smooths that.
 """
 
 from __future__ import annotations
@@ -29,15 +31,17 @@ class RankingSignal:
     per candidate or fewer than 2 candidates with finite returns)."""
 
     candidate_std: float
-    """Spread (std) of the candidates' true mean returns."""
+    """Spread (std) of the candidates' true mean returns: snr x episode_noise / sqrt(E)."""
     episode_noise: float
     """Residual std of one episode's return: chaos plus the candidate-by-terrain interaction."""
     snr: float
-    """candidate_std / (episode_noise / sqrt(E)): the signal-to-noise of a ranking on E
-    episodes, sqrt(max(f_ratio - 1, 0))."""
+    """The signal-to-noise of a ranking on E episodes, candidate_std / (episode_noise /
+    sqrt(E)): sqrt(max(f_ratio - 1, 0))."""
     f_ratio: float
-    """E var(candidates' mean returns) / residual variance: 1 + snr^2 in expectation, and 1 (on
-    average) where the candidates do not differ; unlike snr it can fall below 1."""
+    """E var(candidates' mean returns) / residual variance, times (d - 2) / d with d = (C - 1)
+    (E - 1) the residual's degrees of freedom (the expectation of 1 / a variance estimate is d /
+    (d - 2) times 1 / the variance): 1 + snr^2 in expectation, and 1 where the candidates do not
+    differ; unlike snr it falls below 1 as often as chance makes it."""
 
     def fields(self) -> dict[str, float]:
         """The generation summary's names for these (``GenerationSummary.ranking_snr``, ...)."""
@@ -63,21 +67,26 @@ def split(returns: np.ndarray) -> tuple[float, float]:
 def ranking_signal(returns: np.ndarray) -> RankingSignal:
     """The signal-to-noise of ranking the candidates by their mean over the generation's own
     ``returns[c, t]`` (candidates x shared episodes). Candidates with a non-finite return are left
-    out (CMA-ES ranks them last whatever the others score)."""
+    out (CMA-ES ranks them last whatever the others score). Undefined below 2 episodes, or where
+    the residual has 2 degrees of freedom or fewer (e.g. 3 candidates x 2 episodes)."""
     r = np.asarray(returns, np.float64)
     if r.ndim != 2:
         raise ValueError(f"returns must be (candidates, episodes), got shape {r.shape}")
     r = r[np.isfinite(r).all(axis=1)]
-    if r.shape[0] < 2 or r.shape[1] < 2:
+    n_c, n_t = r.shape
+    d = (n_c - 1) * (n_t - 1)
+    if n_c < 2 or n_t < 2 or d <= 2:
         return UNDEFINED
-    true_var, resid_var = split(r)
-    n_t = r.shape[1]
-    f = n_t * float(r.mean(axis=1).var(ddof=1)) / resid_var if resid_var > 0 else math.inf
+    _, resid_var = split(r)
+    between = n_t * float(r.mean(axis=1).var(ddof=1))
     if resid_var == 0.0:  # every episode told the same story: the ranking is exact (or all tie)
-        return RankingSignal(math.sqrt(true_var), 0.0, math.inf if true_var > 0 else math.nan,
-                             f if true_var > 0 else math.nan)
+        spread = math.sqrt(between / n_t)
+        return RankingSignal(spread, 0.0, math.inf if spread > 0 else math.nan,
+                             math.inf if spread > 0 else math.nan)
+    f = between / resid_var * (d - 2) / d
+    snr = math.sqrt(max(f - 1.0, 0.0))
     noise = math.sqrt(resid_var)
-    return RankingSignal(math.sqrt(true_var), noise, math.sqrt(true_var) / (noise / math.sqrt(n_t)), f)
+    return RankingSignal(snr * noise / math.sqrt(n_t), noise, snr, f)
 
 
 def no_difference_test(returns: np.ndarray, permutations: int = 2000,

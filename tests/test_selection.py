@@ -36,14 +36,15 @@ def test_pure_noise_has_no_signal_on_average():
     sig = ranking_signal(table(spread=0.0, seed=2))
     assert sig.snr < 0.25 and sig.episode_noise == pytest.approx(4.0, abs=0.1)
     # One generation of 32 x 4 reads above 0 by chance; the ratio of mean squares averages to 1.
-    gens = [ranking_signal(table(n_c=32, n_t=4, spread=0.0, seed=s)) for s in range(300)]
-    assert np.mean([g.snr for g in gens]) > 0.15
-    assert np.mean([g.f_ratio for g in gens]) == pytest.approx(1.0, abs=0.05)
+    for n_t in (2, 4):  # the raw ratio of mean squares would average 31/29 = 1.07 at 32 x 2
+        gens = [ranking_signal(table(n_c=32, n_t=n_t, spread=0.0, seed=s)) for s in range(600)]
+        assert np.mean([g.snr for g in gens]) > 0.15
+        assert np.mean([g.f_ratio for g in gens]) == pytest.approx(1.0, abs=0.035)
     assert all(g.snr ** 2 == pytest.approx(max(g.f_ratio - 1, 0.0)) for g in gens)
 
 
 def test_undefined_where_a_split_is_impossible():
-    for r in (table(n_t=1), table(n_c=1), np.full((3, 4), np.nan)):
+    for r in (table(n_t=1), table(n_c=1), np.full((3, 4), np.nan), table(n_c=3, n_t=2)):
         sig = ranking_signal(r)
         assert all(math.isnan(v) for v in sig.fields().values())
     with pytest.raises(ValueError, match="candidates, episodes"):
