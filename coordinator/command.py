@@ -26,6 +26,7 @@ from dualm.common.run_dir import RunDir
 from dualm.common.wire import check_run_name
 from dualm.common.zenoh_config import add_zenoh_arguments, for_endpoints
 from dualm.coordinator.dispatch import DispatchConfig
+from dualm.coordinator.selection import late_signal
 from dualm.coordinator.service import CoordinatorConfig, main
 
 EVOLUTION_FIELDS = ("popsize", "sigma0", "episodes", "generations", "seed", "cma",
@@ -159,4 +160,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"run {cfg.run}: {out.generation} generations, stopped by {out.stop_reason}; "
           f"best mean return {out.best_return:.3f}; {out.evaluations} episodes; "
           f"checkpoints in {out.run_dir / 'checkpoints'}")
+    signal = late_signal([s.ranking_f for s in out.summaries])
+    if signal:
+        print(signal)
     return 0

@@ -103,3 +103,20 @@ def no_difference_test(returns: np.ndarray, permutations: int = 2000,
     null = np.array([ranking_signal(np.take_along_axis(r, rng.random(r.shape).argsort(axis=0), 0)).f_ratio
                      for _ in range(permutations)])
     return float(np.mean(null >= observed)), float(np.quantile(null, 0.95))
+
+
+def late_signal(f_ratios: list[float], last: int = 20) -> str | None:
+    """A line on how much the ranking could tell over the run's last ``last`` generations (from
+    their ``ranking_f``), or None where no generation had one. The mean of f - 1 is an unbiased
+    square of the SNR; where its 95% interval holds 0, nothing detectable was left to select on."""
+    f = np.array([x for x in f_ratios[-last:] if x is not None and math.isfinite(x)], np.float64)
+    if f.size < 2:
+        return None
+    mean, se = float(f.mean() - 1.0), float(f.std(ddof=1) / math.sqrt(f.size))
+    snr, upper = math.sqrt(max(mean, 0.0)), math.sqrt(max(mean + 1.96 * se, 0.0))
+    line = (f"ranking signal-to-noise over the last {f.size} generations: {snr:.2f} "
+            f"(95% upper bound {upper:.2f})")
+    if mean - 1.96 * se <= 0.0:
+        line += ("; no signal detectable: the ranking told the candidates apart no better than "
+                 "chance, so more generations would move the mean mostly at random")
+    return line

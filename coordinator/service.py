@@ -164,6 +164,9 @@ class RunOutcome:
     evaluations: int
     duplicates: int
     rejected: dict[str, int]
+    summaries: list[GenerationSummary] = field(default_factory=list)
+    """This process's generation summaries, in order (a resumed run's earlier ones are in its
+    generations.jsonl)."""
 
 
 class _Parked:
@@ -308,7 +311,7 @@ class Coordinator:
             stop_reason=self._stop_reason or "stopped", best_return=self.evo.best_return,
             mean=self.evo.mean, evaluations=self.run.evaluations,
             duplicates=self.dispatcher.stats.duplicates + self.dispatcher.stats.stale,
-            rejected=self._rejected_counts(),
+            rejected=self._rejected_counts(), summaries=list(self.summaries),
         )
 
     def _step(self) -> None:

@@ -95,3 +95,14 @@ def test_the_permutation_test_tells_no_difference_from_a_small_one():
     p_none, null95 = no_difference_test(table(n_c=32, n_t=32, spread=0.0, seed=6), permutations=300)
     p_some, _ = no_difference_test(table(n_c=32, n_t=32, spread=1.5, seed=6), permutations=300)
     assert p_none > 0.05 and 1.0 < null95 < 2.0 and p_some < 0.01
+
+
+def test_the_run_ends_with_a_word_on_its_late_signal():
+    from dualm.coordinator.selection import late_signal
+
+    noise = [ranking_signal(table(n_c=32, n_t=4, spread=0.0, seed=s)).f_ratio for s in range(40)]
+    signal = [ranking_signal(table(n_c=32, n_t=4, spread=3.0, seed=s)).f_ratio for s in range(40)]
+    flat, climbing = late_signal(noise), late_signal(signal)
+    assert flat is not None and "last 20 generations" in flat and "at random" in flat
+    assert climbing is not None and "at random" not in climbing
+    assert late_signal([None, math.nan, 1.2]) is None  # one episode per candidate: nothing to say
