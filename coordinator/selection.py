@@ -108,7 +108,8 @@ def no_difference_test(returns: np.ndarray, permutations: int = 2000,
 def late_signal(f_ratios: list[float], last: int = 20) -> str | None:
     """A line on how much the ranking could tell over the run's last ``last`` generations (from
     their ``ranking_f``), or None where no generation had one. The mean of f - 1 is an unbiased
-    square of the SNR; where its 95% interval holds 0, nothing detectable was left to select on."""
+    square of the SNR; where its 95% upper bound is below 0.5 (over 10 generations or more),
+    the line says that little was left to select on."""
     f = np.array([x for x in f_ratios[-last:] if x is not None and math.isfinite(x)], np.float64)
     if f.size < 2:
         return None
@@ -116,7 +117,7 @@ def late_signal(f_ratios: list[float], last: int = 20) -> str | None:
     snr, upper = math.sqrt(max(mean, 0.0)), math.sqrt(max(mean + 1.96 * se, 0.0))
     line = (f"ranking signal-to-noise over the last {f.size} generations: {snr:.2f} "
             f"(95% upper bound {upper:.2f})")
-    if mean - 1.96 * se <= 0.0:
-        line += ("; no signal detectable: the ranking told the candidates apart no better than "
-                 "chance, so more generations would move the mean mostly at random")
+    if f.size >= 10 and upper < 0.5:
+        line += ("; little to select on: the ranking told the candidates apart hardly better "
+                 "than chance, so more generations would move the mean mostly at random")
     return line

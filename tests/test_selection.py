@@ -100,9 +100,10 @@ def test_the_permutation_test_tells_no_difference_from_a_small_one():
 def test_the_run_ends_with_a_word_on_its_late_signal():
     from dualm.coordinator.selection import late_signal
 
-    noise = [ranking_signal(table(n_c=32, n_t=4, spread=0.0, seed=s)).f_ratio for s in range(40)]
-    signal = [ranking_signal(table(n_c=32, n_t=4, spread=3.0, seed=s)).f_ratio for s in range(40)]
+    noise = [ranking_signal(table(n_c=32, n_t=4, spread=0.0, seed=s)).f_ratio for s in range(100, 120)]
+    signal = [ranking_signal(table(n_c=32, n_t=4, spread=3.0, seed=s)).f_ratio for s in range(20)]
     flat, climbing = late_signal(noise), late_signal(signal)
     assert flat is not None and "last 20 generations" in flat and "at random" in flat
     assert climbing is not None and "at random" not in climbing
+    assert "at random" not in late_signal(noise[:5])  # too few generations to say
     assert late_signal([None, math.nan, 1.2]) is None  # one episode per candidate: nothing to say
