@@ -100,12 +100,13 @@ def plot(paths: list[Path], out: Path) -> None:
     with_signal = any(f for _, f in signals.values())
     fig, axes = plt.subplots(1, 3 if with_signal else 2, figsize=(18 if with_signal else 12, 4.5))
     ax, ax2 = axes[0], axes[1]
+    colour = {p: f"C{i % 10}" for i, p in enumerate(paths)}  # one colour per run in every panel
     for p in paths:
         ev = evals_of(p)
         eps = [e["episodes"] for e in ev]
         name = label_of(p)
-        ax.plot(eps, [e["held_mean"] for e in ev], "o-", markersize=3, label=name)
-        ax2.plot(eps, [e["dist"] for e in ev], "o-", markersize=3, label=name)
+        ax.plot(eps, [e["held_mean"] for e in ev], "o-", markersize=3, label=name, color=colour[p])
+        ax2.plot(eps, [e["dist"] for e in ev], "o-", markersize=3, label=name, color=colour[p])
     ax.set_xlabel("training episodes")
     ax.set_ylabel("held-out return of the CMA mean")
     ax2.set_xlabel("training episodes")
@@ -114,7 +115,7 @@ def plot(paths: list[Path], out: Path) -> None:
         for p, (eps, f) in signals.items():
             if f:
                 axes[2].plot(eps, np.sqrt(np.clip(running_mean(np.array(f) - 1.0), 0, None)),
-                             label=label_of(p))
+                             label=label_of(p), color=colour[p])
         axes[2].axhline(1.0, color="k", linewidth=0.6, linestyle="--")
         axes[2].set_xlabel("training episodes")
         axes[2].set_ylabel("ranking SNR on the run's own episodes (10 generations)")
