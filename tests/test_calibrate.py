@@ -33,6 +33,10 @@ def test_the_measurement_runs_the_given_policy(bundle, monkeypatch):
     assert rate > 0
     assert built[0].n_params == 4 * built[0].shape.n_in + 4  # tanh(W x + b), 4 actions
     assert built[0].action_repeat == 2
+    # The choice's workload: a generation's tasks, every one run to its end, tail included.
+    steps, wall = calibrate.generation_run(bundle, slots=2, tasks=3, policy=linear)
+    assert steps > 0 and wall > 0 and built[1].n_params == built[0].n_params
+    assert built[1].live == 0 and built[1].free_slots == 2
 
 
 def test_choices_are_kept_per_policy(bundle, tmp_path, monkeypatch):
@@ -40,12 +44,12 @@ def test_choices_are_kept_per_policy(bundle, tmp_path, monkeypatch):
     each policy's choice is measured once and kept beside the others."""
     measured = []
 
-    def fake_rate(bundle, slots, seconds=0.0, seed=0, policy=None):
+    def fake_rate(bundle, slots, tasks=0, seed=0, policy=None):
         measured.append((slots, policy))
         k = policy.action_repeat if policy else 1
         return {8: 3.0, 16: 2.0, 32: 1.0}[slots] if k > 1 else float(slots)  # K=1: 32, K=2: 8
 
-    monkeypatch.setattr(calibrate, "steps_per_second", fake_rate)
+    monkeypatch.setattr(calibrate, "generation_rate", fake_rate)
     cache = tmp_path / "b.slots.json"
     k1, k2 = PolicyConfig(hidden=0), PolicyConfig(hidden=0, action_repeat=2)
     assert calibrate.cached_fastest_slots(bundle, cache, "cpu-x", k1)[0] == 32
@@ -58,11 +62,13 @@ def test_choices_are_kept_per_policy(bundle, tmp_path, monkeypatch):
     # Another CPU class measures afresh; so does an unreadable or old-layout cache.
     best, rates = calibrate.cached_fastest_slots(bundle, cache, "cpu-y", k2)
     assert (best, rates) == (8, {8: 3.0, 16: 2.0, 32: 1.0}) and len(measured) == 9
-    for stale in ("{not json", json.dumps({"numerics": "cpu-y", "slots": 16})):
+    measured_by_window = json.dumps({"numerics": "cpu-y", "choices": {  # before METHOD
+        calibrate.workload(k1): {"slots": 16, "rates": {}}}})
+    for stale in ("{not json", json.dumps({"numerics": "cpu-y", "slots": 16}), measured_by_window):
         cache.write_text(stale)
         assert calibrate.cached_fastest_slots(bundle, cache, "cpu-y", k1) == (32, {8: 8.0, 16: 16.0,
                                                                                   32: 32.0})
-    assert len(measured) == 15
+    assert len(measured) == 18
     # The preset's own policy (no run given) is a workload of its own.
     assert calibrate.cached_fastest_slots(bundle, cache, "cpu-y")[1] is not None
     assert len(json.loads(cache.read_text())["choices"]) == 2

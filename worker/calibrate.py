@@ -3,8 +3,8 @@
 More slots amortise the per-call cost of the networks over more episodes, but every slot adds an
 env and memory, and a generation's tail waits on fewer, longer batches. Where the optimum lies
 depends on the CPU and the image size, so `dualm up` (and the pipeline) measure it: each
-candidate slot count runs the closed loop on a generation-like workload for a short while, and the
-one with the most env-steps/s wins. Slot counts never change returns (the kernel blocks are fixed,
+candidate slot count runs a worker's share of a generation (32 random-candidate tasks) to the last
+task's end, tail included, and the one with the most env-steps/s wins. Slot counts never change returns (the kernel blocks are fixed,
 ``worker/engine.py``), so the choice is free to differ between machines.
 
 The workload is the run's own policy: with held actions (``policy.action_repeat``) the networks run
@@ -26,7 +26,12 @@ from dualm.common.config import PolicyConfig
 
 CANDIDATES = (8, 16, 32)
 SECONDS = 1.5
-"""Wall seconds each candidate runs (after one warm-up step per slot)."""
+"""Wall seconds each candidate of :func:`steps_per_second` runs (after one warm-up step per slot)."""
+GENERATION_TASKS = 32
+"""Tasks of the workload the choice is made on: a worker's share of a `make run` generation (32
+candidates x 2 episodes over 2 workers), run to the last one's end."""
+METHOD = f"generation-{GENERATION_TASKS}"
+"""How the cached choices were measured; a cache measured otherwise is measured again."""
 
 
 def steps_per_second(bundle, slots: int, seconds: float = SECONDS, seed: int = 0,
@@ -57,19 +62,48 @@ def steps_per_second(bundle, slots: int, seconds: float = SECONDS, seed: int = 0
     return steps / (time.perf_counter() - start)
 
 
-def fastest_slots(bundle_path: str, candidates=CANDIDATES, seconds: float = SECONDS,
+def generation_run(bundle, slots: int, tasks: int = GENERATION_TASKS, seed: int = 0,
+                   policy: PolicyConfig | None = None) -> tuple[int, float]:
+    """(env steps, wall seconds) of ``tasks`` random candidates of ``policy`` (sharing 2 seeds) run
+    on ``slots`` slots until the last one ends: a generation's tail included, which a rate with
+    every slot kept full leaves out (with 32 slots it ran 17-20% slower than with 16 here,
+    where the full-slot rates put them level; benchmarks/generation_slots.py)."""
+    from dualm.worker.engine import EpisodeTask, RolloutEngine
+
+    engine = RolloutEngine(bundle, policy, slots=slots)
+    rng = np.random.default_rng(seed)
+    queue = [EpisodeTask(i, (rng.normal(size=engine.n_params) * 0.3).astype(np.float32), seed=i % 2)
+             for i in range(tasks)]
+    steps, start = 0, time.perf_counter()
+    while queue or engine.live:
+        while queue and engine.free_slots:
+            engine.submit(queue.pop(0))
+        steps += engine.live
+        engine.step()
+    return steps, time.perf_counter() - start
+
+
+def generation_rate(bundle, slots: int, tasks: int = GENERATION_TASKS, seed: int = 0,
+                    policy: PolicyConfig | None = None) -> float:
+    """Env-steps/s of :func:`generation_run`: what the slot choice is made on."""
+    steps, wall = generation_run(bundle, slots, tasks, seed, policy)
+    return steps / wall
+
+
+def fastest_slots(bundle_path: str, candidates=CANDIDATES, tasks: int = GENERATION_TASKS,
                   policy: PolicyConfig | None = None) -> tuple[int, dict]:
     """(slot count with the most env-steps/s, {slots: steps/s}) for this bundle and policy on
     this CPU."""
     from dualm.common.bundle import load_bundle
 
-    return fastest_slots_of(load_bundle(bundle_path), candidates, seconds, policy)
+    return fastest_slots_of(load_bundle(bundle_path), candidates, tasks, policy)
 
 
-def fastest_slots_of(bundle, candidates=CANDIDATES, seconds: float = SECONDS,
+def fastest_slots_of(bundle, candidates=CANDIDATES, tasks: int = GENERATION_TASKS,
                      policy: PolicyConfig | None = None) -> tuple[int, dict]:
-    """:func:`fastest_slots` for a loaded bundle."""
-    rates = {s: steps_per_second(bundle, s, seconds, policy=policy) for s in candidates}
+    """:func:`fastest_slots` for a loaded bundle: each candidate runs the same generation-like
+    workload (:func:`generation_rate`)."""
+    rates = {s: generation_rate(bundle, s, tasks, policy=policy) for s in candidates}
     return max(rates, key=lambda s: rates[s]), rates
 
 
@@ -86,7 +120,7 @@ def cached_fastest_slots(bundle, cache: Path, numerics: str,
     key, choices = workload(policy), {}
     try:
         kept = json.loads(cache.read_text())
-        if kept["numerics"] == numerics:
+        if kept["numerics"] == numerics and kept.get("method") == METHOD:
             choices = {k: v for k, v in kept["choices"].items() if int(v["slots"]) in CANDIDATES}
         if key in choices:
             return int(choices[key]["slots"]), None
@@ -94,5 +128,6 @@ def cached_fastest_slots(bundle, cache: Path, numerics: str,
         choices = {}  # none yet, unreadable, or of an older layout: measure (again)
     best, rates = fastest_slots_of(bundle, policy=policy)
     choices[key] = {"slots": best, "rates": {str(s): round(r, 1) for s, r in rates.items()}}
-    write_atomic(cache, json.dumps({"numerics": numerics, "choices": choices}).encode())
+    write_atomic(cache, json.dumps({"numerics": numerics, "method": METHOD,
+                                    "choices": choices}).encode())
     return best, rates
