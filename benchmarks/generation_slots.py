@@ -3,8 +3,9 @@
     python benchmarks/generation_slots.py [--bundle results/fast/bundle.pt --tasks 32 --rounds 2]
 
 `worker/calibrate.py` picked a worker's slot count by env-steps/s over 1.5 s with every slot kept
-full (`steps_per_second`); it now runs this workload (`generation_run`). A real generation hands a worker a fixed number of tasks (32 at `make run`: 32 candidates x 2
-episodes over 2 workers) and ends when the last one does, so its tail runs on few live slots. This
+full (`steps_per_second`); it now runs this workload (`generation_run`). A real generation hands
+a worker a fixed number of tasks (32 at `make run`: 32 candidates x 2 episodes over 2 workers)
+and ends when the last one does, so its tail runs on few live slots. This
 runs that many random-candidate tasks to completion at 8, 16 and 32 slots (each round on another
 task set) and prints the generation's env-steps/s beside the calibration's steady-state figure.
 """

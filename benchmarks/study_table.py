@@ -92,9 +92,8 @@ def plot(paths: list[Path], out: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
-    from dualm.coordinator.plot import running_mean
+    from dualm.coordinator.plot import smoothed_snr
 
     signals = {p: ranking_of(p) for p in paths}
     with_signal = any(f for _, f in signals.values())
@@ -114,8 +113,7 @@ def plot(paths: list[Path], out: Path) -> None:
     if with_signal:  # the ranking's signal-to-noise over 10 generations (coordinator/selection.py)
         for p, (eps, f) in signals.items():
             if f:
-                axes[2].plot(eps, np.sqrt(np.clip(running_mean(np.array(f) - 1.0), 0, None)),
-                             label=label_of(p), color=colour[p])
+                axes[2].plot(eps, smoothed_snr(f), label=label_of(p), color=colour[p])
         axes[2].axhline(1.0, color="k", linewidth=0.6, linestyle="--")
         axes[2].set_xlabel("training episodes")
         axes[2].set_ylabel("ranking SNR on the run's own episodes (10 generations)")

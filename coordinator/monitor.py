@@ -4,8 +4,8 @@ Subscribes to ``dualm/<run>/stream`` (or every run's, ``dualm/*/stream``) and pr
 generation summary: returns (best/mean/median/std of the candidates' mean returns), sigma,
 evaluations/s and env-steps/s, live workers, best so far, ETA, the held-out score where the
 generation ran one, and the signal-to-noise of the generation's ranking (``rank-snr``,
-``coordinator/selection.py``: near 0, selection is a coin toss and more episodes per candidate
-help more than more generations). It also follows the
+``coordinator/selection.py``: near 0, selection is a coin toss and more generations move the
+mean at random). It also follows the
 coordinators' liveliness, so it says when a coordinator goes away. It exits after the final
 generation of the run it follows (``--follow`` keeps waiting for further runs).
 """

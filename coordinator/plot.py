@@ -3,7 +3,8 @@
 Top: best, mean and median of the candidates' mean (training) returns per generation (mean +- std
 shaded) and the best so far. Middle: CMA's step size sigma, and evaluations/s on a second axis;
 below it, with two or more episodes per candidate, the signal-to-noise of each generation's
-ranking (``coordinator/selection.py``) and its value over 10 generations, against 1. Bottom, when the run scores its CMA mean on held-out terrains (``held_out_every``): that held-out
+ranking (``coordinator/selection.py``) and its value over 10 generations, against 1. Bottom,
+when the run scores its CMA mean on held-out terrains (``held_out_every``): that held-out
 return (+- 95% CI) against training episodes, with wall-clock minutes on the top axis.
 """
 
@@ -142,14 +143,21 @@ def running_mean(x, window: int = 10):
     return out
 
 
+def smoothed_snr(f_ratio, window: int = 10):
+    """The ranking SNR over the last ``window`` generations: the root of the mean of its unbiased
+    square, ``ranking_f - 1`` (0 where that mean is negative)."""
+    import numpy as np
+
+    return np.sqrt(np.clip(running_mean(np.asarray(f_ratio, np.float64) - 1.0, window), 0.0, None))
+
+
 def _ranking_panel(ax, g: list[int], snr, f_ratio) -> None:
     """Each generation's ranking SNR (noisy alone, and never below 0) and a running value over 10
     generations from the mean of its unbiased square (f_ratio - 1)."""
     import numpy as np
 
     ax.plot(g, snr, ".", color="tab:orange", markersize=2, alpha=0.5)
-    smooth = np.sqrt(np.clip(running_mean(np.asarray(f_ratio) - 1.0), 0.0, None))
-    ax.plot(g, smooth, color="tab:orange", label="ranking SNR (over 10 generations)")
+    ax.plot(g, smoothed_snr(f_ratio), color="tab:orange", label="ranking SNR (over 10 generations)")
     ax.axhline(1.0, color="k", linewidth=0.6, linestyle="--")
     ax.set_ylabel("ranking SNR")
     ax.set_ylim(0, max(1.5, float(np.nanquantile(snr, 0.95)) * 1.1))

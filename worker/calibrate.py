@@ -4,8 +4,9 @@ More slots amortise the per-call cost of the networks over more episodes, but ev
 env and memory, and a generation's tail waits on fewer, longer batches. Where the optimum lies
 depends on the CPU and the image size, so `dualm up` (and the pipeline) measure it: each
 candidate slot count runs a worker's share of a generation (32 random-candidate tasks) to the last
-task's end, tail included, and the one with the most env-steps/s wins. Slot counts never change returns (the kernel blocks are fixed,
-``worker/engine.py``), so the choice is free to differ between machines.
+task's end, tail included, and the one with the most env-steps/s wins. Slot counts never change
+returns (the kernel blocks are fixed, ``worker/engine.py``), so the choice is free to differ
+between machines.
 
 The workload is the run's own policy: with held actions (``policy.action_repeat``) the networks run
 on every K-th step only, and a lidar or a hidden layer adds to each step, so the share of a step
@@ -34,21 +35,28 @@ METHOD = f"generation-{GENERATION_TASKS}"
 """How the cached choices were measured; a cache measured otherwise is measured again."""
 
 
+def _random_task(rng: np.random.Generator, n_params: int, task_id: int):
+    """A random candidate's episode, on one of 2 shared seeds (the measurements' workload)."""
+    from dualm.worker.engine import EpisodeTask
+
+    params = (rng.normal(size=n_params) * 0.3).astype(np.float32)
+    return EpisodeTask(task_id, params, seed=task_id % 2)
+
+
 def steps_per_second(bundle, slots: int, seconds: float = SECONDS, seed: int = 0,
                      policy: PolicyConfig | None = None) -> float:
     """Env-steps/s of the engine with ``slots`` slots on random candidates of ``policy`` (None:
     the bundle preset's) sharing 2 seeds."""
-    from dualm.worker.engine import EpisodeTask, RolloutEngine
+    from dualm.worker.engine import RolloutEngine
 
     engine = RolloutEngine(bundle, policy, slots=slots)
     rng = np.random.default_rng(seed)
-    n, next_id, steps = engine.n_params, 0, 0
+    next_id, steps = 0, 0
 
     def refill() -> None:
         nonlocal next_id
         while engine.free_slots:
-            params = (rng.normal(size=n) * 0.3).astype(np.float32)
-            engine.submit(EpisodeTask(next_id, params, seed=next_id % 2))
+            engine.submit(_random_task(rng, engine.n_params, next_id))
             next_id += 1
 
     refill()
@@ -68,12 +76,11 @@ def generation_run(bundle, slots: int, tasks: int = GENERATION_TASKS, seed: int 
     on ``slots`` slots until the last one ends: a generation's tail included, which a rate with
     every slot kept full leaves out (with 32 slots it ran 17-20% slower than with 16 here,
     where the full-slot rates put them level; benchmarks/generation_slots.py)."""
-    from dualm.worker.engine import EpisodeTask, RolloutEngine
+    from dualm.worker.engine import RolloutEngine
 
     engine = RolloutEngine(bundle, policy, slots=slots)
     rng = np.random.default_rng(seed)
-    queue = [EpisodeTask(i, (rng.normal(size=engine.n_params) * 0.3).astype(np.float32), seed=i % 2)
-             for i in range(tasks)]
+    queue = [_random_task(rng, engine.n_params, i) for i in range(tasks)]
     steps, start = 0, time.perf_counter()
     while queue or engine.live:
         while queue and engine.free_slots:

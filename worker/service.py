@@ -77,8 +77,8 @@ class WorkerConfig:
     """Episodes run in lockstep (the engine's batch)."""
     auto_slots: bool = False
     """Measure the fastest slot count for each run's bundle on this CPU instead (`--slots auto`,
-    ``worker/calibrate.py``; about 26 s at `fast`, once per bundle: the choice is kept in the cache beside
-    the bundle). Slot counts never change returns."""
+    ``worker/calibrate.py``; about 26 s at `fast`, once per bundle: the choice is kept in the
+    cache beside the bundle). Slot counts never change returns."""
     prefetch: int | None = None
     """Tasks kept buffered beyond the slots, so that slots that free are refilled without a
     round trip (default: half the slots, at least 1). The buffer is topped up once it has run
