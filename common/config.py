@@ -355,6 +355,14 @@ class EvolutionConfig:
     value makes the pace count in every episode: the evolved walkers move 1-2.3 units per 100
     steps, and the 84-unit course needs 4.2 to fit the limit (a deviation: a training-only
     reward; evaluation never uses it)."""
+    train_torque_cost: float = 0.0
+    """Added to the training return per unit of motor effort, sum over steps and joints of
+    min(|a|, 1) (the share of the motors' torque limit each action asks for), e.g. -0.0016, a
+    quarter of gymnasium's own torque cost in this env's units (0.00035 * 80 per unit in its
+    shaping points, 4.33 of which make a world unit). 0 is the paper's rule, which makes full
+    torque free: the evolved linear walkers saturate their tanh on 19 steps in 20, a
+    bang-bang gait whose outcome flips with the sign of a weighted sum (a deviation: a
+    training-only reward; evaluation never uses it)."""
     block_sigma: str = ""
     """Initial step-size multipliers per policy block, e.g. ``"W2=10,b2=10"`` (blocks W1, b1, W2,
     b2, Ws, Wg, bg; a linear policy's W and b are W1 and b1; unnamed ones keep 1), on top of
@@ -396,6 +404,9 @@ class EvolutionConfig:
         if not (math.isfinite(self.stall_progress) and 0.0 < self.stall_progress <= STALL_PROGRESS_MAX):
             raise ConfigError(f"evolution.stall_progress must be in (0, {STALL_PROGRESS_MAX:g}] world units, "
                               f"got {self.stall_progress}")
+        if not math.isfinite(self.train_torque_cost):
+            raise ConfigError("evolution.train_torque_cost must be a finite number, "
+                              f"got {self.train_torque_cost}")
         if not math.isfinite(self.train_step_cost):
             raise ConfigError(f"evolution.train_step_cost must be a finite number, got {self.train_step_cost}")
         if self.stall_progress != STALL_PROGRESS_1CM and not self.early_stop_steps:

@@ -195,6 +195,14 @@ def _as_int(v: Any, key: str, lo: int = 0, hi: int = MAX_INDEX) -> int:
     return v
 
 
+def _effort(v: Any) -> float:
+    """A result's motor effort: a finite number in [0, 4 per step of the longest episode]."""
+    effort = _float({"effort": v}, "effort")
+    if not 0.0 <= effort <= 4.0 * MAX_STEPS:
+        raise WireError("range", f"effort={effort} outside [0, {4 * MAX_STEPS}]")
+    return effort
+
+
 def _opt_int(d: dict, key: str, lo: int = 0, hi: int = MAX_INDEX) -> int | None:
     return None if d.get(key) is None else _int(d, key, lo, hi)
 
@@ -502,6 +510,9 @@ class Result:
     stalled: bool = False
     """The early-stop rule ended the episode (an optional 9th entry on the wire: results of
     older workers have it False)."""
+    effort: float = 0.0
+    """Motor effort, sum over steps and joints of min(|a|, 1) (an optional 10th entry: results of
+    older workers have 0, which prices nothing)."""
 
     @property
     def key(self) -> TaskKey:
@@ -528,7 +539,7 @@ class ResultBatch:
             "coordinator_id": self.coordinator_id,
             "results": [
                 [r.generation, r.candidate, r.episode, _ser_float(r.episode_return), r.steps,
-                 r.fell, _ser_float(r.distance), r.token, r.stalled]
+                 r.fell, _ser_float(r.distance), r.token, r.stalled, float(r.effort)]
                 for r in self.results
             ],
         }
@@ -537,17 +548,19 @@ class ResultBatch:
     def from_dict(cls, d: dict) -> ResultBatch:
         results = []
         for item in _list(d, "results", MAX_RESULTS_PER_MESSAGE):
-            if not isinstance(item, list) or len(item) not in (8, 9):
+            if not isinstance(item, list) or len(item) not in (8, 9, 10):
                 raise WireError("malformed", "results entries must be [generation, candidate, "
-                                "episode, return, steps, fell, distance, token(, stalled)]")
+                                "episode, return, steps, fell, distance, token(, stalled(, "
+                                "effort))]")
             g, c, e = _key_tuple(item[:3], "results")
             ret = _opt_float({"episode_return": item[3]}, "episode_return")
             steps = _as_int(item[4], "steps", 0, MAX_STEPS)
             fell = _bool({"fell": item[5]}, "fell")
             distance = _float({"distance": item[6]}, "distance")
             token = _as_int(item[7], "token", 1, MAX_TOKEN)
-            stalled = len(item) == 9 and _bool({"stalled": item[8]}, "stalled")
-            results.append(Result(g, c, e, ret, steps, fell, distance, token, stalled))
+            stalled = len(item) >= 9 and _bool({"stalled": item[8]}, "stalled")
+            effort = _effort(item[9]) if len(item) == 10 else 0.0
+            results.append(Result(g, c, e, ret, steps, fell, distance, token, stalled, effort))
         return cls(run=_run(d), worker_id=_id(d, "worker_id"), results=tuple(results),
                    coordinator_id=_id(d, "coordinator_id"))
 

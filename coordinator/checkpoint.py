@@ -77,6 +77,7 @@ class RunIdentity:
     train_fall_penalty: float = -10.0
     train_stall_penalty: float = 0.0
     train_step_cost: float = 0.0
+    train_torque_cost: float = 0.0
     held_out_every: int = 0
     held_out_episodes: int = 16
     mirrored: bool = False
@@ -122,8 +123,8 @@ class Checkpoint:
     evaluations: int
     """Episodes accepted over all generations up to this checkpoint."""
     partial: Partial = field(default_factory=dict)
-    """(return, steps, fell, distance, stalled) of tasks of generation ``generation`` already
-    received (:func:`current_partial` reads older checkpoints' form)."""
+    """(return, steps, fell, distance, stalled, effort) of tasks of generation ``generation``
+    already received (:func:`current_partial` reads older checkpoints' form)."""
     best_validated: float = float("-inf")
     """Best held-out (validation) score of a CMA mean so far (``validated_params.npy``)."""
     numerics: tuple[str, ...] = ()
@@ -214,8 +215,10 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
 
 def current_partial(partial: dict[TaskKey, tuple]) -> Partial:
     """A checkpoint's partial results in today's form: checkpoints written before results said
-    whether the stall rule ended them hold (return, steps, fell, distance), none stalled."""
-    return {k: (*v, False) if len(v) == 4 else v for k, v in partial.items()}
+    whether the stall rule ended them hold (return, steps, fell, distance), none stalled; those
+    written before results carried the motor effort lack it (0: the cost was not there)."""
+    older = {4: (False, 0.0), 5: (0.0,)}
+    return {k: (*v, *older.get(len(v), ())) for k, v in partial.items()}
 
 
 def _verified_payload(data: bytes, path: Path) -> bytes:

@@ -22,8 +22,8 @@ from dualm.common.seeds import episode_seeds, episode_starts, validation_seeds
 from dualm.common.spaces import FALL_PENALTY
 from dualm.common.wire import Result, Task, TaskKey
 
-Outcome = tuple[float, int, bool, float, bool]
-"""(return, steps, fell, distance, stalled) of one task."""
+Outcome = tuple[float, int, bool, float, bool, float]
+"""(return, steps, fell, distance, stalled, effort) of one task."""
 Partial = dict[TaskKey, Outcome]
 """Results already received."""
 
@@ -65,6 +65,7 @@ class Generation:
         self._fell = np.zeros(shape, bool)
         self._distance = np.zeros(shape)
         self._stalled = np.zeros(shape, bool)
+        self._effort = np.zeros(shape)
         self._got = np.zeros(shape, bool)
 
     # -- tasks ------------------------------------------------------------------------------------
@@ -91,12 +92,12 @@ class Generation:
     # -- results ----------------------------------------------------------------------------------
     def accept(self, r: Result) -> None:
         """Record the result of one of this generation's tasks (the dispatcher decided it counts)."""
-        self._put(r.key, (r.episode_return, r.steps, r.fell, r.distance, r.stalled))
+        self._put(r.key, (r.episode_return, r.steps, r.fell, r.distance, r.stalled, r.effort))
 
     def _put(self, key: TaskKey, value: Outcome) -> None:
         _, c, e = key
         (self._returns[c, e], self._steps[c, e], self._fell[c, e], self._distance[c, e],
-         self._stalled[c, e]) = value
+         self._stalled[c, e], self._effort[c, e]) = value
         self._got[c, e] = True
 
     def restore(self, partial: Partial) -> list[TaskKey]:
@@ -110,7 +111,8 @@ class Generation:
         """The results received so far (what a mid-generation checkpoint keeps)."""
         return {(self.index, int(c), int(e)): (float(self._returns[c, e]), int(self._steps[c, e]),
                                                bool(self._fell[c, e]), float(self._distance[c, e]),
-                                               bool(self._stalled[c, e]))
+                                               bool(self._stalled[c, e]),
+                                               float(self._effort[c, e]))
                 for c, e in zip(*np.nonzero(self._got), strict=True)}
 
     @property
@@ -120,12 +122,14 @@ class Generation:
     def training_returns(self) -> np.ndarray:
         """(popsize, episodes) returns CMA-ES ranks: the env's returns, with the paper's fall
         penalty swapped for ``train_fall_penalty``, ``train_stall_penalty`` added to stalled
-        episodes and ``train_step_cost`` per step (all three the paper's rule by default)."""
+        episodes, ``train_step_cost`` per step and ``train_torque_cost`` per unit of motor effort
+        (all four the paper's rule by default)."""
         rows, cols = self.training_slice
         swap = self.cfg.train_fall_penalty - FALL_PENALTY
         return (self._returns[rows, cols] + swap * self._fell[rows, cols]
                 + self.cfg.train_stall_penalty * self._stalled[rows, cols]
-                + self.cfg.train_step_cost * self._steps[rows, cols])
+                + self.cfg.train_step_cost * self._steps[rows, cols]
+                + self.cfg.train_torque_cost * self._effort[rows, cols])
 
     @property
     def training_episodes(self) -> int:

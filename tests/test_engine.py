@@ -114,7 +114,7 @@ def test_evaluate_is_independent_of_slot_count_and_order(bundle):
     assert len(np.unique(a.returns)) > 1  # different candidates really differ
 
 
-def reference_return(bundle, params: np.ndarray, seed: int, policy: PolicyConfig) -> tuple[float, int]:
+def reference_return(bundle, params: np.ndarray, seed: int, policy: PolicyConfig) -> tuple[float, int, float]:
     """One episode, one step at a time, written plainly. Every network call gets the engine's
     fixed block shape (KERNEL_BATCH rows, the episode in row 0) -- the numerics the engine
     promises -- so the two must agree bit for bit."""
@@ -133,7 +133,7 @@ def reference_return(bundle, params: np.ndarray, seed: int, policy: PolicyConfig
         out[0] = torch.from_numpy(x)
         return out
 
-    total, steps, done = 0.0, 0, False
+    total, steps, effort, done = 0.0, 0, 0.0, False
     while not done:
         with torch.inference_mode():
             s = rows(obs["state"])
@@ -147,10 +147,11 @@ def reference_return(bundle, params: np.ndarray, seed: int, policy: PolicyConfig
             obs, reward, terminated, truncated, _ = env.step(a[0].numpy())
             total += reward
             steps += 1
+            effort += float(np.minimum(np.abs(a[0].numpy()), 1.0).sum())  # the torque asked for
             done = terminated or truncated
             if done:
                 break
-    return total, steps
+    return total, steps, effort
 
 
 @pytest.mark.parametrize("kind,hidden,repeat", [("dualm", None, 1), ("so", None, 1), ("dualm", 0, 1),
@@ -159,10 +160,14 @@ def test_engine_matches_a_plain_one_episode_loop(bundle, kind, hidden, repeat):
     policy = PolicyConfig(kind=kind, hidden=bundle.preset.policy.hidden if hidden is None else hidden,
                           action_repeat=repeat)
     params = candidates(bundle, 3, seed=3, policy=policy)
-    got = evaluate(bundle, params, [21, 22], slots=4, policy=policy, max_episode_steps=STEPS)
-    for k in range(3):
-        for e, seed in enumerate([21, 22]):
-            assert (got.returns[k, e], got.steps[k, e]) == reference_return(bundle, params[k], seed, policy)
+    engine = RolloutEngine(bundle, policy, slots=4, max_episode_steps=STEPS)
+    tasks = [EpisodeTask((k, e), params[k], seed) for k in range(3) for e, seed in enumerate([21, 22])]
+    for task, got in zip(tasks, engine.run(tasks), strict=True):
+        k, _ = task.task_id
+        total, steps, effort = reference_return(bundle, params[k], task.seed, policy)
+        assert (got.episode_return, got.steps) == (total, steps)
+        # The motor effort is the same sum, in float64 either way (a float32 sum would differ).
+        assert got.effort == pytest.approx(effort, rel=1e-12) and 0 < got.effort <= 4 * steps
 
 
 def test_early_stop_ends_stalled_episodes(bundle):

@@ -96,11 +96,12 @@ def test_evaluate_report_is_complete_and_consistent(tiny_run, tmp_path):
         # a full episode ends in a fall, at the end of the course, or at the step limit
         assert entry["fell"] + entry["reached_end"] + entry["timed_out"] == pytest.approx(1)
         assert entry["pace"] >= 0 and 0 <= entry["stood_steps"] <= entry["mean_steps"]
+        assert 0 <= entry["mean_abs_action"] <= 1  # 0 for the zero policy, x0
         for kind, c in entry["obstacles"].items():
             on_course = sum(o.kind == kind and o.start < END_X for course in courses for o in course)
             assert 0 <= c["passed"] <= c["reached"] <= on_course, kind
     assert "held-out return" in out.stdout and "obstacles passed/reached" in out.stdout
-    assert "units/100 steps" in out.stdout
+    assert "units/100 steps" in out.stdout and "mean |action|" in out.stdout
 
 
 def test_pace_counts_the_moving_steps_only():
@@ -117,6 +118,17 @@ def test_pace_counts_the_moving_steps_only():
     assert s["course_steps"] == pytest.approx(3360)  # 84 units at 2.5 per 100 steps
     assert s["timed_out"] == 0.5 and s["stood_steps"] == pytest.approx(600)
     assert "course in 3,360 steps" in evaluate.format_report("p", s)
+    assert s["mean_abs_action"] is None  # records without the motor effort (older loops)
+
+
+def test_mean_abs_action_pools_the_effort_over_steps_and_joints():
+    episodes = [{"return": 0.0, "steps": 100, "fell": True, "start_x": 4.0, "max_x": 5.0,
+                 "effort": 400.0},  # full torque on all 4 joints for 100 steps
+                {"return": 0.0, "steps": 300, "fell": True, "start_x": 4.0, "max_x": 5.0,
+                 "effort": 0.0}]  # no torque at all
+    s = evaluate.summarise(episodes, [[], []], end_x=88.0)
+    assert s["mean_abs_action"] == pytest.approx(0.25)
+    assert "mean |action| 0.250" in evaluate.format_report("p", s)
 
 
 def test_evaluate_seed_file_and_worker_count_do_not_change_returns(tiny_run, tmp_path):

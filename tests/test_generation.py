@@ -92,20 +92,35 @@ def test_the_step_cost_makes_a_slow_walker_worth_less_than_a_fast_one():
         EvolutionConfig(train_step_cost=float("nan"))
 
 
+def test_the_torque_cost_makes_a_bang_bang_walker_worth_less_than_a_smooth_one():
+    cfg = EvolutionConfig(popsize=2, episodes=1, train_torque_cost=-0.0016)
+    g = generation(0, cfg)
+    g.accept(Result(0, 0, 0, 10.0, 1000, False, 10.0, effort=4000.0))  # full torque, 4 joints
+    g.accept(Result(0, 1, 0, 10.0, 1000, False, 10.0, effort=1000.0))  # a quarter of it
+    assert g.training_returns()[:, 0].tolist() == pytest.approx([10.0 - 6.4, 10.0 - 1.6])
+    assert EvolutionConfig().train_torque_cost == 0.0  # off by default: the paper's rule
+    with pytest.raises(ConfigError, match="train_torque_cost must be a finite number"):
+        EvolutionConfig(train_torque_cost=float("inf"))
+
+
 def test_partial_results_survive_a_checkpoint_round_trip():
     g = generation(3)
     g.accept(Result(3, 2, 1, 1.25, 40, True, 0.5))
     g.accept(Result(3, 4, 0, 7.0, 2000, False, 9.0))
-    g.accept(Result(3, 1, 0, 2.0, 100, False, 2.0, stalled=True))
+    g.accept(Result(3, 1, 0, 2.0, 100, False, 2.0, stalled=True, effort=250.0))
     partial = g.partial()
-    assert partial == {(3, 2, 1): (1.25, 40, True, 0.5, False), (3, 4, 0): (7.0, 2000, False, 9.0, False),
-                       (3, 1, 0): (2.0, 100, False, 2.0, True)}
+    assert partial == {(3, 2, 1): (1.25, 40, True, 0.5, False, 0.0),
+                       (3, 4, 0): (7.0, 2000, False, 9.0, False, 0.0),
+                       (3, 1, 0): (2.0, 100, False, 2.0, True, 250.0)}
     again = generation(3)
-    assert sorted(again.restore({**partial, (2, 0, 0): (0.0, 1, False, 0.0, False)})) == sorted(partial)
+    assert sorted(again.restore({**partial, (2, 0, 0): (0.0, 1, False, 0.0, False, 0.0)})) == sorted(partial)
     assert again.partial() == partial
     old = generation(3)  # a checkpoint written before results said whether they stalled
     old.restore(current_partial({(3, 2, 1): (1.25, 40, True, 0.5)}))
-    assert old.partial() == {(3, 2, 1): (1.25, 40, True, 0.5, False)}
+    assert old.partial() == {(3, 2, 1): (1.25, 40, True, 0.5, False, 0.0)}
+    old = generation(3)  # ... and one written before they carried the motor effort
+    old.restore(current_partial({(3, 1, 0): (2.0, 100, False, 2.0, True)}))
+    assert old.partial() == {(3, 1, 0): (2.0, 100, False, 2.0, True, 0.0)}
 
 
 def test_fan_in_scales_give_every_layer_unit_scale():

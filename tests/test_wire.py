@@ -54,7 +54,8 @@ def test_round_trips():
     assert decode(encode(req), "task_request", "r1") == req
     res = ResultBatch("r1", "w-1", (Result(0, 1, 0, 3.25, 60, True, 1.5, token=9),
                                     Result(0, 2, 1, math.nan, 7, token=3),
-                                    Result(0, 3, 0, 4.5, 100, False, 4.0, token=2, stalled=True)),
+                                    Result(0, 3, 0, 4.5, 100, False, 4.0, token=2, stalled=True,
+                                           effort=312.5)),
                       coordinator_id="c1")
     back = decode(encode(res), "result_batch", "r1")
     assert back.results[0] == res.results[0] and back.results[2] == res.results[2]
@@ -119,7 +120,10 @@ def _results(rows, run="r1"):
     (_results([[0, 0, 0, "1.0", 5, False, 0.0, 7]]), "malformed"),
     (_results([[0, 0, 0, 1.0, 5]]), "malformed"),
     (_results([[0, 0, 0, 1.0, 5, False, 0.0, 7, 1]]), "malformed"),  # stalled must be a bool
-    (_results([[0, 0, 0, 1.0, 5, False, 0.0, 7, False, 0]]), "malformed"),
+    (_results([[0, 0, 0, 1.0, 5, False, 0.0, 7, False, 0.5, 0]]), "malformed"),
+    (_results([[0, 0, 0, 1.0, 5, False, 0.0, 7, False, "2"]]), "malformed"),  # effort: a number
+    (_results([[0, 0, 0, 1.0, 5, False, 0.0, 7, False, -0.5]]), "range"),
+    (_results([[0, 0, 0, 1.0, 5, False, 0.0, 7, False, float("nan")]]), "nonfinite"),
     (_results([[0, -1, 0, 1.0, 5, False, 0.0, 7]]), "range"),
     (_results([[0, True, 0, 1.0, 5, False, 0.0, 7]]), "malformed"),
     (_results([[0, 0, 0, 1.0, 5, False, 0.0, 7]], run="other"), "run"),
@@ -134,6 +138,9 @@ def test_bad_results_are_rejected_with_reason(data, reason):
 def test_results_of_workers_older_than_the_stall_flag_are_not_stalled():
     back = wire.decode(_results([[0, 1, 0, 1.0, 5, False, 0.5, 7]]), "result_batch", "r1")
     assert back.results == (Result(0, 1, 0, 1.0, 5, False, 0.5, 7, stalled=False),)
+    # Workers older than the effort entry send 9 entries: their results carry no effort.
+    back = wire.decode(_results([[0, 1, 0, 1.0, 5, False, 0.5, 7, True]]), "result_batch", "r1")
+    assert back.results[0].stalled and back.results[0].effort == 0.0
 
 
 def test_bad_task_batches_are_rejected():

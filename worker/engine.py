@@ -92,13 +92,16 @@ class EpisodeResult:
     moving_steps: int = 0
     """Steps up to the walker's last forward progress (beyond ``PROGRESS_EPS``); the rest of the
     episode it stood or crept, e.g. before an obstacle it could not pass."""
+    effort: float = 0.0
+    """Motor effort: the sum over steps and joints of min(|a|, 1), the share of the torque limit
+    each action asked for (``evolution.train_torque_cost`` prices it)."""
 
     def as_result(self, token: int = 0) -> Result:
         """The wire's result of this episode (``task_id`` is its task key)."""
         g, c, e = cast(TaskKey, self.task_id)
         return Result(g, c, e, episode_return=self.episode_return, steps=self.steps,
                       fell=self.fell, distance=self.max_x - self.start_x, token=token,
-                      stalled=self.stalled)
+                      stalled=self.stalled, effort=self.effort)
 
 
 class Evaluation(NamedTuple):
@@ -112,7 +115,7 @@ class _Slot:
     """Book-keeping of the episode running in one slot (the tensors live in the engine)."""
 
     __slots__ = ("task", "episode_return", "steps", "start_x", "max_x", "best_x", "stalled",
-                 "anchor_x", "short", "hold")
+                 "anchor_x", "short", "hold", "effort")
 
     def __init__(self, task: EpisodeTask, x0: float):
         self.task = task
@@ -125,6 +128,7 @@ class _Slot:
         self.anchor_x = x0
         self.short = 0  # steps since it last moved stall_progress past anchor_x: the early stop
         self.hold = 0  # env steps left on the current action; 0: the next step decides
+        self.effort = 0.0
 
 
 class RolloutEngine:
@@ -184,6 +188,7 @@ class RolloutEngine:
         self._lidar = np.ones((rows, N_LIDAR), np.float32) if self.shape.lidar else None
         self._lidar_t = None if self._lidar is None else torch.from_numpy(self._lidar)
         self._held = np.zeros((rows, N_ACTION), np.float32)  # each slot's action while it holds it
+        self._held_effort = [0.0] * rows  # sum of min(|a|, 1) over that action's joints
         m = preset.models
         self._h_sm = torch.zeros(rows, m.state_hidden)
         self._c_sm = torch.zeros(rows, m.state_hidden)
@@ -277,8 +282,10 @@ class RolloutEngine:
             if decide:
                 rows = slice(start, start + KERNEL_BATCH)
                 actions = self._act(rows, decide, None if features is None else features[rows])
+                efforts = np.minimum(np.abs(actions), 1.0).sum(1).tolist()  # once per block
                 for i in decide:
                     self._held[start + i] = actions[i]
+                    self._held_effort[start + i] = efforts[i]
             for i in live:
                 result = self._env_step(start + i, self._held[start + i])
                 if result is not None:
@@ -360,6 +367,7 @@ class RolloutEngine:
             reward, terminated, truncated, info = env.step_blind(action)
         slot.episode_return += reward
         slot.steps += 1
+        slot.effort += self._held_effort[row]
         stalled = self._progress(slot, info["hull_x"])
         ended_by_stall = False
         if not (terminated or truncated or slot.task.full):
@@ -370,7 +378,8 @@ class RolloutEngine:
             return None
         self._slots[row] = None
         return EpisodeResult(slot.task.task_id, slot.episode_return, slot.steps, bool(info["fell"]),
-                             slot.start_x, slot.max_x, ended_by_stall, slot.steps - slot.stalled)
+                             slot.start_x, slot.max_x, ended_by_stall, slot.steps - slot.stalled,
+                             slot.effort)
 
     def _observe(self, row: int, obs: dict) -> None:
         """Slot ``row``'s new observation into the engine's input buffers."""

@@ -38,6 +38,7 @@ from dualm.common.numerics import numerics_class
 from dualm.common.options import POLICY_FLAGS, add_flags
 from dualm.common.run_dir import RunDir, load_params
 from dualm.common.seeds import held_out_seeds
+from dualm.common.spaces import N_ACTION
 
 EVAL_EPISODES = 64
 REACH_MARGIN = 0.5
@@ -83,7 +84,7 @@ class EvaluateConfig:
 # ------------------------------------------------------------------------------------ episodes
 def _run_share(args: tuple[str, PolicyConfig, np.ndarray, list[int], int]) -> list[dict]:
     """One process's share of the episodes: [(return, steps, fell, start_x, max_x,
-    moving_steps)] as dicts."""
+    moving_steps, effort)] as dicts."""
     from dualm.common.bundle import load_bundle
     from dualm.worker.engine import EpisodeTask, RolloutEngine
 
@@ -92,7 +93,8 @@ def _run_share(args: tuple[str, PolicyConfig, np.ndarray, list[int], int]) -> li
     engine = RolloutEngine(bundle, policy, slots=min(slots, max(len(seeds), 1)))
     tasks = [EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)]
     return [{"return": r.episode_return, "steps": r.steps, "fell": r.fell, "start_x": r.start_x,
-             "max_x": r.max_x, "moving_steps": r.moving_steps} for r in engine.run(tasks)]
+             "max_x": r.max_x, "moving_steps": r.moving_steps, "effort": r.effort}
+            for r in engine.run(tasks)]
 
 
 def run_episodes(bundle: str, policy: PolicyConfig, params: np.ndarray, seeds: Sequence[int],
@@ -154,15 +156,17 @@ def play_episode(env, seed: int, act: Callable[[dict], Any]) -> dict:
 
     obs, _ = env.reset(seed=int(seed))
     x0 = best_x = max_x = env.hull_x
-    total, steps, moving, done, info = 0.0, 0, 0, False, {"fell": False}
+    total, steps, moving, effort, done, info = 0.0, 0, 0, 0.0, False, {"fell": False}
     while not done:
-        obs, reward, terminated, truncated, info = env.step(act(obs))
+        action = act(obs)
+        obs, reward, terminated, truncated, info = env.step(action)
         total, steps, max_x = total + reward, steps + 1, max(max_x, env.hull_x)
+        effort += float(np.minimum(np.abs(action), 1.0).sum())
         if env.hull_x > best_x + PROGRESS_EPS:  # the engine's progress rule
             best_x, moving = env.hull_x, steps
         done = terminated or truncated
     return {"return": total, "steps": steps, "fell": bool(info["fell"]), "start_x": x0,
-            "max_x": max_x, "moving_steps": moving}
+            "max_x": max_x, "moving_steps": moving, "effort": effort}
 
 
 def course_of(env_cfg, seed: int):
@@ -213,8 +217,18 @@ def summarise(episodes: list[dict], courses: list[list], end_x: float) -> dict[s
         "pace": walked_pace,
         "course_steps": 100.0 * (end_x - float(np.mean(starts))) / walked_pace if walked_pace else None,
         "stood_steps": float(steps.mean() - moving.mean()),
+        "mean_abs_action": mean_abs_action(episodes),
         "obstacles": obstacles,
     }
+
+
+def mean_abs_action(episodes: list[dict]) -> float | None:
+    """Mean of min(|a|, 1) over the episodes' steps and joints: 1 is full torque at every step
+    (a bang-bang gait); None where an episode record does not carry its motor effort."""
+    if any("effort" not in e for e in episodes):
+        return None
+    steps = sum(e["steps"] for e in episodes)
+    return sum(e["effort"] for e in episodes) / (N_ACTION * steps) if steps else None
 
 
 def pace(distance: np.ndarray, moving_steps: np.ndarray) -> float:
@@ -238,6 +252,9 @@ def format_report(name: str, s: dict) -> str:
         lines.append(f"  pace {s['pace']:.2f} units/100 steps (the course in {course} steps at it)  "
                      f"ran out of time {100 * s['timed_out']:.0f}%  stood {s['stood_steps']:.0f} "
                      "steps after the last progress on average")
+    if s.get("mean_abs_action") is not None:  # ... and before the motor effort was
+        lines.append(f"  mean |action| {s['mean_abs_action']:.3f} (1: full torque on every joint "
+                     "at every step)")
     parts = [f"{k} {v['passed']}/{v['reached']}" + (f" ({100 * v['pass_rate']:.0f}%)" if v["reached"] else "")
              for k, v in s["obstacles"].items()]
     if parts:
