@@ -627,6 +627,10 @@ class GenerationSummary:
     """Spread of the candidates' true mean training returns, the SNR's numerator."""
     episode_noise: float = math.nan
     """Residual std of one training episode's return (chaos and candidate-by-terrain)."""
+    abs_action: float = math.nan
+    """Mean of min(|a|, 1) over the generation's training steps and joints: 1 is a bang-bang
+    population (full torque on every joint at every step). NaN from workers that do not report
+    the motor effort, and absent (NaN) in summaries of older coordinators."""
     final: bool = False
     """The run stops after this generation."""
     stop_reason: str = ""
@@ -637,7 +641,7 @@ class GenerationSummary:
     _FLOATS = ("best", "mean", "median", "std", "worst", "sigma", "best_so_far", "seconds",
                "evaluations_per_s", "env_steps_per_s", "eta_s", "overhead_s", "time", "elapsed_s",
                "held_out_mean", "held_out_ci95", "held_out_fell", "held_out_distance",
-               "ranking_snr", "ranking_f", "candidate_std", "episode_noise")
+               "ranking_snr", "ranking_f", "candidate_std", "episode_noise", "abs_action")
     _INTS = ("generation", "evaluations", "env_steps", "live_workers", "duplicates", "rejected",
              "reissued", "total_episodes", "held_out_episodes")
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from dualm.common.config import EvolutionConfig
 from dualm.common.seeds import episode_seeds, episode_starts, validation_seeds
-from dualm.common.spaces import FALL_PENALTY
+from dualm.common.spaces import FALL_PENALTY, N_ACTION
 from dualm.common.wire import Result, Task, TaskKey
 
 Outcome = tuple[float, int, bool, float, bool, float]
@@ -138,6 +138,13 @@ class Generation:
     def training_steps(self) -> int:
         rows, cols = self.training_slice
         return int(self._steps[rows, cols].sum())
+
+    def abs_action(self) -> float:
+        """Mean of min(|a|, 1) over the training episodes' steps and joints (NaN before any step,
+        or when every effort is 0: workers older than the effort report none)."""
+        rows, cols = self.training_slice
+        effort, steps = float(self._effort[rows, cols].sum()), self.training_steps()
+        return effort / (N_ACTION * steps) if steps and effort > 0 else math.nan
 
     def held_out_score(self) -> HeldOut | None:
         n = len(self.held_out)

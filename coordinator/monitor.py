@@ -5,7 +5,8 @@ generation summary: returns (best/mean/median/std of the candidates' mean return
 evaluations/s and env-steps/s, live workers, best so far, ETA, the held-out score where the
 generation ran one, and the signal-to-noise of the generation's ranking (``rank-snr``,
 ``coordinator/selection.py``: near 0, selection is a coin toss and more generations move the
-mean at random). It also follows the
+mean at random), and the population's mean |action| (``|a|``: near 1 the walkers are bang-bang,
+full torque on every joint at every step). It also follows the
 coordinators' liveliness, so it says when a coordinator goes away. It exits after the final
 generation of the run it follows (``--follow`` keeps waiting for further runs).
 """
@@ -40,7 +41,7 @@ from dualm.common.zenoh_config import ZenohConfig, for_endpoints, open_session
 
 HEADER = (f"{'run':<12} {'gen':>5} {'best':>8} {'mean':>8} {'median':>8} {'std':>7} "
           f"{'sigma':>8} {'eval/s':>8} {'steps/s':>9} {'wrk':>4} {'best-so-far':>12} {'eta':>8}"
-          f" {'episodes':>9} {'held-out':>8} {'rank-snr':>8}")
+          f" {'episodes':>9} {'held-out':>8} {'rank-snr':>8} {'|a|':>5}")
 
 
 @dataclass(frozen=True)
@@ -82,7 +83,8 @@ def format_row(s: GenerationSummary) -> str:
             f"{_f(s.median, 8)} {_f(s.std, 7)} {_f(s.sigma, 8, 4)} {_f(s.evaluations_per_s, 8, 1)} "
             f"{_f(s.env_steps_per_s, 9, 0)} {s.live_workers:>4d} "
             f"{_f(s.best_so_far, 8)}@{s.best_generation:<3d} {_eta(s.eta_s)} {s.total_episodes:>9d} "
-            f"{_f(s.held_out_mean if s.held_out_episodes else None, 8)} {_f(s.ranking_snr, 8)}"
+            f"{_f(s.held_out_mean if s.held_out_episodes else None, 8)} {_f(s.ranking_snr, 8)} "
+            f"{_f(s.abs_action, 5)}"
             + (f"  [{s.stop_reason}]" if s.final else ""))
 
 

@@ -383,6 +383,8 @@ def test_results_go_out_together_while_the_queue_is_long(tiny_bundle_path, tmp_p
     # Two episodes per candidate: each generation's line carries its ranking signal-to-noise.
     rows = history(tmp_path / "hold")
     assert all(r["ranking_snr"] >= 0 and r["episode_noise"] > 0 for r in rows), rows
+    # ... and the population's mean |action|, from the motor effort the workers report.
+    assert all(0 < r["abs_action"] <= 1 for r in rows), rows
 
 
 def test_kill_9_of_a_worker_mid_generation_loses_nothing(
