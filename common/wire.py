@@ -46,7 +46,7 @@ from dualm.common.config import (
 )
 from dualm.common.errors import InvalidInput
 
-SCHEMA_VERSION = 9
+SCHEMA_VERSION = 10
 """2: tasks carry their start and full-episode flag, results whether the walker fell and how far
 it got, the run info the input standardisation, summaries the held-out curve. 3: every task
 carries its lease token and every result echoes it; task and result batches name the
@@ -56,7 +56,9 @@ run the 1-cm rule silently; a version-5 worker now refuses the run instead). 7: 
 the policy has a skip path (said outright, not left to the parameter count to refuse). 8: the
 base gait may be ``gated`` (a version-7 worker would call such a run info malformed; it now
 hears a version mismatch). 9: the run info names the policy's action repeat (a version-8 worker
-would act on every step of a run whose policy holds each action for k)."""
+would act on every step of a run whose policy holds each action for k). 10: results carry the
+episode's motor effort (a version-9 worker's results would read as effortless, which a run with a
+``train_torque_cost`` would rank above every honest one; it now hears a version mismatch)."""
 MAX_TOKEN = (1 << 62) - 1
 """Lease tokens are random integers in [1, MAX_TOKEN]; 0 is "no token"."""
 PREFIX = "dualm"
@@ -511,8 +513,8 @@ class Result:
     """The early-stop rule ended the episode (an optional 9th entry on the wire: results of
     older workers have it False)."""
     effort: float = 0.0
-    """Motor effort, sum over steps and joints of min(|a|, 1) (an optional 10th entry: results of
-    older workers have 0, which prices nothing)."""
+    """Motor effort, sum over steps and joints of min(|a|, 1): the 10th entry on the wire since
+    schema 10 (a 9-entry result of the same schema, as the fuzz and unit tests write, reads 0)."""
 
     @property
     def key(self) -> TaskKey:

@@ -141,7 +141,8 @@ def test_bad_results_are_rejected_with_reason(data, reason):
 def test_results_of_workers_older_than_the_stall_flag_are_not_stalled():
     back = wire.decode(_results([[0, 1, 0, 1.0, 5, False, 0.5, 7]]), "result_batch", "r1")
     assert back.results == (Result(0, 1, 0, 1.0, 5, False, 0.5, 7, stalled=False),)
-    # Workers older than the effort entry send 9 entries: their results carry no effort.
+    # A 9-entry result (the fuzz tests write them) reads as no effort; a schema-9 worker hears a
+    # version mismatch instead (a run with a torque cost would rank it as effortless).
     back = wire.decode(_results([[0, 1, 0, 1.0, 5, False, 0.5, 7, True]]), "result_batch", "r1")
     assert back.results[0].stalled and back.results[0].effort == 0.0
 
