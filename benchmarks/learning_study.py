@@ -42,7 +42,6 @@ from dualm.common.options import add_flags, given
 from dualm.common.policy import initial_stds, policy_shape
 from dualm.common.run_dir import load_params
 from dualm.common.seeds import held_out_seeds, validation_seeds
-from dualm.common.spaces import N_ACTION
 from dualm.coordinator.command import RUN_FLAGS
 from dualm.coordinator.evolution import Evolution
 from dualm.coordinator.generation import Generation
@@ -158,22 +157,20 @@ def main() -> None:
                                 **ranking_fields(gen.training_returns()),
                                 "fell": round(float(np.mean([r.fell for r in results])), 3),
                                 "stalled": round(float(np.mean([r.stalled for r in results])), 3),
-                                "abs_action": mean_abs_action(results)})
+                                "abs_action": finite_or_none(gen.abs_action())})
                     + "\n")
         checkpoint(ckpt, out, evo, dict(wall=wall, episodes=episodes, steps=steps,
                                         next_eval=next_eval, scored=scored), means)
 
 
-def mean_abs_action(results) -> float:
-    """Mean of min(|a|, 1) over the generation's steps and joints: 1 is a bang-bang gait."""
-    steps = sum(r.steps for r in results)
-    return round(sum(r.effort for r in results) / (N_ACTION * steps), 4) if steps else math.nan
+def finite_or_none(v: float) -> float | None:
+    """A history field: rounded, or None (JSON null) where undefined."""
+    return round(v, 4) if math.isfinite(v) else None
 
 
 def ranking_fields(returns: np.ndarray) -> dict:
     """The generation's ranking signal (coordinator/selection.py), None where undefined."""
-    return {k: (round(v, 4) if math.isfinite(v) else None)
-            for k, v in ranking_signal(returns).fields().items()}
+    return {k: finite_or_none(v) for k, v in ranking_signal(returns).fields().items()}
 
 
 def checkpoint(ckpt: Path, out: Path, evo: Evolution, run: dict, means: list[np.ndarray]) -> None:

@@ -628,6 +628,13 @@ class _WalkerSprite:
         return np.stack([pose[:, 0] + cos * lx - sin * ly, pose[:, 1] + sin * lx + cos * ly], 1)
 
 
+def motor_effort(actions: np.ndarray) -> np.ndarray:
+    """The share of the motors' torque limit an action asks for, summed over its joints
+    (``actions[..., N_ACTION]`` -> ``[...]``): min(|a|, 1), the factor ``DualMWalker.step`` puts
+    on MOTORS_TORQUE, which gymnasium's torque cost prices and ``train_torque_cost`` too."""
+    return np.minimum(np.abs(actions), 1.0).sum(-1)
+
+
 def make_env(cfg: EnvConfig, render_mode: str | None = None) -> DualMWalker:
     """The walker for a config (the rollout engine and the collector use this, not gym.make)."""
     return DualMWalker.from_config(cfg, render_mode)

@@ -631,8 +631,8 @@ class GenerationSummary:
     """Residual std of one training episode's return (chaos and candidate-by-terrain)."""
     abs_action: float = math.nan
     """Mean of min(|a|, 1) over the generation's training steps and joints: 1 is a bang-bang
-    population (full torque on every joint at every step). NaN from workers that do not report
-    the motor effort, and absent (NaN) in summaries of older coordinators."""
+    population (full torque on every joint at every step). Absent (NaN) in summaries of older
+    coordinators."""
     final: bool = False
     """The run stops after this generation."""
     stop_reason: str = ""

@@ -140,11 +140,10 @@ class Generation:
         return int(self._steps[rows, cols].sum())
 
     def abs_action(self) -> float:
-        """Mean of min(|a|, 1) over the training episodes' steps and joints (NaN before any step,
-        or when every effort is 0: workers older than the effort report none)."""
+        """Mean of min(|a|, 1) over the training episodes' steps and joints (NaN before any step)."""
         rows, cols = self.training_slice
-        effort, steps = float(self._effort[rows, cols].sum()), self.training_steps()
-        return effort / (N_ACTION * steps) if steps and effort > 0 else math.nan
+        steps = self.training_steps()
+        return float(self._effort[rows, cols].sum()) / (N_ACTION * steps) if steps else math.nan
 
     def held_out_score(self) -> HeldOut | None:
         n = len(self.held_out)

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from dualm.common.config import STALL_PROGRESS_1CM, PolicyConfig
-from dualm.common.env import N_STATE, DualMWalker, make_env
+from dualm.common.env import N_STATE, DualMWalker, make_env, motor_effort
 from dualm.common.gait import HeuristicGait
 from dualm.common.policy import BatchedWeights, check_params, policy_shape
 from dualm.common.spaces import N_ACTION, N_LIDAR
@@ -282,7 +282,7 @@ class RolloutEngine:
             if decide:
                 rows = slice(start, start + KERNEL_BATCH)
                 actions = self._act(rows, decide, None if features is None else features[rows])
-                efforts = np.minimum(np.abs(actions), 1.0).sum(1).tolist()  # once per block
+                efforts = motor_effort(actions).tolist()  # once per decision, for the block
                 for i in decide:
                     self._held[start + i] = actions[i]
                     self._held_effort[start + i] = efforts[i]

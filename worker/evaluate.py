@@ -152,6 +152,7 @@ def baseline_episodes(env_cfg, seeds: Sequence[int],
 def play_episode(env, seed: int, act: Callable[[dict], Any]) -> dict:
     """One full episode on ``env`` outside the engine, ``act`` mapping each observation to the
     next action, as an episode record of :func:`run_episodes` (the baselines' loop)."""
+    from dualm.common.env import motor_effort
     from dualm.worker.engine import PROGRESS_EPS
 
     obs, _ = env.reset(seed=int(seed))
@@ -161,7 +162,7 @@ def play_episode(env, seed: int, act: Callable[[dict], Any]) -> dict:
         action = act(obs)
         obs, reward, terminated, truncated, info = env.step(action)
         total, steps, max_x = total + reward, steps + 1, max(max_x, env.hull_x)
-        effort += float(np.minimum(np.abs(action), 1.0).sum())
+        effort += float(motor_effort(np.asarray(action)))
         if env.hull_x > best_x + PROGRESS_EPS:  # the engine's progress rule
             best_x, moving = env.hull_x, steps
         done = terminated or truncated
