@@ -1,0 +1,199 @@
+"""A diagnostic for combining two evolved walkers: the stair climber hands control to a pit
+crosser near the pits the env says are ahead (an oracle switch, not a policy anyone could ship).
+
+    python benchmarks/oracle_policy_switch.py CLIMBER.npy CROSSER.npy --bundle results/fast/bundle.pt \\
+        --policy-hidden 0 --at pit --before 6 --after 1 --clear 0.5 [--episodes 64 --json OUT.json]
+
+The linear recipe ends on a stair climber (80-86% of the up-stairs, a fifth of the pits) or a pit
+crosser (two thirds of the pits, almost no up-stair), never on both. If the climber, handed over
+to the crosser from ``--before`` units before a pit's edge to ``--after`` units past it, crossed
+the crosser's share of pits and kept its stairs, a policy of two experts and a gate on what the
+latents see (they tell the obstacle kind 4 times in 5, ``dualm probe``) would be worth evolving;
+if the hand-over breaks the gait, it would not. Both policies see the same inputs, and the dual
+models see the action the env gets. The report is `dualm evaluate`'s, on the same test terrains.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+
+import numpy as np
+import torch
+from distil_gate import _columns, fit_logistic
+from oracle_gait_switch import SwitchingEngine, where_they_ended
+
+from dualm.common.bundle import load_bundle
+from dualm.common.env import END_X
+from dualm.common.numerics import numerics_class
+from dualm.common.policy import BatchedWeights, check_params
+from dualm.common.run_dir import load_params
+from dualm.common.seeds import episode_seeds, held_out_seeds
+from dualm.worker.engine import EpisodeTask
+from dualm.worker.evaluate import course_of, format_report, summarise
+
+
+class TwoExperts:
+    """Stands in for the engine's BatchedWeights: each row's own candidate (the climber) outside
+    the oracle's zones, the fixed second expert inside them; with a ``gate`` (wg, bg), inside
+    wherever wg . x + bg > 0 instead (a hard switch on the policy's inputs, no oracle)."""
+
+    def __init__(self, engine: PolicySwitchEngine, own: BatchedWeights, expert: BatchedWeights,
+                 gate: tuple[np.ndarray, float] | None = None, smooth: float = 0.0,
+                 record_only: bool = False):
+        self.engine, self.own, self.expert = engine, own, expert
+        self.smooth, self.record_only = smooth, record_only
+        self.ema = np.zeros(len(engine._state))  # each row's smoothed gate logit
+        self.gate = None if gate is None else (torch.from_numpy(gate[0].astype(np.float32)),
+                                               float(gate[1]))
+        self.inputs: list[np.ndarray] = []  # each live row's input and the oracle's zone there
+        self.labels: list[bool] = []
+
+    def _inside(self, x: torch.Tensor, rows: slice) -> list[int]:
+        e = self.engine
+        live = [i for i in range(x.shape[0]) if e._slots[rows.start + i] is not None]
+        zone = {i: e._in_zone(rows.start + i) for i in live}
+        for i in live:
+            self.inputs.append(x[i].numpy().copy())
+            self.labels.append(zone[i])
+        if self.record_only:
+            return []
+        if self.gate is None:
+            return [i for i in live if zone[i]]
+        logit = (x @ self.gate[0] + self.gate[1]).numpy()
+        r = np.arange(rows.start, rows.start + x.shape[0])
+        self.ema[r] = self.smooth * self.ema[r] + (1.0 - self.smooth) * logit
+        return [i for i in live if self.ema[rows.start + i] > 0.0]
+
+    def load(self, row: int, params: np.ndarray) -> None:
+        self.own.load(row, params)
+
+    def forward(self, x: torch.Tensor, rows: slice) -> torch.Tensor:
+        a = self.own.forward(x, rows)
+        inside = self._inside(x, rows)
+        if inside:
+            a = a.clone()
+            a[inside] = self.expert.forward(x, rows)[inside]
+        self.engine.expert_steps += len(inside)
+        self.engine.own_steps += sum(s is not None for s in self.engine._slots[rows]) - len(inside)
+        return a
+
+
+class PolicySwitchEngine(SwitchingEngine):
+    def __init__(self, bundle, policy, expert_params: np.ndarray,
+                 gate: tuple[np.ndarray, float] | None = None, smooth: float = 0.0,
+                 record_only: bool = False, **kwargs):
+        super().__init__(bundle, policy, **kwargs)
+        expert = BatchedWeights(self.shape, len(self._state))
+        params = check_params(expert_params, self.shape)
+        for row in range(len(self._state)):
+            expert.load(row, params)
+        self._weights = TwoExperts(self, self._weights, expert, gate, smooth, record_only)  # type: ignore[assignment]
+        self.expert_steps = self.own_steps = 0
+
+    def _start(self, row, task):
+        if isinstance(self._weights, TwoExperts):
+            self._weights.ema[row] = -1.0  # each episode starts with the walker's own policy
+        return super()._start(row, task)
+
+
+def fit_gate(engine: PolicySwitchEngine, params: np.ndarray, bundle, a) -> tuple[np.ndarray, float]:
+    """The oracle's switch on training terrains (``episode_seeds``, never the held-out stream),
+    then a logistic regression from the chosen input groups to its zones."""
+    seeds = episode_seeds(a.seed, 0, a.fit_episodes)
+    engine.run([EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)])
+    x, y = np.stack(engine._weights.inputs), np.array(engine._weights.labels)
+    cols = _columns(bundle, a.gate_inputs.split(","))
+    w_sub, bg = fit_logistic(x[:, cols], y, a.l2)
+    wg = np.zeros(x.shape[1])
+    wg[cols] = w_sub
+    p = (x @ wg + bg) > 0
+    print(f"fit: {len(y)} steps, {y.mean():.1%} in a zone; the gate agrees on {(p == y).mean():.1%} "
+          f"(zone {p[y].mean():.1%}, outside {(~p[~y]).mean():.1%})", flush=True)
+    return wg, bg
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("params", help="the walker in charge outside the zones (.npy)")
+    ap.add_argument("expert", help="the walker in charge inside them (.npy, the same policy shape)")
+    ap.add_argument("--bundle", default="results/fast/bundle.pt")
+    ap.add_argument("--policy-hidden", type=int, default=0)
+    ap.add_argument("--at", default="pit", help="obstacle kinds where the expert takes over, comma-separated")
+    ap.add_argument("--before", type=float, default=6.0, help="world units before an obstacle's start")
+    ap.add_argument("--after", type=float, default=1.0, help="world units past its end")
+    ap.add_argument("--clear", type=float, default=0.5,
+                    help="hand over no earlier than this far past the previous obstacle's end")
+    ap.add_argument("--episodes", type=int, default=64)
+    ap.add_argument("--slots", type=int, default=16)
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--fit-gate", default=None, metavar="OUT.npz",
+                    help="first run the oracle's switch on --fit-episodes training terrains and "
+                         "fit a hard gate to its zones from the --gate-inputs (logistic "
+                         "regression), then score the walkers switched by that gate, not the oracle")
+    ap.add_argument("--gate", default=None, metavar="GATE.npz", help="score with a gate fitted before")
+    ap.add_argument("--fit-episodes", type=int, default=128)
+    ap.add_argument("--gate-inputs", default="z", help="of s, z, h_sm, h_om, comma-separated")
+    ap.add_argument("--l2", type=float, default=1e-3)
+    ap.add_argument("--fit-under", choices=("oracle", "own"), default="oracle",
+                    help="the fitting episodes run under the oracle's switch, or under the walker "
+                         "alone (then its camera image does not show which expert acts)")
+    ap.add_argument("--gate-smooth", type=float, default=0.0,
+                    help="the gate switches on an exponential average of its logit, this much "
+                         "of the last one kept per step (0: the step's own)")
+    ap.add_argument("--seed", type=int, default=0, help="run seed of the fitting terrains")
+    a = ap.parse_args()
+    bundle = load_bundle(a.bundle)
+    policy = replace(bundle.preset.policy, hidden=a.policy_hidden)
+    params = load_params(a.params).astype(np.float32)
+    expert = load_params(a.expert).astype(np.float32)
+
+    def switched(gate=None, record_only=False) -> PolicySwitchEngine:
+        return PolicySwitchEngine(bundle, policy, expert, gate, a.gate_smooth, record_only,
+                                  slots=a.slots,
+                                  zones=tuple(a.at.split(",")), before=a.before, after=a.after,
+                                  clear=a.clear)
+
+    gate = None
+    if a.gate:
+        g = np.load(a.gate)
+        gate = (g["wg"], float(g["bg"]))
+    if a.fit_gate:
+        gate = fit_gate(switched(record_only=a.fit_under == 'own'), params, bundle, a)
+        np.savez(a.fit_gate, wg=gate[0], bg=gate[1], inputs=a.gate_inputs)
+    engine = switched(gate)
+    seeds = held_out_seeds(a.episodes)
+    results = engine.run([EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)])
+    episodes = [{"return": r.episode_return, "steps": r.steps, "fell": r.fell, "start_x": r.start_x,
+                 "max_x": r.max_x, "moving_steps": r.moving_steps, "effort": r.effort}
+                for r in results]
+    courses = [course_of(bundle.preset.env, s) for s in seeds]
+    report = summarise(episodes, courses, END_X)
+    if gate is not None:
+        x, y = np.stack(engine._weights.inputs), np.array(engine._weights.labels)
+        p = (x @ gate[0] + gate[1]) > 0
+        print(f"test: the gate agrees with the oracle on {(p == y).mean():.1%} of the steps "
+              f"(zone {p[y].mean():.1%}, outside {(~p[~y]).mean():.1%})")
+    share = engine.expert_steps / max(engine.expert_steps + engine.own_steps, 1)
+    print(format_report(f"{a.params} with {a.expert} at {a.at} ({a.before:g} before, "
+                        f"{a.after:g} after, clear {a.clear}; {share:.1%} of the steps)", report))
+    print("where the episodes ended:")
+    for (at, how, after), n in where_they_ended(results, courses).most_common():
+        print(f"  {n:3d}  {how} {at}{', ' + after if after else ''}")
+    if a.json:  # `dualm evaluate --json`'s layout, so paired_compare.py reads it
+        with open(a.json, "w") as f:
+            json.dump({"bundle": a.bundle, "seeds": seeds, "seed_stream": "held-out",
+                       "numerics": numerics_class(),
+                       "switch": {"policy": a.params, "expert": a.expert, "at": a.at,
+                                  "before": a.before, "after": a.after, "clear": a.clear,
+                                  "expert_share": share, "gate": a.gate or a.fit_gate,
+                                  "gate_inputs": a.gate_inputs if gate is not None else None,
+                                  "gate_smooth": a.gate_smooth, "fit_under": a.fit_under},
+                       "policies": {"oracle": {**report,
+                                               "returns": [e["return"] for e in episodes]}}},
+                      f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
