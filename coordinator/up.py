@@ -87,7 +87,8 @@ def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
     else:
         bundle = _bundle_path(cfg)
         given = ["--bundle", bundle]
-    slots = cfg.slots or _measured_slots(bundle, _run_policy(cfg, given)) if cfg.workers else 1
+    slots = cfg.slots or _measured_slots(bundle, _run_policy(cfg, given), cfg.cache_dir) \
+        if cfg.workers else 1
     endpoint = loopback_endpoint(cfg.port or free_port())
     cli = [sys.executable, "-m", "dualm.common.cli"]
     env = {**os.environ, **cfg.extra_env}
@@ -188,13 +189,25 @@ def _run_policy(cfg: UpConfig, given: list[str]):
     return command.config_from_args(args).policy
 
 
-def _measured_slots(bundle: str, policy) -> int:
-    from dualm.worker.calibrate import fastest_slots
+def _measured_slots(bundle_path: str, policy, cache_dir: str | None = None) -> int:
+    """The calibration's choice, measured once per bundle, CPU class and policy and kept in the
+    workers' cache (the same file a ``--slots auto`` worker reads), so a restart or a resume
+    does not spend half a minute measuring again."""
+    from dualm.common.bundle import load_bundle
+    from dualm.common.numerics import numerics_class
+    from dualm.worker.calibrate import cached_fastest_slots
+    from dualm.worker.service import DEFAULT_CACHE
 
-    best, rates = fastest_slots(bundle, policy=policy)
-    shown = ", ".join(f"{s}: {r:.0f}" for s, r in rates.items())
-    print(f"dualm up: {best} slots per worker (env-steps/s measured here by slot count: {shown})",
-          file=sys.stderr, flush=True)
+    bundle = load_bundle(bundle_path)
+    cache = Path(os.path.expanduser(cache_dir or DEFAULT_CACHE)) / f"{bundle.sha256}.slots.json"
+    best, rates = cached_fastest_slots(bundle, cache, numerics_class(), policy)
+    if rates is None:
+        print(f"dualm up: {best} slots per worker (measured before on this CPU class, kept in "
+              f"{cache}; delete it to measure again)", file=sys.stderr, flush=True)
+    else:
+        shown = ", ".join(f"{s}: {r:.0f}" for s, r in rates.items())
+        print(f"dualm up: {best} slots per worker (env-steps/s measured here by slot count: "
+              f"{shown})", file=sys.stderr, flush=True)
     return best
 
 

@@ -84,3 +84,26 @@ def test_dualm_up_calibrates_for_the_policy_its_coordinator_will_run(tiny_bundle
     preset = up._run_policy(up.UpConfig(bundle=str(tiny_bundle_path)),
                             ["--bundle", str(tiny_bundle_path)])
     assert preset == load_bundle(tiny_bundle_path).preset.policy  # no flags: the preset's policy
+
+
+def test_dualm_up_measures_once_and_then_reads_the_workers_cache(tiny_bundle_path, tmp_path,
+                                                                  monkeypatch, capsys):
+    """A second `dualm up` (a restart, a resume) on the same bundle, CPU class and policy reuses
+    the choice from the file a ``--slots auto`` worker reads, instead of measuring again."""
+    from dualm.coordinator import up
+
+    measured = []
+
+    def fake_rate(bundle, slots, tasks=0, seed=0, policy=None):
+        measured.append(slots)
+        return {8: 1.0, 16: 3.0, 32: 2.0}[slots]
+
+    monkeypatch.setattr(calibrate, "generation_rate", fake_rate)
+    policy = PolicyConfig(hidden=0)
+    assert up._measured_slots(str(tiny_bundle_path), policy, str(tmp_path)) == 16
+    assert "measured here by slot count: 8: 1, 16: 3, 32: 2" in capsys.readouterr().err
+    assert up._measured_slots(str(tiny_bundle_path), policy, str(tmp_path)) == 16
+    err = capsys.readouterr().err
+    assert len(measured) == 3 and "measured before" in err and "delete it" in err
+    sha = load_bundle(tiny_bundle_path).sha256
+    assert (tmp_path / f"{sha}.slots.json").is_file()  # the workers' own cache file

@@ -32,7 +32,7 @@ def tiny_run(tiny_bundle_path, tmp_path_factory):
     out = cli("up", "--workers", "1", "--no-monitor", "--bundle", str(tiny_bundle_path),
               "--runs-dir", str(runs), "--run", "ev", "--popsize", "4", "--episodes", "1",
               "--generations", "3", "--max-episode-steps", "40", "--held-out-every", "1",
-              "--held-out-episodes", "2", "--sigma0", "0.5")
+              "--held-out-episodes", "2", "--sigma0", "0.5", "--cache-dir", str(runs / "cache"))
     assert out.returncode == 0, out.stderr
     assert "slots per worker (env-steps/s measured here by slot count" in out.stderr  # calibrated
     return runs / "ev"
