@@ -363,6 +363,13 @@ class EvolutionConfig:
     torque free: the evolved linear walkers saturate their tanh on 19 steps in 20, a
     bang-bang gait whose outcome flips with the sign of a weighted sum (a deviation: a
     training-only reward; evaluation never uses it)."""
+    mean_norm_bound: float = 0.0
+    """After every update, a CMA mean whose Euclidean norm exceeds this is scaled back onto the
+    ball of that radius (0: no bound, the paper's search). Nothing in the paper's return stops
+    the mean from growing until tanh saturates (a linear walker's mean grows from norm 15 at
+    1,536 episodes to 55 at 28,928, with a mean |action| of 0.81 to 0.97); the bound keeps its
+    weighted sums in tanh's working range, where a sample's step moves the actions at first order
+    (a deviation; ``x0`` is taken as given and bounded from the first update on)."""
     block_sigma: str = ""
     """Initial step-size multipliers per policy block, e.g. ``"W2=10,b2=10"`` (blocks W1, b1, W2,
     b2, Ws, Wg, bg; a linear policy's W and b are W1 and b1; unnamed ones keep 1), on top of
@@ -407,6 +414,9 @@ class EvolutionConfig:
         if not math.isfinite(self.train_torque_cost):
             raise ConfigError("evolution.train_torque_cost must be a finite number, "
                               f"got {self.train_torque_cost}")
+        if not (math.isfinite(self.mean_norm_bound) and self.mean_norm_bound >= 0.0):
+            raise ConfigError("evolution.mean_norm_bound must be a finite number >= 0 (0: no "
+                              f"bound), got {self.mean_norm_bound}")
         if not math.isfinite(self.train_step_cost):
             raise ConfigError(f"evolution.train_step_cost must be a finite number, got {self.train_step_cost}")
         if self.stall_progress != STALL_PROGRESS_1CM and not self.early_stop_steps:

@@ -78,6 +78,7 @@ class RunIdentity:
     train_stall_penalty: float = 0.0
     train_step_cost: float = 0.0
     train_torque_cost: float = 0.0
+    mean_norm_bound: float = 0.0
     held_out_every: int = 0
     held_out_episodes: int = 16
     mirrored: bool = False

@@ -373,6 +373,7 @@ class Evolution:
         # archive's lookup gave (an unknown point would be clipped to a Mahalanobis norm).
         self._es.tell(self._asked, fitness.tolist(), check_points=False)
         self._asked = None
+        self._bound_mean()
         means = mean_returns(returns)
         finite = np.isfinite(means)
         ranked = np.where(finite, means, -np.inf)
@@ -396,6 +397,14 @@ class Evolution:
         )
         self.generation += 1
         return stats
+
+    def _bound_mean(self) -> None:
+        """``mean_norm_bound``: the updated mean scaled back onto the ball, in place (pycma
+        samples the next generation around ``es.mean``; its paths keep the unbounded step)."""
+        bound = self.cfg.mean_norm_bound
+        norm = float(np.linalg.norm(self._es.mean))
+        if bound > 0.0 and norm > bound:
+            self._es.mean *= bound / norm
 
     # -- state -----------------------------------------------------------------------------------
     @property

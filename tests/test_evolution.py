@@ -247,6 +247,30 @@ def test_x0_starts_the_search_from_a_given_policy():
             Evolution(N, cfg, x0=bad)
 
 
+def test_a_mean_norm_bound_keeps_the_mean_on_its_ball_and_off_is_the_plain_search():
+    """``mean_norm_bound``: a mean pulled far out by the returns (the optimum at 0.3 per entry,
+    norm 1.9) stays within the bound after every update and is sampled around there; a bound
+    the mean never reaches, and 0, give the plain search bit for bit."""
+    def run(bound: float, generations: int = 15) -> tuple[list[float], np.ndarray]:
+        cfg = EvolutionConfig(popsize=8, sigma0=0.3, episodes=1, seed=5, mean_norm_bound=bound)
+        evo, norms = Evolution(N, cfg), []
+        for _ in range(generations):
+            evo.tell(quadratic_returns(evo.ask(), 1))
+            norms.append(float(np.linalg.norm(evo.mean)))
+        return norms, evo.ask()
+
+    bounded, population = run(0.5)
+    assert max(bounded) <= 0.5 + 1e-12 and bounded[-1] == pytest.approx(0.5)
+    assert np.linalg.norm(population.mean(0)) < 0.5 + 3 * 0.3 * np.sqrt(N / 8)
+    plain, plain_population = run(0.0)
+    assert max(plain) > 0.5
+    far, far_population = run(1e6)
+    assert far == plain and np.array_equal(far_population, plain_population)
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="mean_norm_bound must be a finite number >= 0"):
+            EvolutionConfig(mean_norm_bound=bad)
+
+
 def test_nan_candidates_rank_last_and_stats_ignore_them():
     cfg = EvolutionConfig(popsize=4, sigma0=0.1, episodes=1, generations=1)
     evo = Evolution(N, cfg)
@@ -354,7 +378,8 @@ def test_checkpoints_are_atomic_kept_and_reloaded(tmp_path):
 @pytest.mark.parametrize("field,value", [("bundle_sha256", "cd" * 32), ("popsize", 8),
                                           ("cma", "full"), ("max_episode_steps", None),
                                           ("block_sigma", "W2=10,b2=10"),
-                                          ("policy_action_repeat", 2)])
+                                          ("policy_action_repeat", 2),
+                                          ("mean_norm_bound", 15.0)])
 def test_resume_refuses_other_bundle_or_settings(tmp_path, field, value):
     path = save_checkpoint(tmp_path, checkpoint(2, identity()))
     with pytest.raises(CheckpointError) as exc:
