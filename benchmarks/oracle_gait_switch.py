@@ -104,6 +104,29 @@ def where_they_ended(results, courses) -> Counter:
     return ends
 
 
+def episode_records(results) -> list[dict]:
+    """The engine's results as `dualm evaluate`'s episode records (``summarise`` reads them)."""
+    return [{"return": r.episode_return, "steps": r.steps, "fell": r.fell, "start_x": r.start_x,
+             "max_x": r.max_x, "moving_steps": r.moving_steps, "effort": r.effort}
+            for r in results]
+
+
+def publish(title: str, report: dict, results, courses, json_path: str | None, header: dict,
+            name: str) -> None:
+    """The report and where the episodes ended on stdout; with ``json_path``, a file in
+    `dualm evaluate --json`'s layout (``header`` first), so paired_compare.py reads it."""
+    print(format_report(title, report))
+    print("where the episodes ended:")
+    for (at, how, after), n in where_they_ended(results, courses).most_common():
+        print(f"  {n:3d}  {how} {at}{', ' + after if after else ''}")
+    if json_path:
+        with open(json_path, "w") as f:
+            json.dump({**header, "seed_stream": "held-out", "numerics": numerics_class(),
+                       "policies": {name: {**report,
+                                           "returns": [r.episode_return for r in results]}}},
+                      f, indent=1)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("params", help="the evolved policy (.npy)")
@@ -134,8 +157,7 @@ def main() -> None:
                              before=a.before, after=a.after, clear=a.clear, fresh=a.fresh)
     seeds = held_out_seeds(a.episodes)
     results = engine.run([EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)])
-    episodes = [{"return": r.episode_return, "steps": r.steps, "fell": r.fell, "start_x": r.start_x,
-                 "max_x": r.max_x, "moving_steps": r.moving_steps} for r in results]
+    episodes = episode_records(results)
     courses = [course_of(bundle.preset.env, s) for s in seeds]
     report = summarise(episodes, courses, END_X)
     share = engine.gait_steps / max(engine.gait_steps + engine.policy_steps, 1)
@@ -148,21 +170,11 @@ def main() -> None:
     title = f"{a.params}, its own gate" if a.watch_gate else \
         (f"{a.params} with the gait at {a.at} ({a.before:g} before, {a.after:g} after, clear "
          f"{a.clear}{', fresh' if a.fresh else ''}; {share:.1%} of the steps)")
-    print(format_report(title, report))
-    print("where the episodes ended:")
-    for (at, how, after), n in where_they_ended(results, courses).most_common():
-        print(f"  {n:3d}  {how} {at}{', ' + after if after else ''}")
-    if a.json:  # `dualm evaluate --json`'s layout, so paired_compare.py reads it
-        with open(a.json, "w") as f:
-            json.dump({"bundle": a.bundle, "seeds": seeds, "seed_stream": "held-out",
-                       "numerics": numerics_class(),
-                       "switch": {"policy": a.params, "at": a.at, "before": a.before,
-                                  "after": a.after, "clear": a.clear, "fresh": a.fresh,
-                                  "gait_share": share},
-                       "policies": {"gated" if a.watch_gate else "oracle": {**report,
-                                               "returns": [e["return"] for e in episodes]}}},
-                      f, indent=1)
-
+    publish(title, report, results, courses, a.json,
+            {"bundle": a.bundle, "seeds": seeds,
+             "switch": {"policy": a.params, "at": a.at, "before": a.before, "after": a.after,
+                        "clear": a.clear, "fresh": a.fresh, "gait_share": share}},
+            "gated" if a.watch_gate else "oracle")
 
 if __name__ == "__main__":
     main()

@@ -16,22 +16,20 @@ models see the action the env gets. The report is `dualm evaluate`'s, on the sam
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import replace
 
 import numpy as np
 import torch
 from distil_gate import _columns, fit_logistic
-from oracle_gait_switch import SwitchingEngine, where_they_ended
+from oracle_gait_switch import SwitchingEngine, episode_records, publish
 
 from dualm.common.bundle import load_bundle
 from dualm.common.env import END_X
-from dualm.common.numerics import numerics_class
 from dualm.common.policy import BatchedWeights, check_params
 from dualm.common.run_dir import load_params
 from dualm.common.seeds import episode_seeds, held_out_seeds
 from dualm.worker.engine import EpisodeTask
-from dualm.worker.evaluate import course_of, format_report, summarise
+from dualm.worker.evaluate import course_of, summarise
 
 
 class TwoExperts:
@@ -165,9 +163,7 @@ def main() -> None:
     engine = switched(gate)
     seeds = held_out_seeds(a.episodes)
     results = engine.run([EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)])
-    episodes = [{"return": r.episode_return, "steps": r.steps, "fell": r.fell, "start_x": r.start_x,
-                 "max_x": r.max_x, "moving_steps": r.moving_steps, "effort": r.effort}
-                for r in results]
+    episodes = episode_records(results)
     courses = [course_of(bundle.preset.env, s) for s in seeds]
     report = summarise(episodes, courses, END_X)
     if gate is not None:
@@ -176,24 +172,16 @@ def main() -> None:
         print(f"test: the gate agrees with the oracle on {(p == y).mean():.1%} of the steps "
               f"(zone {p[y].mean():.1%}, outside {(~p[~y]).mean():.1%})")
     share = engine.expert_steps / max(engine.expert_steps + engine.own_steps, 1)
-    print(format_report(f"{a.params} with {a.expert} at {a.at} ({a.before:g} before, "
-                        f"{a.after:g} after, clear {a.clear}; {share:.1%} of the steps)", report))
-    print("where the episodes ended:")
-    for (at, how, after), n in where_they_ended(results, courses).most_common():
-        print(f"  {n:3d}  {how} {at}{', ' + after if after else ''}")
-    if a.json:  # `dualm evaluate --json`'s layout, so paired_compare.py reads it
-        with open(a.json, "w") as f:
-            json.dump({"bundle": a.bundle, "seeds": seeds, "seed_stream": "held-out",
-                       "numerics": numerics_class(),
-                       "switch": {"policy": a.params, "expert": a.expert, "at": a.at,
-                                  "before": a.before, "after": a.after, "clear": a.clear,
-                                  "expert_share": share, "gate": a.gate or a.fit_gate,
-                                  "gate_inputs": a.gate_inputs if gate is not None else None,
-                                  "gate_smooth": a.gate_smooth, "fit_under": a.fit_under},
-                       "policies": {"oracle": {**report,
-                                               "returns": [e["return"] for e in episodes]}}},
-                      f, indent=1)
-
+    title = (f"{a.params} with {a.expert} at {a.at} ({a.before:g} before, {a.after:g} after, "
+             f"clear {a.clear}; {share:.1%} of the steps)")
+    publish(title, report, results, courses, a.json,
+            {"bundle": a.bundle, "seeds": seeds,
+             "switch": {"policy": a.params, "expert": a.expert, "at": a.at, "before": a.before,
+                        "after": a.after, "clear": a.clear, "expert_share": share,
+                        "gate": a.gate or a.fit_gate,
+                        "gate_inputs": a.gate_inputs if gate is not None else None,
+                        "gate_smooth": a.gate_smooth, "fit_under": a.fit_under}},
+            "oracle")
 
 if __name__ == "__main__":
     main()
