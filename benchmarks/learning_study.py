@@ -30,14 +30,14 @@ import json
 import math
 import pickle
 import time
-from dataclasses import replace
+from dataclasses import MISSING, fields, replace
 from pathlib import Path
 
 import numpy as np
 
 from dualm.common.atomic import write_atomic
 from dualm.common.bundle import load_bundle
-from dualm.common.config import with_current_evolution
+from dualm.common.config import EvolutionConfig, PolicyConfig, with_current_evolution
 from dualm.common.options import add_flags, given
 from dualm.common.policy import initial_stds, policy_shape
 from dualm.common.run_dir import load_params
@@ -180,6 +180,29 @@ def checkpoint(ckpt: Path, out: Path, evo: Evolution, run: dict, means: list[np.
     write_atomic(ckpt, pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL))
 
 
+def config_difference(saved: str, now: str) -> str | None:
+    """'section.name: saved X, now Y' for the first setting that differs between two config
+    lines, or None. A setting newer than the saved line was, when that was written, its
+    default (the behaviour before it existed), as for the coordinator's checkpoints."""
+    try:
+        old, new = json.loads(saved), json.loads(now)
+    except ValueError:
+        return "unreadable"
+    for section, cls in (("policy", PolicyConfig), ("evolution", EvolutionConfig)):
+        defaults = {f.name: f.default for f in fields(cls) if f.default is not MISSING}
+        old[section] = {**{k: v for k, v in defaults.items() if k in new.get(section, {})},
+                        **old.get(section, {})}
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            for name in sorted(set(a) | set(b)):
+                if a.get(name) != b.get(name):
+                    return f"{key}.{name}: saved {a.get(name)!r}, now {b.get(name)!r}"
+        elif a != b:
+            return f"{key}: saved {a!r}, now {b!r}"
+    return None
+
+
 def resume(out: Path, ckpt: Path, config: str, n_params: int, ev) -> tuple[Evolution, dict, list]:
     """The state of the run in ``out`` at its last checkpoint; ``out`` cut back to that point.
     SystemExit with one line when there is nothing to resume or the flags differ."""
@@ -189,9 +212,10 @@ def resume(out: Path, ckpt: Path, config: str, n_params: int, ev) -> tuple[Evolu
             first = f.readline().decode()
     except (OSError, pickle.UnpicklingError, EOFError) as e:
         raise SystemExit(f"--resume: cannot read {ckpt} or {out}: {e}") from None
-    if first != config:
-        raise SystemExit(f"--resume: the flags differ from the run's in {out} (its first line); "
-                         "give the same ones (only the budgets may change)")
+    differs = config_difference(first, config)
+    if differs:
+        raise SystemExit(f"--resume: the flags differ from the run's in {out} (its first line: "
+                         f"{differs}); give the same ones (only the budgets may change)")
     with out.open("r+b") as f:  # the lines written after the checkpoint come again
         f.truncate(state["out_bytes"])
     return Evolution.from_state_bytes(state["evolution"], n_params, ev), state["run"], state["means"]
