@@ -369,7 +369,10 @@ class EvolutionConfig:
     the mean from growing until tanh saturates (a linear walker's mean grows from norm 15 at
     1,536 episodes to 55 at 28,928, with a mean |action| of 0.81 to 0.97); the bound keeps its
     weighted sums in tanh's working range, where a sample's step moves the actions at first order
-    (a deviation; ``x0`` is taken as given and bounded from the first update on)."""
+    (a deviation; ``x0`` is taken as given and bounded from the first update on). Measured
+    (round 32 of the learning study, the linear recipe, bound 10 from scratch): CMA-ES's
+    step-size control answers the pull back by growing sigma (0.5 to 2.7 in 11,000 episodes),
+    so the samples saturate all the same and the walker folds up (-6.04 at 12,288 episodes)."""
     block_sigma: str = ""
     """Initial step-size multipliers per policy block, e.g. ``"W2=10,b2=10"`` (blocks W1, b1, W2,
     b2, Ws, Wg, bg; a linear policy's W and b are W1 and b1; unnamed ones keep 1), on top of
