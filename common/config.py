@@ -363,6 +363,12 @@ class EvolutionConfig:
     torque free: the evolved linear walkers saturate their tanh on 19 steps in 20, a
     bang-bang gait whose outcome flips with the sign of a weighted sum (a deviation: a
     training-only reward; evaluation never uses it)."""
+    train_weight_cost: float = 0.0
+    """Added to every training return of a candidate per unit of its squared parameter norm,
+    e.g. -0.001 (OpenAI ES's L2 weight decay, as a fitness term). 0 is the paper's rule, under
+    which nothing stops the weights from growing until tanh saturates; unlike a torque price, it
+    prices the scale of the weights, not the actions, so a gait that keeps its signs at a
+    smaller scale pays less without walking less (a deviation: a training-only reward)."""
     mean_norm_bound: float = 0.0
     """After every update, a CMA mean whose Euclidean norm exceeds this is scaled back onto the
     ball of that radius (0: no bound, the paper's search). Nothing in the paper's return stops
@@ -417,6 +423,9 @@ class EvolutionConfig:
         if not math.isfinite(self.train_torque_cost):
             raise ConfigError("evolution.train_torque_cost must be a finite number, "
                               f"got {self.train_torque_cost}")
+        if not math.isfinite(self.train_weight_cost):
+            raise ConfigError("evolution.train_weight_cost must be a finite number, "
+                              f"got {self.train_weight_cost}")
         if not (math.isfinite(self.mean_norm_bound) and self.mean_norm_bound >= 0.0):
             raise ConfigError("evolution.mean_norm_bound must be a finite number >= 0 (0: no "
                               f"bound), got {self.mean_norm_bound}")

@@ -79,6 +79,7 @@ class RunIdentity:
     train_step_cost: float = 0.0
     train_torque_cost: float = 0.0
     mean_norm_bound: float = 0.0
+    train_weight_cost: float = 0.0
     held_out_every: int = 0
     held_out_episodes: int = 16
     mirrored: bool = False

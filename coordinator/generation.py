@@ -122,14 +122,19 @@ class Generation:
     def training_returns(self) -> np.ndarray:
         """(popsize, episodes) returns CMA-ES ranks: the env's returns, with the paper's fall
         penalty swapped for ``train_fall_penalty``, ``train_stall_penalty`` added to stalled
-        episodes, ``train_step_cost`` per step and ``train_torque_cost`` per unit of motor effort
-        (all four the paper's rule by default)."""
+        episodes, ``train_step_cost`` per step, ``train_torque_cost`` per unit of motor effort and
+        ``train_weight_cost`` per unit of the candidate's squared norm (all five the paper's rule
+        by default)."""
         rows, cols = self.training_slice
         swap = self.cfg.train_fall_penalty - FALL_PENALTY
-        return (self._returns[rows, cols] + swap * self._fell[rows, cols]
-                + self.cfg.train_stall_penalty * self._stalled[rows, cols]
-                + self.cfg.train_step_cost * self._steps[rows, cols]
-                + self.cfg.train_torque_cost * self._effort[rows, cols])
+        returns = (self._returns[rows, cols] + swap * self._fell[rows, cols]
+                   + self.cfg.train_stall_penalty * self._stalled[rows, cols]
+                   + self.cfg.train_step_cost * self._steps[rows, cols]
+                   + self.cfg.train_torque_cost * self._effort[rows, cols])
+        if self.cfg.train_weight_cost:
+            norms = np.square(self.population[rows].astype(np.float64)).sum(axis=1)
+            returns = returns + self.cfg.train_weight_cost * norms[:, None]
+        return returns
 
     @property
     def training_episodes(self) -> int:

@@ -605,6 +605,7 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         pit_starts=float(ev.pit_starts), train_fall_penalty=float(ev.train_fall_penalty),
         train_stall_penalty=float(ev.train_stall_penalty), train_step_cost=float(ev.train_step_cost),
         train_torque_cost=float(ev.train_torque_cost), mean_norm_bound=float(ev.mean_norm_bound),
+        train_weight_cost=float(ev.train_weight_cost),
         held_out_every=ev.held_out_every,
         held_out_episodes=ev.held_out_episodes, mirrored=ev.mirrored,
         rank_mu_rate=float(ev.rank_mu_rate), block_sigma=ev.block_sigma,

@@ -92,6 +92,20 @@ def test_the_step_cost_makes_a_slow_walker_worth_less_than_a_fast_one():
         EvolutionConfig(train_step_cost=float("nan"))
 
 
+def test_the_weight_cost_prices_each_candidates_squared_norm_on_every_episode():
+    """Candidates [0..4] and [5..9] (squared norms 30 and 255): the same returns rank the
+    smaller one first once the weights are priced."""
+    cfg = EvolutionConfig(popsize=2, episodes=2, train_weight_cost=-0.01)
+    g = generation(0, cfg)
+    for c in (0, 1):
+        for e in (0, 1):
+            g.accept(Result(0, c, e, 10.0 + e, 1000, False, 10.0))
+    assert np.allclose(g.training_returns(), [[10.0 - 0.3, 11.0 - 0.3], [10.0 - 2.55, 11.0 - 2.55]])
+    assert EvolutionConfig().train_weight_cost == 0.0  # off by default: the paper's rule
+    with pytest.raises(ConfigError, match="train_weight_cost must be a finite number"):
+        EvolutionConfig(train_weight_cost=float("nan"))
+
+
 def test_the_torque_cost_makes_a_bang_bang_walker_worth_less_than_a_smooth_one():
     cfg = EvolutionConfig(popsize=2, episodes=1, train_torque_cost=-0.0016)
     g = generation(0, cfg)
