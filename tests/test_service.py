@@ -805,7 +805,11 @@ def test_a_waiting_worker_asks_which_coordinators_are_up_when_the_events_mislead
         worker.inbox.put(CoordinatorLiveliness("up-r", False))  # the late, stale delete
         worker._next_event()
         assert worker.coordinators == set()
-        worker._next_event()  # nothing more comes: it asks
+        # Nothing more comes: it asks. A query may go unanswered within its 2 s on a loaded
+        # machine (seen once beside two study runs); the waiting loop then asks again.
+        deadline = time.monotonic() + 20
+        while worker.coordinators != {"up-r"} and time.monotonic() < deadline:
+            worker._next_event()
         assert worker.coordinators == {"up-r"}
         token.undeclare()  # and a coordinator that is really gone stays gone
         time.sleep(0.5)
