@@ -32,7 +32,7 @@ from dualm.common.numerics import numerics_class
 from dualm.common.run_dir import load_params
 from dualm.common.seeds import held_out_seeds
 from dualm.worker.engine import EpisodeTask, RolloutEngine
-from dualm.worker.evaluate import PASS_MARGIN, course_of, format_report, summarise
+from dualm.worker.evaluate import PASS_MARGIN, course_of, episode_records, format_report, summarise
 
 
 class SwitchingEngine(RolloutEngine):
@@ -102,13 +102,6 @@ def where_they_ended(results, courses) -> Counter:
         ends[(at, "fell" if r.fell else "stood",
               "after a pit" if behind and behind[-1].kind == "pit" else "")] += 1
     return ends
-
-
-def episode_records(results) -> list[dict]:
-    """The engine's results as `dualm evaluate`'s episode records (``summarise`` reads them)."""
-    return [{"return": r.episode_return, "steps": r.steps, "fell": r.fell, "start_x": r.start_x,
-             "max_x": r.max_x, "moving_steps": r.moving_steps, "effort": r.effort}
-            for r in results]
 
 
 def publish(title: str, report: dict, results, courses, json_path: str | None, header: dict,

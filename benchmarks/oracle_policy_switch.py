@@ -21,7 +21,7 @@ from dataclasses import replace
 import numpy as np
 import torch
 from distil_gate import _columns, fit_logistic
-from oracle_gait_switch import SwitchingEngine, episode_records, publish
+from oracle_gait_switch import SwitchingEngine, publish
 
 from dualm.common.bundle import load_bundle
 from dualm.common.env import END_X
@@ -29,7 +29,7 @@ from dualm.common.policy import BatchedWeights, check_params
 from dualm.common.run_dir import load_params
 from dualm.common.seeds import episode_seeds, held_out_seeds
 from dualm.worker.engine import EpisodeTask
-from dualm.worker.evaluate import course_of, summarise
+from dualm.worker.evaluate import course_of, episode_records, summarise
 
 
 class TwoExperts:
@@ -39,9 +39,9 @@ class TwoExperts:
 
     def __init__(self, engine: PolicySwitchEngine, own: BatchedWeights, expert: BatchedWeights,
                  gate: tuple[np.ndarray, float] | None = None, smooth: float = 0.0,
-                 record_only: bool = False):
+                 record_only: bool = False, record: bool = True):
         self.engine, self.own, self.expert = engine, own, expert
-        self.smooth, self.record_only = smooth, record_only
+        self.smooth, self.record_only, self.record = smooth, record_only, record or record_only
         self.ema = np.zeros(len(engine._state))  # each row's smoothed gate logit
         self.gate = None if gate is None else (torch.from_numpy(gate[0].astype(np.float32)),
                                                float(gate[1]))
@@ -52,9 +52,10 @@ class TwoExperts:
         e = self.engine
         live = [i for i in range(x.shape[0]) if e._slots[rows.start + i] is not None]
         zone = {i: e._in_zone(rows.start + i) for i in live}
-        for i in live:
-            self.inputs.append(x[i].numpy().copy())
-            self.labels.append(zone[i])
+        if self.record:  # for fitting a gate, or checking one against the oracle
+            for i in live:
+                self.inputs.append(x[i].numpy().copy())
+                self.labels.append(zone[i])
         if self.record_only:
             return []
         if self.gate is None:
@@ -81,13 +82,14 @@ class TwoExperts:
 class PolicySwitchEngine(SwitchingEngine):
     def __init__(self, bundle, policy, expert_params: np.ndarray,
                  gate: tuple[np.ndarray, float] | None = None, smooth: float = 0.0,
-                 record_only: bool = False, **kwargs):
+                 record_only: bool = False, record: bool = True, **kwargs):
         super().__init__(bundle, policy, **kwargs)
         expert = BatchedWeights(self.shape, len(self._state))
         params = check_params(expert_params, self.shape)
         for row in range(len(self._state)):
             expert.load(row, params)
-        self._weights = TwoExperts(self, self._weights, expert, gate, smooth, record_only)  # type: ignore[assignment]
+        self._weights = TwoExperts(self, self._weights, expert, gate, smooth, record_only,
+                                   record)  # type: ignore[assignment]
         self.expert_steps = self.own_steps = 0
 
     def _start(self, row, task):
@@ -147,8 +149,8 @@ def main() -> None:
     params = load_params(a.params).astype(np.float32)
     expert = load_params(a.expert).astype(np.float32)
 
-    def switched(gate=None, record_only=False) -> PolicySwitchEngine:
-        return PolicySwitchEngine(bundle, policy, expert, gate, a.gate_smooth, record_only,
+    def switched(gate=None, record_only=False, record=True) -> PolicySwitchEngine:
+        return PolicySwitchEngine(bundle, policy, expert, gate, a.gate_smooth, record_only, record,
                                   slots=a.slots,
                                   zones=tuple(a.at.split(",")), before=a.before, after=a.after,
                                   clear=a.clear)
@@ -160,7 +162,7 @@ def main() -> None:
     if a.fit_gate:
         gate = fit_gate(switched(record_only=a.fit_under == 'own'), params, bundle, a)
         np.savez(a.fit_gate, wg=gate[0], bg=gate[1], inputs=a.gate_inputs)
-    engine = switched(gate)
+    engine = switched(gate, record=gate is not None)
     seeds = held_out_seeds(a.episodes)
     results = engine.run([EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)])
     episodes = episode_records(results)

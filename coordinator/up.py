@@ -195,11 +195,11 @@ def _measured_slots(bundle_path: str, policy, cache_dir: str | None = None) -> i
     does not spend half a minute measuring again."""
     from dualm.common.bundle import load_bundle
     from dualm.common.numerics import numerics_class
-    from dualm.worker.calibrate import cached_fastest_slots
+    from dualm.worker.calibrate import cached_fastest_slots, slots_cache
     from dualm.worker.service import DEFAULT_CACHE
 
     bundle = load_bundle(bundle_path)
-    cache = Path(os.path.expanduser(cache_dir or DEFAULT_CACHE)) / f"{bundle.sha256}.slots.json"
+    cache = slots_cache(cache_dir or DEFAULT_CACHE, bundle.sha256)
     best, rates = cached_fastest_slots(bundle, cache, numerics_class(), policy)
     if rates is None:
         print(f"dualm up: {best} slots per worker (measured before on this CPU class, kept in "

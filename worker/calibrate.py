@@ -16,6 +16,7 @@ that more slots amortise differs. A cached choice is kept per bundle, CPU class 
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -117,6 +118,12 @@ def fastest_slots_of(bundle, candidates=CANDIDATES, tasks: int = GENERATION_TASK
 def workload(policy: PolicyConfig | None) -> str:
     """The cache's name for a policy's workload (every field: each may change a step's cost)."""
     return "preset" if policy is None else json.dumps(asdict(policy), sort_keys=True)
+
+
+def slots_cache(cache_dir: str, bundle_sha256: str) -> Path:
+    """Where a bundle's slot choices are kept: beside the cached bundle, one file per bundle
+    (a ``--slots auto`` worker and ``dualm up`` read and write the same one)."""
+    return Path(os.path.expanduser(cache_dir)) / f"{bundle_sha256}.slots.json"
 
 
 def cached_fastest_slots(bundle, cache: Path, numerics: str,

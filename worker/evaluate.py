@@ -92,9 +92,14 @@ def _run_share(args: tuple[str, PolicyConfig, np.ndarray, list[int], int]) -> li
     bundle = load_bundle(bundle_path)
     engine = RolloutEngine(bundle, policy, slots=min(slots, max(len(seeds), 1)))
     tasks = [EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)]
+    return episode_records(engine.run(tasks))
+
+
+def episode_records(results) -> list[dict]:
+    """The engine's results as episode records (what :func:`summarise` reads)."""
     return [{"return": r.episode_return, "steps": r.steps, "fell": r.fell, "start_x": r.start_x,
              "max_x": r.max_x, "moving_steps": r.moving_steps, "effort": r.effort}
-            for r in engine.run(tasks)]
+            for r in results]
 
 
 def run_episodes(bundle: str, policy: PolicyConfig, params: np.ndarray, seeds: Sequence[int],

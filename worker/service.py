@@ -316,9 +316,9 @@ class Worker:
         return bundle
 
     def _measured_slots(self, bundle, info: RunInfo) -> int:
-        from dualm.worker.calibrate import cached_fastest_slots
+        from dualm.worker.calibrate import cached_fastest_slots, slots_cache
 
-        cache = Path(os.path.expanduser(self.cfg.cache_dir)) / f"{info.bundle_sha256}.slots.json"
+        cache = slots_cache(self.cfg.cache_dir, info.bundle_sha256)
         best, rates = cached_fastest_slots(bundle, cache, self.numerics, _policy_of(info))
         how = ("measured: " + ", ".join(f"{s}: {r:.0f}" for s, r in rates.items()) + " env-steps/s"
                if rates else f"kept in {cache}")
