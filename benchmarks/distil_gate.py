@@ -91,6 +91,43 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float, steps: int = 500) -> t
     return wr, float(b.detach()) - float(wr @ mu)
 
 
+def fit_mlp(x: np.ndarray, y: np.ndarray, hidden: int, epochs: int = 30, seed: int = 0,
+            weight_decay: float = 1e-4) -> dict[str, np.ndarray]:
+    """A one-hidden-layer tanh classifier (class-balanced BCE, Adam, minibatches of 512, seeded),
+    on standardised columns folded back into the first layer, so it reads the raw inputs:
+    logit = tanh(x W1 + b1) w2 + b2."""
+    pos = float(y.mean())
+    if not 0.0 < pos < 1.0:
+        raise SystemExit(f"fit_mlp: {pos:.0%} of the steps are in a zone: nothing to tell apart")
+    gen = torch.Generator().manual_seed(seed)
+    mu, sd = x.mean(0), x.std(0) + 1e-6
+    xt = torch.from_numpy(((x - mu) / sd).astype(np.float32))
+    yt = torch.from_numpy(y.astype(np.float32))
+    weight = torch.where(yt > 0, 0.5 / pos, 0.5 / (1 - pos))
+    first = torch.nn.Linear(x.shape[1], hidden)
+    last = torch.nn.Linear(hidden, 1)
+    with torch.no_grad():  # seeded initialisation, independent of torch's global generator
+        for layer in (first, last):
+            bound = 1.0 / layer.in_features ** 0.5
+            layer.weight.copy_(torch.rand(layer.weight.shape, generator=gen) * 2 * bound - bound)
+            layer.bias.zero_()
+    net = torch.nn.Sequential(first, torch.nn.Tanh(), last)
+    opt = torch.optim.Adam(net.parameters(), 1e-3, weight_decay=weight_decay)
+    for _ in range(epochs):
+        order = torch.randperm(len(xt), generator=gen)
+        for i in range(0, len(xt), 512):
+            j = order[i:i + 512]
+            loss = (weight[j] * torch.nn.functional.binary_cross_entropy_with_logits(
+                net(xt[j]).squeeze(1), yt[j], reduction="none")).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    w1 = first.weight.detach().numpy().T.astype(np.float64) / sd[:, None]
+    b1 = first.bias.detach().numpy().astype(np.float64) - mu @ w1
+    return {"w1": w1, "b1": b1, "w2": last.weight.detach().numpy()[0].astype(np.float64),
+            "b2": np.float64(last.bias.detach().numpy()[0])}
+
+
 def _columns(bundle, groups: list[str]) -> np.ndarray:
     """Indices of the named input groups in the policy's input (Fig. 2's order)."""
     from dualm.common.spaces import N_STATE

@@ -33,7 +33,7 @@ STALL_PROGRESS_MAX = 10.0
 """The largest ``stall_progress`` accepted: more than any walker moves in one early-stop window."""
 RANK_MU_RATE_MAX = 1000.0
 """The largest ``evolution.rank_mu_rate`` accepted (``Evolution`` also refuses c1 + cmu of 1 or more)."""
-POLICY_BLOCKS = ("W1", "b1", "W2", "b2", "Ws", "Wg", "bg")
+POLICY_BLOCKS = ("W1", "b1", "W2", "b2", "Ws", "Wg", "bg", "X", "G")
 """The policy's parameter blocks, in the flat vector's order (``evolution.block_sigma`` names them)."""
 
 
@@ -57,8 +57,9 @@ def parse_block_sigma(spec: str) -> dict[str, float]:
             factor = float(value)
         except ValueError:
             factor = math.nan
-        if not (math.isfinite(factor) and factor > 0.0):
-            raise ConfigError(f"evolution.block_sigma: {entry!r} needs a finite factor > 0")
+        if not (math.isfinite(factor) and factor >= 0.0):
+            raise ConfigError(f"evolution.block_sigma: {entry!r} needs a finite factor >= 0 "
+                              "(0: the block is held at x0)")
         factors[name] = factor
     return factors
 
@@ -189,6 +190,14 @@ class PolicyConfig:
     every step). The camera, the encoder, the policy and both dual models run only on the
     decision steps, so the LSTMs advance once per decision, with the held action, and a step
     costs little more than its physics on the k - 1 steps between. 1: act every step."""
+    expert_gate: int = 0
+    """H > 0: two experts of this shape and a gate, one layer of H tanh units on the latent z,
+    that hands the action to the second expert wherever its logit is above 0 (a hard switch).
+    The second expert's parameters (block X) and the gate's (block G) follow the first's in the
+    flat vector. A stair climber with a pit crosser and a gate fitted to where the pits are
+    (``benchmarks/oracle_policy_switch.py --fit-gate``) walk further than either alone;
+    ``evolution.block_sigma "G=0"`` holds the gate fixed while the experts evolve. A deviation
+    from the paper's single two-layer policy. 0: one policy."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("dualm", "so"):
@@ -207,6 +216,13 @@ class PolicyConfig:
             # the gait is a state machine on every step's contacts: it cannot hold an action
             raise ConfigError("policy.action_repeat > 1 (--action-repeat) needs policy.base_gait "
                               f"'none', got {self.base_gait!r}")
+        if self.expert_gate < 0:
+            raise ConfigError(f"policy.expert_gate (--expert-gate) must be 0 or positive, got "
+                              f"{self.expert_gate}")
+        if self.expert_gate and (self.base_gait != "none" or self.standardise_inputs):
+            # the gate reads the raw latents, and each expert acts alone where it is chosen
+            raise ConfigError("policy.expert_gate (--expert-gate) needs policy.base_gait 'none' "
+                              "and policy.standardise_inputs off")
         if self.lidar and self.standardise_inputs:
             # the bundle's input statistics were measured without the lidar
             raise ConfigError("policy.lidar and policy.standardise_inputs (--lidar, "
@@ -381,8 +397,9 @@ class EvolutionConfig:
     so the samples saturate all the same and the walker folds up (-6.04 at 12,288 episodes)."""
     block_sigma: str = ""
     """Initial step-size multipliers per policy block, e.g. ``"W2=10,b2=10"`` (blocks W1, b1, W2,
-    b2, Ws, Wg, bg; a linear policy's W and b are W1 and b1; unnamed ones keep 1), on top of
-    ``init_scale``: pycma's ``CMA_stds``. Kept in one spelling (``canonical_block_sigma``). For a walker
+    b2, Ws, Wg, bg, and X and G of an expert-gate policy; a linear policy's W and b are W1 and
+    b1; unnamed ones keep 1), on top of ``init_scale``: pycma's ``CMA_stds``. A factor of 0 holds
+    its block at x0: CMA-ES searches the other coordinates only (e.g. ``"G=0"``, a fixed gate). Kept in one spelling (``canonical_block_sigma``). For a walker
     widened from a linear one (``policy.skip``), whose linear weights are large and converged and
     whose new output layer W2 starts at 0, it lets the new layer be searched at the scale the
     actions need (a deviation; "" is the paper's single sigma0)."""

@@ -12,6 +12,8 @@ is a linear policy exactly, so a walker evolved as one can grow a hidden layer w
 CMA-ES works on a flat float vector; the layout is [W1 (hidden x n_in, row-major), b1, W2 (4 x hidden),
 b2], then Ws (4 x n_in) for a ``skip`` policy; [W (4 x n_in), b] for a linear policy (stored as
 W1, b1 with W2, b2 empty); a ``gated`` policy (``base_gait``) appends its gate, Wg (n_in) and bg.
+An ``expert_gate`` policy of H units is that layout twice, the first and the second expert (block
+X), then its gate on z (block G): Gw1 (H x n_z), Gb1 (H), Gw2 (H), Gb2 (1).
 Many
 candidates are evaluated at once as a batch of weight sets (``BatchedWeights``), one per rollout
 slot.
@@ -46,10 +48,22 @@ class PolicyShape:
     gate: bool = False
     """A gate g = sigmoid(Wg x + bg) between the policy and the base gait (``base_gait =
     "gated"``): n_in + 1 more parameters, last in the flat vector."""
+    expert_gate: int = 0
+    """Tanh units of the gate between two experts of this shape (``PolicyConfig.expert_gate``;
+    0: one policy)."""
+    n_z: int = 0
+    """Latents the expert gate reads: inputs N_STATE .. N_STATE + n_z, z in Fig. 2's order."""
 
     def __post_init__(self) -> None:
         if self.skip and self.hidden == 0:
             raise ValueError("a skip path needs a hidden layer (a linear policy is its own)")
+        if self.expert_gate and (self.gate or self.n_z <= 0):
+            raise ValueError("an expert gate needs n_z > 0 and no base-gait gate")
+
+    @property
+    def expert(self) -> PolicyShape:
+        """One expert's shape: this one without the expert gate."""
+        return dataclasses.replace(self, expert_gate=0) if self.expert_gate else self
 
     @property
     def linear(self) -> bool:
@@ -78,7 +92,8 @@ def policy_shape(policy: PolicyConfig, preset: Preset) -> PolicyShape:
     if policy.lidar:
         n_in += N_LIDAR
     return PolicyShape(kind=policy.kind, n_in=n_in, hidden=policy.hidden, lidar=policy.lidar,
-                       skip=policy.skip, gate=policy.base_gait == "gated")
+                       skip=policy.skip, gate=policy.base_gait == "gated",
+                       expert_gate=policy.expert_gate, n_z=preset.vae.n_z)
 
 
 def block_sizes(shape: PolicyShape) -> dict[str, int]:
@@ -92,13 +107,59 @@ def block_sizes(shape: PolicyShape) -> dict[str, int]:
         sizes["Ws"] = n_out * n_in
     if shape.gate:
         sizes.update(Wg=n_in, bg=1)
+    if shape.expert_gate:
+        g = shape.expert_gate
+        sizes.update(X=sum(sizes.values()), G=g * shape.n_z + 2 * g + 1)
     return sizes
+
+
+class ExpertGate(NamedTuple):
+    """The gate of an ``expert_gate`` policy: logit = Gw2 . tanh(Gw1 z + Gb1) + Gb2; the second
+    expert acts where the logit is above 0."""
+
+    w1: np.ndarray  # (H, n_z)
+    b1: np.ndarray  # (H,)
+    w2: np.ndarray  # (H,)
+    b2: np.ndarray  # (1,)
+
+    def logit(self, z: np.ndarray) -> float:
+        return float(self.w2 @ np.tanh(self.w1 @ z + self.b1) + self.b2[0])
+
+
+def split_experts(params: np.ndarray, shape: PolicyShape) -> tuple[np.ndarray, np.ndarray, ExpertGate]:
+    """(first expert, second expert, gate) of an ``expert_gate`` policy's flat vector."""
+    if not shape.expert_gate:
+        raise ValueError("split_experts needs an expert-gate shape (PolicyConfig.expert_gate)")
+    p = check_params(params, shape)
+    n, g, nz = shape.expert.n_params, shape.expert_gate, shape.n_z
+    gate = p[2 * n:]
+    return p[:n], p[n:2 * n], ExpertGate(gate[:g * nz].reshape(g, nz), gate[g * nz:g * nz + g],
+                                         gate[g * nz + g:g * nz + 2 * g], gate[-1:])
+
+
+def join_experts(first: np.ndarray, second: np.ndarray, gate: ExpertGate,
+                 shape: PolicyShape) -> np.ndarray:
+    """The flat vector of an ``expert_gate`` policy from its parts (``split_experts``' inverse)."""
+    if not shape.expert_gate:
+        raise ValueError("join_experts needs an expert-gate shape (PolicyConfig.expert_gate)")
+    g, nz = shape.expert_gate, shape.n_z
+    want = {"w1": (g, nz), "b1": (g,), "w2": (g,), "b2": (1,)}
+    for name, size in want.items():
+        if np.shape(getattr(gate, name)) != size:
+            raise ValueError(f"the gate's {name} must have shape {size}, got "
+                             f"{np.shape(getattr(gate, name))}")
+    parts = [check_params(first, shape.expert), check_params(second, shape.expert),
+             *(np.ravel(np.asarray(v, np.float32)) for v in gate)]
+    return check_params(np.concatenate(parts), shape)
 
 
 def fan_in_scales(shape: PolicyShape) -> np.ndarray:
     """Per-parameter 1 / sqrt(fan-in) in the flat layout: W1 and b1 get 1/sqrt(n_in), W2 and b2
     1/sqrt(hidden) (``EvolutionConfig.init_scale = "fan_in"``); a linear policy's W and b, a
     skip policy's Ws and a gate's Wg and bg get 1/sqrt(n_in)."""
+    if shape.expert_gate:  # each expert as one policy; the gate reads the n_z latents
+        one = fan_in_scales(shape.expert)
+        return np.concatenate([one, one, np.full(block_sizes(shape)["G"], 1.0 / np.sqrt(shape.n_z))])
     fan_in = {"W1": shape.n_in, "b1": shape.n_in, "W2": shape.hidden, "b2": shape.hidden,
               "Ws": shape.n_in, "Wg": shape.n_in, "bg": shape.n_in}
     return np.concatenate([np.full(n, 1.0 / np.sqrt(fan_in[b])) for b, n in block_sizes(shape).items()])
@@ -115,7 +176,8 @@ def initial_stds(shape: PolicyShape, init_scale: str, block_sigma: str) -> np.nd
     if missing:
         raise ConfigError(f"evolution.block_sigma names {', '.join(missing)}, which this policy "
                           f"does not have (it has {', '.join(sizes)}; W2 and b2 need a hidden "
-                          "layer, Ws --policy-skip on, Wg and bg --base-gait gated)")
+                          "layer, Ws --policy-skip on, Wg and bg --base-gait gated, X and G "
+                          "--expert-gate)")
     if init_scale != "fan_in" and not factors:
         return None
     base = fan_in_scales(shape) if init_scale == "fan_in" else np.ones(shape.n_params)
@@ -161,6 +223,8 @@ def check_params(params: np.ndarray, shape: PolicyShape) -> np.ndarray:
 
 
 def unflatten(params: np.ndarray, shape: PolicyShape) -> PolicyWeights:
+    if shape.expert_gate:  # two policies and a gate: see split_experts
+        raise ValueError("unflatten takes one policy; an expert-gate policy splits with split_experts")
     p = check_params(params, shape)
     sizes = block_sizes(shape)
     block = dict(zip(sizes, np.split(p, np.cumsum(list(sizes.values()))[:-1]), strict=True))
@@ -253,6 +317,12 @@ class DualMPolicy:
             raise ValueError("a gated policy acts through the engine (its gait runs per slot); "
                              "the single policy has no gait")
         self.shape = shape
+        self.second: DualMPolicy | None = None
+        self.expert_gate: ExpertGate | None = None
+        if shape.expert_gate:
+            first, second, self.expert_gate = split_experts(params, shape)
+            self.second = type(self)(shape.expert, second)
+            params, shape = first, shape.expert
         self.weights = unflatten(params, shape)
 
     def inputs(self, s, z, h_sm, h_om) -> np.ndarray:
@@ -263,10 +333,17 @@ class DualMPolicy:
         """``lidar``: float[10], for (and only for) a ``lidar`` shape."""
         if (lidar is not None) != self.shape.lidar:
             raise ValueError(f"this policy {'needs' if self.shape.lidar else 'takes no'} lidar values")
-        w = self.weights
         x = self.inputs(s, z, h_sm, h_om)
         if lidar is not None:
             x = np.concatenate([x, np.asarray(lidar, np.float32)])
+        gate = self.expert_gate
+        if self.second is not None and gate is not None and gate.logit(np.asarray(z, np.float32)) > 0:
+            return self.second.act_on(x)
+        return self.act_on(x)
+
+    def act_on(self, x: np.ndarray) -> np.ndarray:
+        """The action for the whole input vector x (``inputs``, then the lidar)."""
+        w = self.weights
         first = np.tanh(w.w1 @ x + w.b1)
         if self.shape.linear:
             return first
@@ -298,6 +375,12 @@ class BatchedWeights:
 
     def __init__(self, shape: PolicyShape, rows: int):
         self.shape = shape
+        self.second = BatchedWeights(shape.expert, rows) if shape.expert_gate else None
+        g, nz = shape.expert_gate, shape.n_z
+        self.gw1 = torch.zeros(rows, g, nz)  # the expert gate's layers (empty without one)
+        self.gb1 = torch.zeros(rows, g, 1)
+        self.gw2 = torch.zeros(rows, 1, g)
+        self.gb2 = torch.zeros(rows, 1, 1)
         h, n_in, n_out = shape.hidden, shape.n_in, shape.n_out
         self.w1 = torch.zeros(rows, shape.first_width, n_in)
         self.b1 = torch.zeros(rows, shape.first_width, 1)
@@ -308,7 +391,15 @@ class BatchedWeights:
         self.bg = torch.zeros(rows, 1, 1)
 
     def load(self, row: int, params: np.ndarray) -> None:
-        w = unflatten(params, self.shape)
+        if self.second is not None:
+            first, second, gate = split_experts(params, self.shape)
+            self.second.load(row, second)
+            self.gw1[row] = torch.from_numpy(gate.w1)
+            self.gb1[row, :, 0] = torch.from_numpy(gate.b1)
+            self.gw2[row, 0] = torch.from_numpy(gate.w2)
+            self.gb2[row, 0, 0] = float(gate.b2[0])
+            params = first
+        w = unflatten(params, self.shape.expert)
         self.w1[row] = torch.from_numpy(w.w1)
         self.b1[row, :, 0] = torch.from_numpy(w.b1)
         if not self.shape.linear:
@@ -322,6 +413,18 @@ class BatchedWeights:
 
     def forward(self, x: torch.Tensor, rows: slice) -> torch.Tensor:
         """x: (R', n_in) for the slots ``rows`` -> (R', n_out) actions in [-1, 1]."""
+        a = self._expert_forward(x, rows)
+        if self.second is None:
+            return a
+        return torch.where(self.second_chosen(x, rows).unsqueeze(1), self.second.forward(x, rows), a)
+
+    def second_chosen(self, x: torch.Tensor, rows: slice) -> torch.Tensor:
+        """(R',) bool: the rows whose expert gate hands the action to the second expert."""
+        z = x[:, N_STATE:N_STATE + self.shape.n_z].unsqueeze(-1)
+        hidden = torch.tanh(torch.baddbmm(self.gb1[rows], self.gw1[rows], z))
+        return torch.baddbmm(self.gb2[rows], self.gw2[rows], hidden).view(-1) > 0.0
+
+    def _expert_forward(self, x: torch.Tensor, rows: slice) -> torch.Tensor:
         column = x.unsqueeze(-1)
         first = torch.tanh(torch.baddbmm(self.b1[rows], self.w1[rows], column))
         if self.shape.linear:

@@ -46,7 +46,7 @@ from dualm.common.config import (
 )
 from dualm.common.errors import InvalidInput
 
-SCHEMA_VERSION = 10
+SCHEMA_VERSION = 11
 """2: tasks carry their start and full-episode flag, results whether the walker fell and how far
 it got, the run info the input standardisation, summaries the held-out curve. 3: every task
 carries its lease token and every result echoes it; task and result batches name the
@@ -324,6 +324,9 @@ class RunInfo:
     """The policy has a linear path beside its hidden layer (``PolicyConfig.skip``)."""
     policy_action_repeat: int = 1
     """Env steps each decision of the policy is held (``PolicyConfig.action_repeat``)."""
+    policy_expert_gate: int = 0
+    """Tanh units of the gate between two experts (``PolicyConfig.expert_gate``; 0: one policy;
+    since schema 11)."""
     max_episode_steps: int | None = None
     """Episode length cap for this run (None: the bundle preset's limit)."""
     early_stop_steps: int | None = None
@@ -359,6 +362,7 @@ class RunInfo:
             policy_lidar=_bool(d, "policy_lidar"),
             policy_skip=_bool(d, "policy_skip"),
             policy_action_repeat=_int(d, "policy_action_repeat", 1, MAX_ACTION_REPEAT),
+            policy_expert_gate=_int(d, "policy_expert_gate", 0, 1 << 12),
             max_episode_steps=_opt_int(d, "max_episode_steps", 1, MAX_STEPS),
             early_stop_steps=_opt_int(d, "early_stop_steps", 1, MAX_STEPS),
             stall_progress=_stall_progress(d),

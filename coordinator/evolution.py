@@ -334,16 +334,25 @@ class Evolution:
             # Every candidate's antithetic twin, unconditionally (pycma's default mirrors only
             # populations under 6, selectively).
             opts.update(CMA_mirrors=cfg.popsize // 2, CMA_mirrormethod=0)
-        if stds is not None:
-            if np.shape(stds) != (self.n_params,):
-                raise ValueError(f"stds must have {self.n_params} entries, got {np.shape(stds)}")
-            opts["CMA_stds"] = np.asarray(stds, np.float64)
         if x0 is None:
             x0 = np.zeros(self.n_params)
         elif np.shape(x0) != (self.n_params,) or not np.isfinite(x0).all():
             raise ValueError(f"x0 must be {self.n_params} finite values, got shape {np.shape(x0)}")
-        self._es = _without_archive(
-            cma.CMAEvolutionStrategy(np.asarray(x0, np.float64), cfg.sigma0, opts))
+        x0 = np.asarray(x0, np.float64)
+        self._free: np.ndarray | None = None
+        """Indices CMA-ES searches where some are held at x0 (a step-size factor of 0), else None."""
+        self._held = x0.copy()
+        if stds is not None:
+            stds = np.asarray(stds, np.float64)
+            if stds.shape != (self.n_params,):
+                raise ValueError(f"stds must have {self.n_params} entries, got {stds.shape}")
+            if (stds == 0.0).any():
+                if not (stds > 0.0).any():
+                    raise ValueError("every parameter is held at x0: nothing to search")
+                self._free = np.flatnonzero(stds > 0.0)
+                stds, x0 = stds[self._free], x0[self._free]
+            opts["CMA_stds"] = stds
+        self._es = _without_archive(cma.CMAEvolutionStrategy(x0, cfg.sigma0, opts))
         self._normals = _prefetching(self._es)
         _check_rates(self._es)
 
@@ -355,8 +364,16 @@ class Evolution:
         if self._asked is None:
             self._asked = self._es.ask()
             self._normals.prefetch()  # the next generation's samples, while this one runs
-            self._population = np.asarray(self._asked, dtype=np.float32)
+            self._population = self._whole(np.asarray(self._asked)).astype(np.float32)
         return self._population
+
+    def _whole(self, searched: np.ndarray) -> np.ndarray:
+        """Full parameter vectors (float64, ..., n_params) from the searched coordinates."""
+        if self._free is None:
+            return searched
+        whole = np.broadcast_to(self._held, (*searched.shape[:-1], self.n_params)).copy()
+        whole[..., self._free] = searched
+        return whole
 
     def tell(self, returns: np.ndarray) -> GenerationStats:
         """Update CMA with the episode returns of the asked population; returns the stats."""
@@ -409,8 +426,8 @@ class Evolution:
     # -- state -----------------------------------------------------------------------------------
     @property
     def mean(self) -> np.ndarray:
-        """Current CMA distribution mean (float64, n_params)."""
-        return np.array(self._es.mean, dtype=np.float64)
+        """Current CMA distribution mean (float64, n_params; held coordinates at x0)."""
+        return self._whole(np.array(self._es.mean, dtype=np.float64))
 
     @property
     def sigma(self) -> float:
@@ -446,6 +463,8 @@ class Evolution:
                     "best_return": self.best_return,
                     "best_params": self.best_params,
                     "best_generation": self.best_generation,
+                    "free": self._free,
+                    "held": self._held if self._free is not None else None,
                 },
                 protocol=pickle.HIGHEST_PROTOCOL,
             )
@@ -469,6 +488,10 @@ class Evolution:
         self.best_generation = int(state["best_generation"])
         self._asked = None
         self._population = np.empty((0, self.n_params), np.float32)
-        if int(self._es.N) != self.n_params:
+        self._free = state.get("free")  # (a checkpoint from before held blocks has none)
+        held = state.get("held")
+        self._held = np.zeros(self.n_params) if held is None else np.asarray(held, np.float64)
+        searched = self.n_params if self._free is None else len(self._free)
+        if int(self._es.N) != searched or self._held.shape != (self.n_params,):
             raise ValueError(f"saved CMA state has {self._es.N} parameters, expected {n_params}")
         return self

@@ -216,6 +216,7 @@ class Coordinator:
             episodes=cfg.evolution.episodes, policy_standardise=cfg.policy.standardise_inputs,
             policy_base_gait=cfg.policy.base_gait, policy_lidar=cfg.policy.lidar,
             policy_skip=cfg.policy.skip, policy_action_repeat=cfg.policy.action_repeat,
+            policy_expert_gate=cfg.policy.expert_gate,
             max_episode_steps=cfg.max_episode_steps,
             early_stop_steps=cfg.early_stop_steps,
             stall_progress=float(cfg.evolution.stall_progress),
@@ -611,6 +612,7 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         rank_mu_rate=float(ev.rank_mu_rate), block_sigma=ev.block_sigma,
         policy_base_gait=cfg.policy.base_gait, policy_lidar=cfg.policy.lidar,
         policy_skip=cfg.policy.skip, policy_action_repeat=cfg.policy.action_repeat,
+        policy_expert_gate=cfg.policy.expert_gate,
         x0_sha256="" if cfg.x0 is None else file_sha256(cfg.x0),
     )
 

@@ -176,7 +176,7 @@ def test_block_sigma_scales_each_named_block_of_the_flat_vector_and_names_a_bad_
     assert canonical_block_sigma("b2=10, W2=10") == canonical_block_sigma("W2=10.0,b2=10,W1=1") == "W2=10.0,b2=10.0"
     assert EvolutionConfig(block_sigma="b2=10, W2=10").block_sigma == "W2=10.0,b2=10.0"
     assert EvolutionConfig(block_sigma="W2=1").block_sigma == ""  # a factor of 1 is no setting
-    for bad in ("W3=2", "W2", "W2=0", "W2=nan", "W2=x", "W2=2,W2=3"):
+    for bad in ("W3=2", "W2", "W2=-1", "W2=nan", "W2=x", "W2=2,W2=3"):
         with pytest.raises(ConfigError, match="evolution.block_sigma"):
             EvolutionConfig(block_sigma=bad)
 

@@ -345,7 +345,8 @@ def _policy_of(info: RunInfo):
     return PolicyConfig(kind=info.policy_kind, hidden=info.policy_hidden,
                         standardise_inputs=info.policy_standardise, base_gait=info.policy_base_gait,
                         lidar=info.policy_lidar, skip=info.policy_skip,
-                        action_repeat=info.policy_action_repeat)
+                        action_repeat=info.policy_action_repeat,
+                        expert_gate=info.policy_expert_gate)
 
 
 class _RunLoop:
