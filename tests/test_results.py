@@ -66,8 +66,11 @@ def test_committed_policies_reproduce_their_held_out_returns(preset):
 
 
 BEST = RESULTS / "study" / "linear20" / "LIN_full_s2_mean_28928"
-"""The best policy measured (README, "Does the walker walk?"): a learning-study CMA mean, a bare
-``.npy`` beside its ``dualm evaluate --json`` report rather than a run folder."""
+"""The best single policy measured (README, "Does the walker walk?"): a learning-study CMA mean,
+a bare ``.npy`` beside its ``dualm evaluate --json`` report rather than a run folder."""
+EXPERTS = RESULTS / "study" / "round33" / "experts_mlp32"
+"""The best walker without an oracle: that climber, seed 3's pit crosser and a gate on z
+(``--expert-gate 32``), scored by ``dualm evaluate`` on the AMD EPYC class."""
 
 
 def _replay_bare(stem: Path, episodes: int) -> tuple[dict, list[float]]:
@@ -77,14 +80,15 @@ def _replay_bare(stem: Path, episodes: int) -> tuple[dict, list[float]]:
                                  episodes)[stem.name]
 
 
-def test_the_best_study_policy_reproduces_its_held_out_returns():
-    report, got = _replay_bare(BEST, EPISODES)
+@pytest.mark.parametrize("stem", [BEST, EXPERTS], ids=lambda s: s.name)
+def test_the_best_study_policies_reproduce_their_held_out_returns(stem):
+    report, got = _replay_bare(stem, EPISODES)
     (entry,) = report["policies"].values()
     if report["numerics"] != numerics_class():
-        _, again = _replay_bare(BEST, 1)
+        _, again = _replay_bare(stem, 1)
         assert again == got[:1], "the replay is not deterministic here"
-        pytest.skip(f"{BEST.name} was scored on CPU class {report['numerics']!r}, this is "
-                    f"{numerics_class()!r}: compare `dualm evaluate --params {BEST}.npy` by hand")
+        pytest.skip(f"{stem.name} was scored on CPU class {report['numerics']!r}, this is "
+                    f"{numerics_class()!r}: compare `dualm evaluate --params {stem}.npy` by hand")
     assert got == entry["returns"][:EPISODES], (
-        f"{BEST}: the returns differ from the committed ones; the numerics changed (regenerate "
+        f"{stem}: the returns differ from the committed ones; the numerics changed (regenerate "
         "the committed results) or this machine differs in what the CPU class does not capture")
