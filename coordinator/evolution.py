@@ -417,7 +417,8 @@ class Evolution:
 
     def _bound_mean(self) -> None:
         """``mean_norm_bound``: the updated mean scaled back onto the ball, in place (pycma
-        samples the next generation around ``es.mean``; its paths keep the unbounded step)."""
+        samples the next generation around ``es.mean``; its paths keep the unbounded step).
+        With held blocks the norm is that of the searched coordinates, the part that moves."""
         bound = self.cfg.mean_norm_bound
         norm = float(np.linalg.norm(self._es.mean))
         if bound > 0.0 and norm > bound:
