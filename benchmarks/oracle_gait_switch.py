@@ -39,10 +39,10 @@ class SwitchingEngine(RolloutEngine):
     """The engine with the base gait replacing the policy's action inside the oracle's zones."""
 
     def __init__(self, *args, zones: tuple[str, ...], before: float, after: float,
-                 clear: float | None, fresh: bool = False, **kwargs):
+                 clear: float | None, fresh: bool = False, invert: bool = False, **kwargs):
         super().__init__(*args, **kwargs)
         self.zones, self.before, self.after, self.clear = zones, before, after, clear
-        self.fresh = fresh
+        self.fresh, self.invert = fresh, invert
         self.gait_steps = self.policy_steps = 0
         self._inside = [False] * len(self.envs)
         self.gates: dict[bool, list[float]] = {True: [], False: []}
@@ -76,7 +76,7 @@ class SwitchingEngine(RolloutEngine):
         for i in live:
             gait = self._gaits[start + i]
             assert gait is not None
-            inside = self._in_zone(start + i)
+            inside = self._in_zone(start + i) != self.invert
             if self.fresh and inside and not self._inside[start + i]:
                 # a controller started at the hand-over, as from a standstill
                 gait = self._gaits[start + i] = HeuristicGait()
@@ -133,6 +133,9 @@ def main() -> None:
     ap.add_argument("--fresh", action="store_true",
                     help="start a new gait controller at each hand-over (its state machine from "
                          "the start) instead of the one that ran beside the policy")
+    ap.add_argument("--invert", action="store_true",
+                    help="the gait walks outside the zones (the grass between obstacles) and the "
+                         "policy inside them: what the gait's pace would give the walker")
     ap.add_argument("--watch-gate", action="store_true",
                     help="the policy is a --base-gait gated one: no oracle, report its own "
                          "gate inside and outside the oracle's zones")
@@ -147,7 +150,8 @@ def main() -> None:
                      base_gait="gated" if a.watch_gate else "heuristic")
     params = load_params(a.params).astype(np.float32)
     engine = SwitchingEngine(bundle, policy, slots=a.slots, zones=tuple(a.at.split(",")),
-                             before=a.before, after=a.after, clear=a.clear, fresh=a.fresh)
+                             before=a.before, after=a.after, clear=a.clear, fresh=a.fresh,
+                             invert=a.invert)
     seeds = held_out_seeds(a.episodes)
     results = engine.run([EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)])
     episodes = episode_records(results)
@@ -161,12 +165,13 @@ def main() -> None:
                   f"mean {v.mean():.3f}, above 0.5 on {(v > 0.5).mean():.1%}, above 0.1 on "
                   f"{(v > 0.1).mean():.1%}")
     title = f"{a.params}, its own gate" if a.watch_gate else \
-        (f"{a.params} with the gait at {a.at} ({a.before:g} before, {a.after:g} after, clear "
+        (f"{a.params} with the gait {'away from' if a.invert else 'at'} {a.at} ({a.before:g} before, {a.after:g} after, clear "
          f"{a.clear}{', fresh' if a.fresh else ''}; {share:.1%} of the steps)")
     publish(title, report, results, courses, a.json,
             {"bundle": a.bundle, "seeds": seeds,
              "switch": {"policy": a.params, "at": a.at, "before": a.before, "after": a.after,
-                        "clear": a.clear, "fresh": a.fresh, "gait_share": share}},
+                        "clear": a.clear, "fresh": a.fresh, "invert": a.invert,
+                        "gait_share": share}},
             "gated" if a.watch_gate else "oracle")
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Env-steps/s of the full DualM closed loop against the physics-only ceiling, in one run.
 
     python benchmarks/rollout_throughput.py [--bundle FILE] [--steps N] [--presets fast paper]
-                                            [--action-repeat K]
+                                            [--action-repeat K] [--policy-hidden H]
+                                            [--expert-gate G]
 
 Prints env-steps/s of gymnasium's BipedalWalkerHardcore-v3 without rendering (random actions:
 the ceiling), and of the rollout engine (render -> VAE encoder -> both LSTMs -> policy -> physics)
@@ -11,7 +12,9 @@ as they are in evolution. Without --bundle, freshly initialised networks of each
 used (the same cost as trained ones). After each preset: where the time goes per step at B = 32
 (physics / course build / terrain strip / render / encoder / LSTMs / policy / overhead).
 ``--action-repeat K``: the policy holds each decision for K steps (``policy.action_repeat``, a
-learning setting): the networks and the camera run on one step in K.
+learning setting): the networks and the camera run on one step in K. ``--policy-hidden`` and
+``--expert-gate`` measure another policy than the preset's (e.g. the linear policy, or two linear
+experts and a gate of G units: the study's best walkers).
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import numpy as np
 from env_throughput import steps_per_second  # the sibling script (benchmarks/ is on sys.path)
 
 from dualm.common.bundle import build_untrained_bundle, load_bundle
-from dualm.common.config import load_preset
+from dualm.common.config import PolicyConfig, load_preset
 from dualm.worker.engine import EpisodeTask, RolloutEngine
 
 
@@ -39,7 +42,7 @@ def ceiling(steps: int) -> float:
 
 
 def closed_loop(bundle, slots: int, steps: int, long: bool = False,
-                action_repeat: int = 1) -> tuple[float, float]:
+                action_repeat: int = 1, policy: PolicyConfig | None = None) -> tuple[float, float]:
     """(env-steps/s, mean episode length) of the engine over at least ``steps`` env steps.
 
     Tasks look like a generation's: random candidates, 2 episode seeds shared by 32 candidates
@@ -47,10 +50,13 @@ def closed_loop(bundle, slots: int, steps: int, long: bool = False,
     ``long`` uses candidates near a standing policy (output bias only), whose episodes run long,
     as they do once evolution has taught the walker not to fall.
     """
-    policy = replace(bundle.preset.policy, action_repeat=action_repeat)
+    policy = replace(policy or bundle.preset.policy, action_repeat=action_repeat)
     engine = RolloutEngine(bundle, policy, slots=slots)
     rng = np.random.default_rng(0)
     n = engine.n_params
+    # each expert's output bias (an expert-gate policy's flat vector: expert 1, expert 2, gate)
+    one = engine.shape.expert.n_params
+    biases = [one * (e + 1) - len(STAND) for e in range(2 if engine.shape.expert_gate else 1)]
     steps = max(steps, 150 * slots)  # every slot runs several episodes, not just its first
     done_steps, episodes, next_id = 0, 0, 0
     start = time.perf_counter()
@@ -58,7 +64,8 @@ def closed_loop(bundle, slots: int, steps: int, long: bool = False,
         while engine.free_slots:
             params = (rng.normal(size=n) * (0.01 if long else 0.3)).astype(np.float32)
             if long:
-                params[-4:] += STAND
+                for b in biases:
+                    params[b:b + len(STAND)] += STAND
             seed = 2 * (next_id // 64) + next_id % 2
             engine.submit(EpisodeTask(next_id, params, seed=seed))
             next_id += 1
@@ -105,11 +112,11 @@ def _groups() -> dict[str, list[tuple[str, int | None, str]]]:
     }
 
 
-def time_split(bundle, slots: int, steps: int) -> dict[str, float]:
+def time_split(bundle, slots: int, steps: int, policy: PolicyConfig | None = None) -> dict[str, float]:
     """Share of the closed loop's time per component (cProfile), summing to 1."""
     prof = cProfile.Profile()
     prof.enable()
-    closed_loop(bundle, slots, steps)
+    closed_loop(bundle, slots, steps, policy=policy)
     prof.disable()
     stats = pstats.Stats(prof).stats
     total = sum(v[2] for v in stats.values())  # every function's own time: the whole run
@@ -130,6 +137,10 @@ def main() -> None:
     parser.add_argument("--presets", nargs="+", default=["fast", "paper"])
     parser.add_argument("--action-repeat", type=int, default=1,
                         help="env steps each policy decision is held (policy.action_repeat)")
+    parser.add_argument("--policy-hidden", type=int, default=None,
+                        help="the policy's hidden units (0: linear; default: the preset's)")
+    parser.add_argument("--expert-gate", type=int, default=0,
+                        help="two experts and a gate of this many tanh units (policy.expert_gate)")
     args = parser.parse_args()
     # This machine is shared and noisy: each measurement is bracketed by two ceiling runs and
     # reported as a ratio to their mean; the spread of the two is printed beside it.
@@ -138,17 +149,21 @@ def main() -> None:
         bundle = load_bundle(args.bundle) if args.bundle else None
         if bundle is None or bundle.preset.env.image_shape != preset.env.image_shape:
             bundle = build_untrained_bundle(preset, seed=0)
+        hidden = bundle.preset.policy.hidden if args.policy_hidden is None else args.policy_hidden
+        policy = replace(bundle.preset.policy, hidden=hidden, expert_gate=args.expert_gate)
+        label = f" h={hidden}" + (f" gate={args.expert_gate}" if args.expert_gate else "") \
+            if policy != bundle.preset.policy else ""
         for long, slots in ((False, 1), (False, 8), (False, 32), (True, 8), (True, 32)):
             before = ceiling(args.steps)
-            rate, length = closed_loop(bundle, slots, args.steps, long, args.action_repeat)
+            rate, length = closed_loop(bundle, slots, args.steps, long, args.action_repeat, policy)
             after = ceiling(args.steps)
             top = (before + after) / 2
             kind = "long" if long else "random"
             held = f" K={args.action_repeat}" if args.action_repeat > 1 else ""
-            print(f"DualM closed loop {name:5s}{held} B={slots:<3d} {kind:6s} {rate:7.0f} steps/s   ceiling "
+            print(f"DualM closed loop {name:5s}{held}{label} B={slots:<3d} {kind:6s} {rate:7.0f} steps/s   ceiling "
                   f"{top:6.0f} steps/s (runs {min(before, after):.0f}-{max(before, after):.0f})   "
                   f"ratio {rate / top:4.2f}x   (mean episode {length:.0f} steps)", flush=True)
-        shares = time_split(bundle, 32, args.steps)
+        shares = time_split(bundle, 32, args.steps, policy)
         print(f"\nwhere the time goes at {name}, B=32, random candidates (cProfile, share of the run):")
         for label, share in shares.items():
             print(f"  {label:48s} {100 * share:5.1f}%")
