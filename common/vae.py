@@ -100,14 +100,8 @@ class VAE(nn.Module):
         # Scaled in place: one float image batch fewer to allocate and fault in (250x600 x 8
         # images: 4.8 MB; the encoder 7% faster at `paper`, the same bits). With one channel,
         # NCHW and NHWC are the same memory: the convolutions see channels-last input either way.
-        dtype = self.enc_head.weight.dtype
-        if dtype == torch.float32:
-            # uint8 times a float scalar is float32 in one pass, the cast and the scaling fused:
-            # the same bits as casting and then scaling (all 256 values checked).
-            x = images_uint8.unsqueeze(1).mul(1.0 / 255.0)
-        else:
-            x = images_uint8.unsqueeze(1).to(dtype, copy=True)  # ours to scale
-            x.mul_(1.0 / 255.0)
+        x = images_uint8.unsqueeze(1).to(self.enc_head.weight.dtype, copy=True)  # ours to scale
+        x.mul_(1.0 / 255.0)
         direct = (self._nhwc and _ONEDNN and torch.backends.mkldnn.enabled and x.is_cpu
                   and x.dtype == torch.float32 and not torch.is_grad_enabled())
         for conv in self.enc:

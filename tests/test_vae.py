@@ -72,16 +72,6 @@ def test_the_rollout_encoder_gives_one_image_the_bits_of_a_block(name):
             y = torch.relu(conv(y))
 
 
-def test_the_fused_cast_and_scale_is_bit_identical_to_cast_then_scale():
-    """``_features`` turns uint8 into float32 in one multiply; the committed results were made
-    with a cast and then an in-place scale. Exhaustive over the 256 values a pixel can take."""
-    pixels = torch.arange(256, dtype=torch.uint8).reshape(1, 16, 16)
-    fused = pixels.unsqueeze(1).mul(1.0 / 255.0)
-    old = pixels.unsqueeze(1).to(torch.float32, copy=True)
-    old.mul_(1.0 / 255.0)
-    assert fused.dtype == torch.float32 and torch.equal(fused, old)
-
-
 def synthetic_frames(n: int, shape=(64, 160), seed: int = 0) -> torch.Tensor:
     """Sky over ground at a random height with a white box: the walker's images, simplified."""
     rng = np.random.default_rng(seed)
