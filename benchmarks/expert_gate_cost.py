@@ -1,0 +1,85 @@
+"""What the expert gate costs per env step: the same episodes run by a linear walker alone and by
+that walker inside an ``--expert-gate`` policy whose gate never opens (its returns are the
+walker's, bit for bit: tests/test_expert_gate.py), interleaved in one process.
+
+    python benchmarks/expert_gate_cost.py [--bundle results/fast/bundle.pt] [--gate 32] [--rounds 3]
+
+The gated engine computes both experts and the gate on every step, as it does in evolution, so
+the ratio is the gate's whole price at the same workload (random linear candidates, which fall
+within a few hundred steps, and standing ones, whose episodes run to the step limit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from dualm.common.bundle import load_bundle
+from dualm.common.policy import ExpertGate, join_experts, policy_shape
+from dualm.worker.engine import EpisodeTask, RolloutEngine
+
+STAND = np.array([3.0, 0.0, -3.0, 0.0], np.float32)
+
+
+def tasks(n_params: int, count: int, long: bool, seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(count):
+        p = (rng.normal(size=n_params) * (0.01 if long else 0.3)).astype(np.float32)
+        if long:
+            p[-len(STAND):] += STAND
+        out.append(p)
+    return out
+
+
+def rate(engine: RolloutEngine, params: list[np.ndarray]) -> tuple[float, list[float]]:
+    """(env-steps/s, returns) of the engine over these candidates (2 episode seeds shared by 32
+    each)."""
+    run = [EpisodeTask(i, p, seed=2 * (i // 64) + i % 2) for i, p in enumerate(params)]
+    start = time.perf_counter()
+    results = engine.run(run)
+    elapsed = time.perf_counter() - start
+    return sum(r.steps for r in results) / elapsed, [r.episode_return for r in results]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--bundle", default="results/fast/bundle.pt")
+    ap.add_argument("--gate", type=int, default=32, help="the gate's tanh units")
+    ap.add_argument("--rounds", type=int, default=3)
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    bundle = load_bundle(a.bundle)
+    linear = replace(bundle.preset.policy, hidden=0)
+    gated = replace(linear, expert_gate=a.gate)
+    shape = policy_shape(gated, bundle.preset)
+    g, nz = a.gate, shape.n_z
+    closed = ExpertGate(np.zeros((g, nz), np.float32), np.zeros(g, np.float32),
+                        np.zeros(g, np.float32), np.full(1, -1.0, np.float32))
+    for slots, long, count in ((1, False, 24), (8, False, 96), (32, False, 192), (8, True, 8),
+                               (32, True, 32)):
+        alone = tasks(shape.expert.n_params, count, long)
+        second = tasks(shape.expert.n_params, count, long, seed=1)
+        pairs = [join_experts(p, q, closed, shape) for p, q in zip(alone, second, strict=True)]
+        engines = {"alone": RolloutEngine(bundle, linear, slots=slots),
+                   "gated": RolloutEngine(bundle, gated, slots=slots)}
+        rates: dict[str, list[float]] = {"alone": [], "gated": []}
+        returns: dict[str, list[float]] = {}
+        for r in range(a.rounds):
+            for name in (("alone", "gated") if r % 2 == 0 else ("gated", "alone")):
+                steps_per_s, returns[name] = rate(engines[name], alone if name == "alone" else pairs)
+                rates[name].append(steps_per_s)
+        if returns["alone"] != returns["gated"]:  # the workloads must be the same episodes
+            raise SystemExit("expert_gate_cost: the closed gate changed the walker's returns")
+        mean = {k: sum(v) / len(v) for k, v in rates.items()}
+        print(f"B={slots:<3d} {'long' if long else 'random':6s} alone {[round(v) for v in rates['alone']]} "
+              f"gated {[round(v) for v in rates['gated']]} steps/s; gated / alone "
+              f"{mean['gated'] / mean['alone']:.3f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
