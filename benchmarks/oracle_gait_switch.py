@@ -143,8 +143,9 @@ def main() -> None:
     ap.add_argument("--slots", type=int, default=16)
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
-    if a.watch_gate and a.fresh:
-        raise SystemExit("oracle_gait_switch: --fresh hands over to the gait; --watch-gate does not")
+    if a.watch_gate and (a.fresh or a.invert):
+        raise SystemExit("oracle_gait_switch: --fresh and --invert hand over to the gait; "
+                         "--watch-gate does not")
     bundle = load_bundle(a.bundle)
     policy = replace(bundle.preset.policy, hidden=a.policy_hidden,
                      base_gait="gated" if a.watch_gate else "heuristic")

@@ -164,7 +164,7 @@ def main() -> None:
                   f"{top:6.0f} steps/s (runs {min(before, after):.0f}-{max(before, after):.0f})   "
                   f"ratio {rate / top:4.2f}x   (mean episode {length:.0f} steps)", flush=True)
         shares = time_split(bundle, 32, args.steps, policy)
-        print(f"\nwhere the time goes at {name}, B=32, random candidates (cProfile, share of the run):")
+        print(f"\nwhere the time goes at {name}{label}, B=32, random candidates (cProfile, share of the run):")
         for label, share in shares.items():
             print(f"  {label:48s} {100 * share:5.1f}%")
         print(flush=True)
