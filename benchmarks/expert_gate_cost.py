@@ -17,23 +17,16 @@ from dataclasses import replace
 
 import numpy as np
 import torch
+from rollout_throughput import candidate  # the sibling script (benchmarks/ is on sys.path)
 
 from dualm.common.bundle import load_bundle
-from dualm.common.policy import ExpertGate, join_experts, policy_shape
+from dualm.common.policy import ExpertGate, PolicyShape, join_experts, policy_shape
 from dualm.worker.engine import EpisodeTask, RolloutEngine
 
-STAND = np.array([3.0, 0.0, -3.0, 0.0], np.float32)
 
-
-def tasks(n_params: int, count: int, long: bool, seed: int = 0) -> list[np.ndarray]:
+def tasks(shape: PolicyShape, count: int, long: bool, seed: int = 0) -> list[np.ndarray]:
     rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(count):
-        p = (rng.normal(size=n_params) * (0.01 if long else 0.3)).astype(np.float32)
-        if long:
-            p[-len(STAND):] += STAND
-        out.append(p)
-    return out
+    return [candidate(rng, shape, long) for _ in range(count)]
 
 
 def rate(engine: RolloutEngine, params: list[np.ndarray]) -> tuple[float, list[float]]:
@@ -62,8 +55,8 @@ def main() -> None:
                         np.zeros(g, np.float32), np.full(1, -1.0, np.float32))
     for slots, long, count in ((1, False, 24), (8, False, 96), (32, False, 192), (8, True, 8),
                                (32, True, 32)):
-        alone = tasks(shape.expert.n_params, count, long)
-        second = tasks(shape.expert.n_params, count, long, seed=1)
+        alone = tasks(shape.expert, count, long)
+        second = tasks(shape.expert, count, long, seed=1)
         pairs = [join_experts(p, q, closed, shape) for p, q in zip(alone, second, strict=True)]
         engines = {"alone": RolloutEngine(bundle, linear, slots=slots),
                    "gated": RolloutEngine(bundle, gated, slots=slots)}

@@ -31,6 +31,7 @@ from env_throughput import steps_per_second  # the sibling script (benchmarks/ i
 
 from dualm.common.bundle import build_untrained_bundle, load_bundle
 from dualm.common.config import PolicyConfig, load_preset
+from dualm.common.policy import PolicyShape
 from dualm.worker.engine import EpisodeTask, RolloutEngine
 
 
@@ -53,19 +54,12 @@ def closed_loop(bundle, slots: int, steps: int, long: bool = False,
     policy = replace(policy or bundle.preset.policy, action_repeat=action_repeat)
     engine = RolloutEngine(bundle, policy, slots=slots)
     rng = np.random.default_rng(0)
-    n = engine.n_params
-    # each expert's output bias (an expert-gate policy's flat vector: expert 1, expert 2, gate)
-    one = engine.shape.expert.n_params
-    biases = [one * (e + 1) - len(STAND) for e in range(2 if engine.shape.expert_gate else 1)]
     steps = max(steps, 150 * slots)  # every slot runs several episodes, not just its first
     done_steps, episodes, next_id = 0, 0, 0
     start = time.perf_counter()
     while done_steps < steps:
         while engine.free_slots:
-            params = (rng.normal(size=n) * (0.01 if long else 0.3)).astype(np.float32)
-            if long:
-                for b in biases:
-                    params[b:b + len(STAND)] += STAND
+            params = candidate(rng, engine.shape, long)
             seed = 2 * (next_id // 64) + next_id % 2
             engine.submit(EpisodeTask(next_id, params, seed=seed))
             next_id += 1
@@ -79,6 +73,17 @@ def closed_loop(bundle, slots: int, steps: int, long: bool = False,
 
 STAND = np.array([3.0, 0.0, -3.0, 0.0], np.float32)
 """Output bias of a policy that holds the walker up (actions near [1, 0, -1, 0])."""
+
+
+def candidate(rng: np.random.Generator, shape: PolicyShape, long: bool = False) -> np.ndarray:
+    """A random candidate of ``shape``; ``long``: near a standing policy (STAND on each expert's
+    output bias, the last entries of its part of the flat vector: expert 1, expert 2, gate)."""
+    params = (rng.normal(size=shape.n_params) * (0.01 if long else 0.3)).astype(np.float32)
+    if long:
+        one = shape.expert.n_params
+        for e in range(2 if shape.expert_gate else 1):
+            params[one * (e + 1) - len(STAND):one * (e + 1)] += STAND
+    return params
 
 
 def interleaved_ab(bundle, slots: int, steps: int, rounds: int, use) -> dict[bool, list[float]]:
@@ -151,8 +156,8 @@ def main() -> None:
             bundle = build_untrained_bundle(preset, seed=0)
         hidden = bundle.preset.policy.hidden if args.policy_hidden is None else args.policy_hidden
         policy = replace(bundle.preset.policy, hidden=hidden, expert_gate=args.expert_gate)
-        label = f" h={hidden}" + (f" gate={args.expert_gate}" if args.expert_gate else "") \
-            if policy != bundle.preset.policy else ""
+        label = "" if policy == bundle.preset.policy else \
+            f" h={hidden}" + (f" gate={args.expert_gate}" if args.expert_gate else "")
         for long, slots in ((False, 1), (False, 8), (False, 32), (True, 8), (True, 32)):
             before = ceiling(args.steps)
             rate, length = closed_loop(bundle, slots, args.steps, long, args.action_repeat, policy)
@@ -165,8 +170,8 @@ def main() -> None:
                   f"ratio {rate / top:4.2f}x   (mean episode {length:.0f} steps)", flush=True)
         shares = time_split(bundle, 32, args.steps, policy)
         print(f"\nwhere the time goes at {name}{label}, B=32, random candidates (cProfile, share of the run):")
-        for label, share in shares.items():
-            print(f"  {label:48s} {100 * share:5.1f}%")
+        for part, share in shares.items():
+            print(f"  {part:48s} {100 * share:5.1f}%")
         print(flush=True)
 
 
