@@ -19,6 +19,9 @@ walker, which evolution can carry on with a hidden layer (``--x0 SKIP.npy --poli
 
     python benchmarks/widen_policy.py LINEAR.npy --bundle B --policy-hidden 0 --add-lidar \
         --out LIDAR.npy
+
+``--add-clock T`` gives it the clock of period T (``with_clock``: sin and cos of the episode's
+phase, zero weights), the same walker, to carry on with ``--clock-period T``.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import numpy as np
 
 from dualm.common.bundle import load_bundle
 from dualm.common.config import ConfigError, PolicyConfig
-from dualm.common.policy import policy_shape, widened_linear, with_gate, with_lidar
+from dualm.common.policy import policy_shape, widened_linear, with_clock, with_gate, with_lidar
 
 
 def main() -> None:
@@ -46,24 +49,39 @@ def main() -> None:
     ap.add_argument("--lidar", action="store_true", help="the policy sees the lidar (--lidar on)")
     ap.add_argument("--add-lidar", action="store_true",
                     help="give the blind policy the lidar, with zero weights (the output has --lidar on)")
+    ap.add_argument("--clock-period", type=int, default=0,
+                    help="the policy has a clock of this period (--clock-period T)")
+    ap.add_argument("--add-clock", type=int, default=0, metavar="T",
+                    help="give the policy a clock of period T, with zero weights (the output has "
+                         "--clock-period T)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the hidden layer's W1")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     bundle = load_bundle(a.bundle)
     try:
-        if a.policy_hidden == 0 and a.gate_bias is None and not a.add_lidar:
+        if a.policy_hidden == 0 and a.gate_bias is None and not a.add_lidar and not a.add_clock:
             raise ValueError("nothing to grow: give --policy-hidden N > 0, --gate-bias B, "
-                             "--add-lidar or several")
+                             "--add-lidar, --add-clock T or several")
         if a.add_lidar and a.lidar:
             raise ValueError("--add-lidar is for a policy without the lidar; --lidar says it has it")
+        if a.add_clock and a.clock_period:
+            raise ValueError("--add-clock is for a policy without a clock; --clock-period says it "
+                             "has one")
         gait = "gated" if a.gate_bias is not None else "none"
+        period = a.clock_period or a.add_clock
         policy = PolicyConfig(kind=a.policy, hidden=a.policy_hidden, lidar=a.lidar or a.add_lidar,
-                              skip=a.policy_hidden > 0, base_gait=gait)
+                              skip=a.policy_hidden > 0, base_gait=gait, clock_period=period)
         shape = policy_shape(policy, bundle.preset)
         out = np.load(a.params)
-        if a.add_lidar:  # first the inputs' new columns on the linear policy, then what grows
-            linear = policy_shape(PolicyConfig(kind=a.policy, hidden=0, lidar=True), bundle.preset)
+        # first the inputs' new columns on the linear policy, then what grows
+        if a.add_lidar:
+            linear = policy_shape(PolicyConfig(kind=a.policy, hidden=0, lidar=True,
+                                               clock_period=a.clock_period), bundle.preset)
             out = with_lidar(out, linear)
+        if a.add_clock:
+            linear = policy_shape(PolicyConfig(kind=a.policy, hidden=0, lidar=policy.lidar,
+                                               clock_period=a.add_clock), bundle.preset)
+            out = with_clock(out, linear)
         if a.policy_hidden:
             out = widened_linear(out, dataclasses.replace(shape, gate=False), a.seed)
         if a.gate_bias is not None:
@@ -73,6 +91,7 @@ def main() -> None:
     np.save(a.out, out)
     print(f"{a.out}: {shape.n_params} parameters ({a.policy_hidden} hidden units"
           f"{', W2 = 0' if a.policy_hidden else ''}{', lidar weights 0' if a.add_lidar else ''}"
+          f"{f', clock of {a.add_clock} steps, weights 0' if a.add_clock else ''}"
           f"{f', gate bias {a.gate_bias:g}' if a.gate_bias is not None else ''})")
 
 

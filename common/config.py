@@ -152,6 +152,8 @@ class DualModelConfig:
 
 MAX_ACTION_REPEAT = 16
 """Most env steps one decision may be held (a third of a second at 50 steps/s)."""
+MAX_CLOCK_PERIOD = 2000
+"""The longest clock period (env steps) accepted: one cycle per full-length episode."""
 
 
 @dataclass(frozen=True)
@@ -198,6 +200,10 @@ class PolicyConfig:
     (``benchmarks/oracle_policy_switch.py --fit-gate``) walk further than either alone;
     ``evolution.block_sigma "G=0"`` holds the gate fixed while the experts evolve. A deviation
     from the paper's single two-layer policy. 0: one policy."""
+    clock_period: int = 0
+    """T > 0: append sin(2 pi t / T) and cos(2 pi t / T) of the episode's env step t to the
+    policy's inputs (after the lidar, if any): a clock a gait can be timed by, as central pattern
+    generators time legged walkers. The paper's policy has no clock (a deviation). 0: none."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("dualm", "so"):
@@ -227,6 +233,13 @@ class PolicyConfig:
             # the bundle's input statistics were measured without the lidar
             raise ConfigError("policy.lidar and policy.standardise_inputs (--lidar, "
                               "--standardise-inputs) cannot be combined")
+        if self.clock_period and not 2 <= self.clock_period <= MAX_CLOCK_PERIOD:
+            raise ConfigError(f"policy.clock_period (--clock-period) must be 0 (no clock) or 2 to "
+                              f"{MAX_CLOCK_PERIOD} env steps, got {self.clock_period}")
+        if self.clock_period and self.standardise_inputs:
+            # the bundle's input statistics were measured without the clock
+            raise ConfigError("policy.clock_period and policy.standardise_inputs "
+                              "(--clock-period, --standardise-inputs) cannot be combined")
 
 
 @dataclass(frozen=True)

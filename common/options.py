@@ -122,7 +122,7 @@ def to_argv(args: argparse.Namespace, flags: tuple[Flag, ...]) -> list[str]:
 
 POLICY_FLAGS = flags_of(PolicyConfig, "policy", ("kind", "hidden", "standardise_inputs", "base_gait",
                                                   "lidar", "skip", "action_repeat",
-                                                  "expert_gate"),
+                                                  "expert_gate", "clock_period"),
                         choices={"kind": ("dualm", "so"), "base_gait": BASE_GAITS},
                         rename={"kind": "policy", "hidden": "policy_hidden", "skip": "policy_skip"})
 """The evolved network's flags: ``dualm coordinator``/``up``'s, and those of ``dualm evaluate

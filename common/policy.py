@@ -13,7 +13,8 @@ CMA-ES works on a flat float vector; the layout is [W1 (hidden x n_in, row-major
 b2], then Ws (4 x n_in) for a ``skip`` policy; [W (4 x n_in), b] for a linear policy (stored as
 W1, b1 with W2, b2 empty); a ``gated`` policy (``base_gait``) appends its gate, Wg (n_in) and bg.
 An ``expert_gate`` policy of H units is that layout twice, the first and the second expert (block
-X), then its gate on z (block G): Gw1 (H x n_z), Gb1 (H), Gw2 (H), Gb2 (1).
+X), then its gate on z (block G): Gw1 (H x n_z), Gb1 (H), Gw2 (H), Gb2 (1). A ``clock`` policy
+reads two inputs more, last: the phase of the episode's step (``clock_inputs``).
 Many
 candidates are evaluated at once as a batch of weight sets (``BatchedWeights``), one per rollout
 slot.
@@ -22,6 +23,7 @@ slot.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -29,7 +31,7 @@ import numpy as np
 import torch
 
 from dualm.common.config import POLICY_BLOCKS, ConfigError, PolicyConfig, Preset, parse_block_sigma
-from dualm.common.spaces import N_ACTION, N_LIDAR, N_STATE
+from dualm.common.spaces import N_ACTION, N_CLOCK, N_LIDAR, N_STATE
 
 
 @dataclass(frozen=True)
@@ -53,6 +55,9 @@ class PolicyShape:
     0: one policy)."""
     n_z: int = 0
     """Latents the expert gate reads: inputs N_STATE .. N_STATE + n_z, z in Fig. 2's order."""
+    clock_period: int = 0
+    """T > 0: the last N_CLOCK inputs are the clock, ``clock_inputs(t, T)``
+    (``PolicyConfig.clock_period``)."""
 
     def __post_init__(self) -> None:
         if self.skip and self.hidden == 0:
@@ -91,9 +96,19 @@ def policy_shape(policy: PolicyConfig, preset: Preset) -> PolicyShape:
         n_in += preset.models.state_hidden + preset.models.obs_hidden
     if policy.lidar:
         n_in += N_LIDAR
+    if policy.clock_period:
+        n_in += N_CLOCK
     return PolicyShape(kind=policy.kind, n_in=n_in, hidden=policy.hidden, lidar=policy.lidar,
                        skip=policy.skip, gate=policy.base_gait == "gated",
-                       expert_gate=policy.expert_gate, n_z=preset.vae.n_z)
+                       expert_gate=policy.expert_gate, n_z=preset.vae.n_z,
+                       clock_period=policy.clock_period)
+
+
+def clock_inputs(t: int, period: int) -> tuple[float, float]:
+    """(sin, cos) of 2 pi t / T: the clock a ``clock_period`` policy reads at env step ``t``.
+    The phase is taken from t mod T, so it is as exact at step 1,999 as at step 1."""
+    phase = 2.0 * math.pi * (t % period) / period
+    return math.sin(phase), math.cos(phase)
 
 
 def block_sizes(shape: PolicyShape) -> dict[str, int]:
@@ -270,18 +285,35 @@ def with_gate(params: np.ndarray, shape: PolicyShape, bias: float) -> np.ndarray
 
 def with_lidar(params: np.ndarray, shape: PolicyShape) -> np.ndarray:
     """A policy of ``shape`` (``lidar``) that acts as ``params`` does, the same shape without the
-    lidar: zero weights on the N_LIDAR inputs appended last (W1's, Ws's and Wg's new columns), so
-    an evolved walker can carry on with exact sight and selection decides what the rays are
-    worth."""
+    lidar: zero weights on the N_LIDAR lidar inputs, so an evolved walker can carry on with exact
+    sight and selection decides what the rays are worth. The clock, if any, stays last."""
     if not shape.lidar:
         raise ValueError("with_lidar needs a lidar shape (PolicyConfig.lidar)")
-    w = unflatten(params, dataclasses.replace(shape, lidar=False, n_in=shape.n_in - N_LIDAR))
+    narrow = dataclasses.replace(shape, lidar=False, n_in=shape.n_in - N_LIDAR)
+    at = shape.n_in - N_LIDAR - (N_CLOCK if shape.clock_period else 0)
+    return _with_zero_inputs(params, narrow, at, N_LIDAR)
 
-    def wider(m: np.ndarray) -> np.ndarray:  # a zero column per lidar value, on every row
-        return np.concatenate([m, np.zeros((*m.shape[:-1], N_LIDAR), np.float32)], axis=-1)
 
-    return flatten(w._replace(w1=wider(w.w1), ws=wider(w.ws) if shape.skip else w.ws,
-                              wg=wider(w.wg) if shape.gate else w.wg))
+def with_clock(params: np.ndarray, shape: PolicyShape) -> np.ndarray:
+    """A policy of ``shape`` (``clock_period``) that acts as ``params`` does, the same shape
+    without the clock: zero weights on the N_CLOCK clock inputs, so an evolved walker can carry on
+    with a clock and selection decides what it is worth."""
+    if not shape.clock_period:
+        raise ValueError("with_clock needs a clock shape (PolicyConfig.clock_period)")
+    narrow = dataclasses.replace(shape, clock_period=0, n_in=shape.n_in - N_CLOCK)
+    return _with_zero_inputs(params, narrow, narrow.n_in, N_CLOCK)
+
+
+def _with_zero_inputs(params: np.ndarray, narrow: PolicyShape, at: int, n_new: int) -> np.ndarray:
+    """``params`` of ``narrow`` with ``n_new`` zero input columns inserted before column ``at``
+    of every matrix that reads the inputs (W1, Ws, Wg)."""
+    w = unflatten(params, narrow)
+
+    def wider(m: np.ndarray) -> np.ndarray:
+        return np.insert(m, [at] * n_new, 0.0, axis=-1).astype(np.float32)
+
+    return flatten(w._replace(w1=wider(w.w1), ws=wider(w.ws) if narrow.skip else w.ws,
+                              wg=wider(w.wg) if narrow.gate else w.wg))
 
 
 def standardised_weights(w: PolicyWeights, shape: PolicyShape, inputs) -> PolicyWeights:
@@ -329,20 +361,26 @@ class DualMPolicy:
         """(N_s + N_z + N_hs + N_ho,) input vector, in the order of Fig. 2."""
         return np.concatenate([s, z, h_sm, h_om]).astype(np.float32)
 
-    def act(self, s, z, h_sm=None, h_om=None, lidar=None) -> np.ndarray:
-        """``lidar``: float[10], for (and only for) a ``lidar`` shape."""
+    def act(self, s, z, h_sm=None, h_om=None, lidar=None, t: int | None = None) -> np.ndarray:
+        """``lidar``: float[10], for (and only for) a ``lidar`` shape; ``t``: the episode's env
+        step, for (and only for) a ``clock`` shape."""
         if (lidar is not None) != self.shape.lidar:
             raise ValueError(f"this policy {'needs' if self.shape.lidar else 'takes no'} lidar values")
+        period = self.shape.clock_period
+        if (t is not None) != bool(period):
+            raise ValueError(f"this policy {'needs' if period else 'takes no'} the episode's step t")
         x = self.inputs(s, z, h_sm, h_om)
         if lidar is not None:
             x = np.concatenate([x, np.asarray(lidar, np.float32)])
+        if t is not None:
+            x = np.concatenate([x, np.asarray(clock_inputs(t, period), np.float32)])
         gate = self.expert_gate
         if self.second is not None and gate is not None and gate.logit(np.asarray(z, np.float32)) > 0:
             return self.second.act_on(x)
         return self.act_on(x)
 
     def act_on(self, x: np.ndarray) -> np.ndarray:
-        """The action for the whole input vector x (``inputs``, then the lidar)."""
+        """The action for the whole input vector x (``inputs``, then the lidar, then the clock)."""
         w = self.weights
         first = np.tanh(w.w1 @ x + w.b1)
         if self.shape.linear:

@@ -13,3 +13,6 @@ FALL_PENALTY = -10.0
 N_LIDAR = 10
 """gymnasium's lidar rays (its observation's last ten values), which the paper replaces with the
 camera image; only the ``policy.lidar`` diagnostic observes them."""
+N_CLOCK = 2
+"""The clock's inputs, sin and cos of the episode's phase (only the ``policy.clock_period``
+deviation observes them)."""

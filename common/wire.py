@@ -41,12 +41,13 @@ import numpy as np
 from dualm.common.config import (
     BASE_GAITS,
     MAX_ACTION_REPEAT,
+    MAX_CLOCK_PERIOD,
     STALL_PROGRESS_1CM,
     STALL_PROGRESS_MAX,
 )
 from dualm.common.errors import InvalidInput
 
-SCHEMA_VERSION = 11
+SCHEMA_VERSION = 12
 """2: tasks carry their start and full-episode flag, results whether the walker fell and how far
 it got, the run info the input standardisation, summaries the held-out curve. 3: every task
 carries its lease token and every result echoes it; task and result batches name the
@@ -58,7 +59,9 @@ base gait may be ``gated`` (a version-7 worker would call such a run info malfor
 hears a version mismatch). 9: the run info names the policy's action repeat (a version-8 worker
 would act on every step of a run whose policy holds each action for k). 10: results carry the
 episode's motor effort (a version-9 worker's results would read as effortless, which a run with a
-``train_torque_cost`` would rank above every honest one; it now hears a version mismatch)."""
+``train_torque_cost`` would rank above every honest one; it now hears a version mismatch). 11:
+the run info names the expert gate. 12: and the policy's clock period (a version-11 worker would
+run such a policy without its clock inputs)."""
 MAX_TOKEN = (1 << 62) - 1
 """Lease tokens are random integers in [1, MAX_TOKEN]; 0 is "no token"."""
 PREFIX = "dualm"
@@ -241,6 +244,13 @@ def _str(d: dict, key: str, max_len: int = MAX_ID_LEN) -> str:
     return v
 
 
+def _clock_period(d: dict) -> int:
+    v = _int(d, "policy_clock_period", 0, MAX_CLOCK_PERIOD)
+    if v == 1:  # a clock of one step is a constant input (PolicyConfig refuses it too)
+        raise WireError("malformed", "policy_clock_period must be 0 or at least 2, got 1")
+    return v
+
+
 def _base_gait(d: dict) -> str:
     v = _str(d, "policy_base_gait", 16)
     if v not in BASE_GAITS:
@@ -327,6 +337,9 @@ class RunInfo:
     policy_expert_gate: int = 0
     """Tanh units of the gate between two experts (``PolicyConfig.expert_gate``; 0: one policy;
     since schema 11)."""
+    policy_clock_period: int = 0
+    """Env steps per cycle of the policy's clock inputs (``PolicyConfig.clock_period``; 0: no
+    clock; since schema 12)."""
     max_episode_steps: int | None = None
     """Episode length cap for this run (None: the bundle preset's limit)."""
     early_stop_steps: int | None = None
@@ -363,6 +376,7 @@ class RunInfo:
             policy_skip=_bool(d, "policy_skip"),
             policy_action_repeat=_int(d, "policy_action_repeat", 1, MAX_ACTION_REPEAT),
             policy_expert_gate=_int(d, "policy_expert_gate", 0, 1 << 12),
+            policy_clock_period=_clock_period(d),
             max_episode_steps=_opt_int(d, "max_episode_steps", 1, MAX_STEPS),
             early_stop_steps=_opt_int(d, "early_stop_steps", 1, MAX_STEPS),
             stall_progress=_stall_progress(d),

@@ -90,6 +90,7 @@ class RunIdentity:
     policy_skip: bool = False
     policy_action_repeat: int = 1
     policy_expert_gate: int = 0
+    policy_clock_period: int = 0
     x0_sha256: str = ""
     """sha256 of the ``--x0`` file the search started from ("": zeros)."""
 

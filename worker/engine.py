@@ -7,6 +7,7 @@ The closed loop per environment step t, for every live slot at once:
           [+ gait(s_t), clipped, with ``policy.base_gait``]     (one controller per slot)
           [or g gait(s_t) + (1 - g) a_t, g = sigmoid(Wg x + bg): ``gated``]
           [inputs + lidar_t, with ``policy.lidar``]             (ten ray casts per slot)
+          [inputs + (sin, cos)(2 pi t / T), ``policy.clock_period``]  (the episode's phase)
     h_sm_{t+1} = StateModel.advance(s_t, a_t, h_sm_t)           (one batched LSTM step)
     h_om_{t+1} = ObservationModel.advance(z_t, a_t, h_om_t)     (one batched LSTM step)
     s_{t+1}, o_{t+1}, r_t = env.step(a_t)                       (one env per slot)
@@ -42,8 +43,8 @@ import torch
 from dualm.common.config import STALL_PROGRESS_1CM, PolicyConfig
 from dualm.common.env import N_STATE, DualMWalker, make_env, motor_effort
 from dualm.common.gait import HeuristicGait
-from dualm.common.policy import BatchedWeights, check_params, policy_shape
-from dualm.common.spaces import N_ACTION, N_LIDAR
+from dualm.common.policy import BatchedWeights, check_params, clock_inputs, policy_shape
+from dualm.common.spaces import N_ACTION, N_CLOCK, N_LIDAR
 from dualm.common.wire import Result, TaskKey
 
 KERNEL_BATCH = 8
@@ -187,6 +188,9 @@ class RolloutEngine:
         # The lidar diagnostic's values, cast per step only when the policy sees them.
         self._lidar = np.ones((rows, N_LIDAR), np.float32) if self.shape.lidar else None
         self._lidar_t = None if self._lidar is None else torch.from_numpy(self._lidar)
+        # The clock's (sin, cos) of each slot's step, set as the step count moves.
+        self._clock = np.zeros((rows, N_CLOCK), np.float32) if self.shape.clock_period else None
+        self._clock_t = None if self._clock is None else torch.from_numpy(self._clock)
         self._held = np.zeros((rows, N_ACTION), np.float32)  # each slot's action while it holds it
         self._held_effort = [0.0] * rows  # sum of min(|a|, 1) over that action's joints
         m = preset.models
@@ -263,7 +267,13 @@ class RolloutEngine:
         if self._gaits is not None:
             self._gaits[row] = HeuristicGait()
         self._slots[row] = _Slot(task, env.hull_x)
+        self._tick(row, 0)
         return row
+
+    def _tick(self, row: int, t: int) -> None:
+        """Slot ``row``'s clock inputs at its episode's env step ``t`` (a clock policy only)."""
+        if self._clock is not None:
+            self._clock[row] = clock_inputs(t, self.shape.clock_period)
 
     def step(self) -> list[EpisodeResult]:
         """Advance every live episode by one environment step; return the episodes that ended."""
@@ -309,6 +319,8 @@ class RolloutEngine:
                 parts += [self._h_sm[rows], self._h_om[rows]]
             if self._lidar_t is not None:
                 parts.append(self._lidar_t[rows])
+            if self._clock_t is not None:
+                parts.append(self._clock_t[rows])
             x = torch.cat(parts, dim=1)  # one copy into the policy's input, in Fig. 2's order
             if self.standardise:
                 x = b.policy_inputs(x)
@@ -367,6 +379,7 @@ class RolloutEngine:
             reward, terminated, truncated, info = env.step_blind(action)
         slot.episode_return += reward
         slot.steps += 1
+        self._tick(row, slot.steps)
         slot.effort += self._held_effort[row]
         stalled = self._progress(slot, info["hull_x"])
         ended_by_stall = False

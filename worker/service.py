@@ -346,7 +346,8 @@ def _policy_of(info: RunInfo):
                         standardise_inputs=info.policy_standardise, base_gait=info.policy_base_gait,
                         lidar=info.policy_lidar, skip=info.policy_skip,
                         action_repeat=info.policy_action_repeat,
-                        expert_gate=info.policy_expert_gate)
+                        expert_gate=info.policy_expert_gate,
+                        clock_period=info.policy_clock_period)
 
 
 class _RunLoop:
