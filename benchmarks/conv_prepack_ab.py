@@ -7,6 +7,8 @@ us: the rest is the call's set-up. A prepacked context builds the primitive once
 skip that set-up; this measures whether it does and whether it keeps the bits.
 
     python benchmarks/conv_prepack_ab.py --bundle results/fast/bundle.pt --batches 1 8
+    python benchmarks/conv_prepack_ab.py --bundle results/fast/bundle.pt --onednn-verbose 2>&1 \
+        | grep exec,cpu,convolution     # oneDNN's own time per kernel (ms, the last field)
 """
 
 from __future__ import annotations
@@ -36,6 +38,9 @@ def main() -> None:
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 8])
     ap.add_argument("--reps", type=int, default=300, help="calls per timing")
     ap.add_argument("--rounds", type=int, default=5, help="interleaved A/B rounds")
+    ap.add_argument("--onednn-verbose", action="store_true",
+                    help="instead: one warm engine call per stage at the first batch size, with "
+                         "oneDNN's verbose log on (its kernel times)")
     a = ap.parse_args()
     torch.set_num_threads(1)
     vae = load_bundle(a.bundle).vae
@@ -44,6 +49,13 @@ def main() -> None:
     g = torch.Generator().manual_seed(0)
     print(f"torch {torch.__version__}, 1 thread; us per call, median of {a.rounds} interleaved rounds")
     with torch.inference_mode():
+        if a.onednn_verbose:
+            images = torch.randint(0, 256, (a.batches[0], h, w), dtype=torch.uint8, generator=g)
+            for _ in range(20):
+                vae.conv_features(images)
+            with torch.backends.mkldnn.verbose(torch.backends.mkldnn.VERBOSE_ON):
+                vae.conv_features(images)
+            return
         for n in a.batches:
             images = torch.randint(0, 256, (n, h, w), dtype=torch.uint8, generator=g)
             x = images.unsqueeze(1).float().mul_(1.0 / 255.0).contiguous(memory_format=CL)
@@ -69,8 +81,8 @@ def main() -> None:
                 ref, new = engine(), prepacked()
                 same = torch.equal(ref, new.contiguous(memory_format=CL))
                 print(f"B={n:3d} stage {i + 1} {tuple(x.shape)}: engine {med['engine']:7.1f}  "
-                      f"prepacked {med['prepacked']:7.1f}  prepacked/engine "
-                      f"{med['engine'] / med['prepacked']:.2f}x speed  same bits: {same}"
+                      f"prepacked {med['prepacked']:7.1f}  prepacked speed-up "
+                      f"{med['engine'] / med['prepacked']:.2f}x  same bits: {same}"
                       f"{'' if same else f' (max diff {(ref - new).abs().max().item():.1e})'}")
                 x = ref
 

@@ -20,8 +20,8 @@ walker, which evolution can carry on with a hidden layer (``--x0 SKIP.npy --poli
     python benchmarks/widen_policy.py LINEAR.npy --bundle B --policy-hidden 0 --add-lidar \
         --out LIDAR.npy
 
-``--add-clock T`` gives it the clock of period T (``with_clock``: sin and cos of the episode's
-phase, zero weights), the same walker, to carry on with ``--clock-period T``.
+``--add-clock T`` gives the linear policy the clock of period T (``with_clock``: sin and cos of
+the episode's phase, zero weights), the same walker, to carry on with ``--clock-period T``.
 """
 
 from __future__ import annotations
@@ -64,6 +64,8 @@ def main() -> None:
                              "--add-lidar, --add-clock T or several")
         if a.add_lidar and a.lidar:
             raise ValueError("--add-lidar is for a policy without the lidar; --lidar says it has it")
+        if a.add_clock < 0 or a.add_clock == 1:
+            raise ValueError(f"--add-clock must be a period of 2 steps or more, got {a.add_clock}")
         if a.add_clock and a.clock_period:
             raise ValueError("--add-clock is for a policy without a clock; --clock-period says it "
                              "has one")

@@ -236,6 +236,11 @@ class PolicyConfig:
         if self.clock_period and not 2 <= self.clock_period <= MAX_CLOCK_PERIOD:
             raise ConfigError(f"policy.clock_period (--clock-period) must be 0 (no clock) or 2 to "
                               f"{MAX_CLOCK_PERIOD} env steps, got {self.clock_period}")
+        if self.clock_period and self.action_repeat % self.clock_period == 0:
+            # decisions fall on t = 0, k, 2k, ...: the same phase every time
+            raise ConfigError(f"policy.clock_period (--clock-period) {self.clock_period} divides "
+                              f"policy.action_repeat {self.action_repeat}: the policy would read "
+                              "the same clock at every decision")
         if self.clock_period and self.standardise_inputs:
             # the bundle's input statistics were measured without the clock
             raise ConfigError("policy.clock_period and policy.standardise_inputs "

@@ -367,8 +367,10 @@ class DualMPolicy:
         if (lidar is not None) != self.shape.lidar:
             raise ValueError(f"this policy {'needs' if self.shape.lidar else 'takes no'} lidar values")
         period = self.shape.clock_period
-        if (t is not None) != bool(period):
-            raise ValueError(f"this policy {'needs' if period else 'takes no'} the episode's step t")
+        if t is None and period:
+            raise ValueError("this policy has a clock: it needs the episode's step t")
+        if t is not None and not period:
+            raise ValueError("this policy has no clock (clock_period 0): give it no step t")
         x = self.inputs(s, z, h_sm, h_om)
         if lidar is not None:
             x = np.concatenate([x, np.asarray(lidar, np.float32)])

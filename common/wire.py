@@ -247,7 +247,8 @@ def _str(d: dict, key: str, max_len: int = MAX_ID_LEN) -> str:
 def _clock_period(d: dict) -> int:
     v = _int(d, "policy_clock_period", 0, MAX_CLOCK_PERIOD)
     if v == 1:  # a clock of one step is a constant input (PolicyConfig refuses it too)
-        raise WireError("malformed", "policy_clock_period must be 0 or at least 2, got 1")
+        raise WireError("range", "policy_clock_period=1 outside 0 or [2, "
+                        f"{MAX_CLOCK_PERIOD}]")
     return v
 
 

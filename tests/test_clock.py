@@ -43,6 +43,7 @@ def test_the_clock_is_two_inputs_whose_phase_repeats_every_period():
     s, c = clock_inputs(T // 4, T)
     assert s == pytest.approx(1.0) and c == pytest.approx(0.0, abs=1e-12)
     assert all(clock_inputs(t, T) == clock_inputs(t + 5 * T, T) for t in range(T))
+    assert math.isclose(clock_inputs(25, 50)[1], -1.0)  # half a cycle
 
 
 @pytest.mark.parametrize("bad", [1, -3, 2001])
@@ -67,6 +68,9 @@ def test_the_single_policy_reads_the_clock_last_and_only_where_it_has_one():
     np.testing.assert_allclose(policy.act(s, z, h_sm, h_om, t=3), expected, rtol=1e-6)
     with pytest.raises(ValueError, match="needs the episode's step"):
         policy.act(s, z, h_sm, h_om)
+    plain = policy_shape(PolicyConfig(), load_preset("fast"))
+    with pytest.raises(ValueError, match="has no clock"):
+        DualMPolicy(plain, np.zeros(plain.n_params, np.float32)).act(s, z, h_sm, h_om, t=3)
 
 
 def test_zero_clock_weights_replay_the_walker_without_a_clock_bit_for_bit(bundle):
@@ -92,27 +96,53 @@ def test_the_lidar_goes_in_before_the_clock():
 
 
 class _Recorder(RolloutEngine):
-    """Keeps slot 0's action and clock inputs at every step it decides."""
+    """Keeps slot 0's episode step, clock inputs and action at every step it decides."""
 
     def _act(self, rows, live, features):
-        self.seen.append(self._clock[0].copy())
+        slot = self._slots[0]
+        assert slot is not None
+        self.seen.append((slot.steps, self._clock[0].copy()))
         actions = super()._act(rows, live, features)
         self.actions.append(actions[0].copy())
         return actions
 
 
-def test_the_engine_feeds_each_step_its_phase(bundle):
-    timed = dataclasses.replace(bundle.preset.policy, hidden=0, clock_period=T)
+@pytest.mark.parametrize("repeat", [1, 3])
+def test_the_engine_feeds_each_decision_its_phase_and_restarts_it_with_the_slot(bundle, repeat):
+    timed = dataclasses.replace(bundle.preset.policy, hidden=0, clock_period=T,
+                                action_repeat=repeat)
     shape = policy_shape(timed, bundle.preset)
     w = unflatten(np.zeros(shape.n_params, np.float32), shape)
     w.w1[:, -2:] = [[2.0, 0.0], [0.0, 2.0], [1.0, 1.0], [-1.0, 0.5]]  # the clock's columns only
-    engine = _Recorder(bundle, timed, slots=2)
+    engine = _Recorder(bundle, timed, slots=1)
     engine.seen, engine.actions = [], []
-    engine.run([EpisodeTask("t", flatten(w), 3)])
-    assert len(engine.actions) >= 2 * T  # the episode lasts a few cycles at least
-    for t, (clock, action) in enumerate(zip(engine.seen, engine.actions, strict=True)):
+    engine.run([EpisodeTask(i, flatten(w), 3 + i) for i in range(2)])  # one slot, used twice
+    steps = [t for t, _ in engine.seen]
+    assert steps.count(0) == 2  # each episode starts its clock at t = 0
+    assert len(steps) >= 2 * T  # and lasts a few of its decisions' cycles
+    for (t, clock), action in zip(engine.seen, engine.actions, strict=True):
+        assert t % repeat == 0  # decisions on t = 0, k, 2k, ...
         assert np.array_equal(clock, np.asarray(clock_inputs(t, T), np.float32))
         np.testing.assert_allclose(action, np.tanh(w.w1[:, -2:] @ clock), rtol=1e-6)
+
+
+def test_a_clock_that_divides_the_action_repeat_is_refused():
+    with pytest.raises(ConfigError, match="divides policy.action_repeat 4"):
+        PolicyConfig(clock_period=2, action_repeat=4)
+    PolicyConfig(clock_period=8, action_repeat=4)  # t = 0, 4, 8, ...: two phases, allowed
+
+
+@pytest.mark.parametrize("policy", [PolicyConfig(hidden=4, skip=True, clock_period=T),
+                                    PolicyConfig(hidden=0, base_gait="gated", clock_period=T)])
+def test_with_clock_gives_every_map_of_the_inputs_two_zero_columns(policy):
+    preset = load_preset("fast")
+    timed = policy_shape(policy, preset)
+    plain = policy_shape(dataclasses.replace(policy, clock_period=0), preset)
+    params = np.random.default_rng(3).normal(size=plain.n_params).astype(np.float32)
+    w, wide = unflatten(params, plain), unflatten(with_clock(params, timed), timed)
+    for old, new in ((w.w1, wide.w1), (w.ws, wide.ws), (w.wg, wide.wg)):
+        assert np.array_equal(new[..., :-2], old) and not new[..., -2:].any()
+    assert np.array_equal(wide.b1, w.b1) and np.array_equal(wide.b2, w.b2)
 
 
 def test_the_run_info_names_the_clock_and_refuses_a_bad_period():
@@ -122,4 +152,3 @@ def test_the_run_info_names_the_clock_and_refuses_a_bad_period():
         payload = msgpack.packb(dict(timed.to_dict(), policy_clock_period=bad))
         with pytest.raises(WireError, match="policy_clock_period"):
             decode(payload, "run_info")
-    assert math.isclose(clock_inputs(25, 50)[1], -1.0)
