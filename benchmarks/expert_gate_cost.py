@@ -3,6 +3,10 @@ that walker inside an ``--expert-gate`` policy whose gate never opens (its retur
 walker's, bit for bit: tests/test_expert_gate.py), interleaved in one process.
 
     python benchmarks/expert_gate_cost.py [--bundle results/fast/bundle.pt] [--gate 32] [--rounds 3]
+    python benchmarks/expert_gate_cost.py --clock-period 50
+
+``--clock-period T`` prices the clock instead: the walker alone against the same walker with a
+clock of period T on zero weights (``with_clock``, the same returns: tests/test_clock.py).
 
 The gated engine computes both experts and the gate on every step, as it does in evolution, so
 the ratio is the gate's whole price at the same workload (random linear candidates, which fall
@@ -20,7 +24,7 @@ import torch
 from rollout_throughput import candidate  # the sibling script (benchmarks/ is on sys.path)
 
 from dualm.common.bundle import load_bundle
-from dualm.common.policy import ExpertGate, PolicyShape, join_experts, policy_shape
+from dualm.common.policy import ExpertGate, PolicyShape, join_experts, policy_shape, with_clock
 from dualm.worker.engine import EpisodeTask, RolloutEngine
 
 
@@ -44,20 +48,29 @@ def main() -> None:
     ap.add_argument("--bundle", default="results/fast/bundle.pt")
     ap.add_argument("--gate", type=int, default=32, help="the gate's tanh units")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--clock-period", type=int, default=0,
+                    help="price a clock of this period instead of the gate")
     a = ap.parse_args()
     torch.set_num_threads(1)
     bundle = load_bundle(a.bundle)
     linear = replace(bundle.preset.policy, hidden=0)
-    gated = replace(linear, expert_gate=a.gate)
+    clock = a.clock_period > 0
+    gated = replace(linear, clock_period=a.clock_period) if clock else \
+        replace(linear, expert_gate=a.gate)
     shape = policy_shape(gated, bundle.preset)
+    other = "clocked" if clock else "gated"
     g, nz = a.gate, shape.n_z
     closed = ExpertGate(np.zeros((g, nz), np.float32), np.zeros(g, np.float32),
                         np.zeros(g, np.float32), np.full(1, -1.0, np.float32))
     for slots, long, count in ((1, False, 24), (8, False, 96), (32, False, 192), (8, True, 8),
                                (32, True, 32)):
-        alone = tasks(shape.expert, count, long)
-        second = tasks(shape.expert, count, long, seed=1)
-        pairs = [join_experts(p, q, closed, shape) for p, q in zip(alone, second, strict=True)]
+        if clock:
+            alone = tasks(policy_shape(linear, bundle.preset), count, long)
+            pairs = [with_clock(p, shape) for p in alone]
+        else:
+            alone = tasks(shape.expert, count, long)
+            second = tasks(shape.expert, count, long, seed=1)
+            pairs = [join_experts(p, q, closed, shape) for p, q in zip(alone, second, strict=True)]
         engines = {"alone": RolloutEngine(bundle, linear, slots=slots),
                    "gated": RolloutEngine(bundle, gated, slots=slots)}
         rates: dict[str, list[float]] = {"alone": [], "gated": []}
@@ -67,10 +80,11 @@ def main() -> None:
                 steps_per_s, returns[name] = rate(engines[name], alone if name == "alone" else pairs)
                 rates[name].append(steps_per_s)
         if returns["alone"] != returns["gated"]:  # the workloads must be the same episodes
-            raise SystemExit("expert_gate_cost: the closed gate changed the walker's returns")
+            raise SystemExit(f"expert_gate_cost: the {'zero-weight clock' if clock else 'closed gate'}"
+                             " changed the walker's returns")
         mean = {k: sum(v) / len(v) for k, v in rates.items()}
         print(f"B={slots:<3d} {'long' if long else 'random':6s} alone {[round(v) for v in rates['alone']]} "
-              f"gated {[round(v) for v in rates['gated']]} steps/s; gated / alone "
+              f"{other} {[round(v) for v in rates['gated']]} steps/s; {other} / alone "
               f"{mean['gated'] / mean['alone']:.3f}", flush=True)
 
 
