@@ -101,8 +101,8 @@ class _Recorder(RolloutEngine):
     def _act(self, rows, live, features):
         slot = self._slots[0]
         assert slot is not None
+        actions = super()._act(rows, live, features)  # writes the deciding rows' clock
         self.seen.append((slot.steps, self._clock[0].copy()))
-        actions = super()._act(rows, live, features)
         self.actions.append(actions[0].copy())
         return actions
 

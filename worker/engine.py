@@ -188,7 +188,7 @@ class RolloutEngine:
         # The lidar diagnostic's values, cast per step only when the policy sees them.
         self._lidar = np.ones((rows, N_LIDAR), np.float32) if self.shape.lidar else None
         self._lidar_t = None if self._lidar is None else torch.from_numpy(self._lidar)
-        # The clock's (sin, cos) of each slot's step, set as the step count moves.
+        # The clock's (sin, cos) of each deciding slot's episode step, written when it decides.
         self._clock = np.zeros((rows, N_CLOCK), np.float32) if self.shape.clock_period else None
         self._clock_t = None if self._clock is None else torch.from_numpy(self._clock)
         self._held = np.zeros((rows, N_ACTION), np.float32)  # each slot's action while it holds it
@@ -267,13 +267,7 @@ class RolloutEngine:
         if self._gaits is not None:
             self._gaits[row] = HeuristicGait()
         self._slots[row] = _Slot(task, env.hull_x)
-        self._tick(row, 0)
         return row
-
-    def _tick(self, row: int, t: int) -> None:
-        """Slot ``row``'s clock inputs at its episode's env step ``t`` (a clock policy only)."""
-        if self._clock is not None:
-            self._clock[row] = clock_inputs(t, self.shape.clock_period)
 
     def step(self) -> list[EpisodeResult]:
         """Advance every live episode by one environment step; return the episodes that ended."""
@@ -319,7 +313,11 @@ class RolloutEngine:
                 parts += [self._h_sm[rows], self._h_om[rows]]
             if self._lidar_t is not None:
                 parts.append(self._lidar_t[rows])
-            if self._clock_t is not None:
+            if self._clock is not None and self._clock_t is not None:
+                for i in live:  # the phase of each deciding slot's own episode step
+                    slot = self._slots[rows.start + i]
+                    assert slot is not None  # live rows are busy
+                    self._clock[rows.start + i] = clock_inputs(slot.steps, self.shape.clock_period)
                 parts.append(self._clock_t[rows])
             x = torch.cat(parts, dim=1)  # one copy into the policy's input, in Fig. 2's order
             if self.standardise:
@@ -379,7 +377,6 @@ class RolloutEngine:
             reward, terminated, truncated, info = env.step_blind(action)
         slot.episode_return += reward
         slot.steps += 1
-        self._tick(row, slot.steps)
         slot.effort += self._held_effort[row]
         stalled = self._progress(slot, info["hull_x"])
         ended_by_stall = False
