@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dualm.common.cli import add_config_arguments
-from dualm.common.config import Preset, resolve
+from dualm.common.config import Preset, load_preset, preset_names, resolve
 from dualm.common.device import add_device_argument, resolve_device
 from dualm.common.errors import InvalidInput
 from dualm.pretrain import collect, figures, override, train_models, train_vae
@@ -120,8 +120,11 @@ def _evolve(job: PipelineJob, provenance_sha: str) -> dict:
     args = ("--time-budget", str(job.evolve_seconds), *(("--resume",) if resume else ()))
     print(f"[pipeline] evolving for {job.evolve_seconds:.0f} s with {job.evolve_workers} workers "
           f"({'resuming' if resume else 'new run'} {runs_dir / run})")
+    # A shipped preset is named; a --config file's preset travels in the bundle, whose own
+    # preset the coordinator reads when none is named (a file's name need not be a shipped one).
+    named = job.preset.name if _is_shipped(job.preset) else None
     rc = up.main(up.UpConfig(workers=job.evolve_workers, bundle=str(job.bundle_path), run=run,
-                             runs_dir=str(runs_dir), preset=job.preset.name, coordinator_args=args))
+                             runs_dir=str(runs_dir), preset=named, coordinator_args=args))
     if rc != 0:
         raise RuntimeError(f"evolution stage failed (coordinator exit code {rc}); "
                            f"its checkpoints are in {runs_dir / run}")
@@ -132,6 +135,14 @@ def _evolve(job: PipelineJob, provenance_sha: str) -> dict:
     held_out = _held_out(job, runs_dir / run)
     return {"run_dir": str(runs_dir / run), "generations": len(history), "best_return": best,
             "episodes": history[-1].get("total_episodes"), "plot": str(plot), "held_out": held_out}
+
+
+def _is_shipped(preset: Preset) -> bool:
+    """A shipped preset's policy and evolution (the pipeline's own overrides touch neither)."""
+    if preset.name not in preset_names():
+        return False
+    shipped = load_preset(preset.name)
+    return (preset.policy, preset.evolution) == (shipped.policy, shipped.evolution)
 
 
 def _held_out(job: PipelineJob, run_dir: Path) -> dict:

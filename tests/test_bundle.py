@@ -207,9 +207,26 @@ def test_cli_chain_collect_train_vae_train_models_figures(tmp_path):
     ]
 
 
+def _linear_clock_config(tmp_path: Path) -> Path:
+    """The fast preset as a --config file under another name, with a linear policy with a clock
+    and full CMA: settings only the file carries."""
+    from importlib import resources
+
+    text = resources.files("dualm.common.presets").joinpath("fast.toml").read_text()
+    text = text.replace('name = "fast"', 'name = "mine"')
+    text = text.replace('[policy]\nkind = "dualm"\nhidden = 32', '[policy]\nkind = "dualm"\nhidden = 0\nclock_period = 50')
+    text = text.replace('cma = "sep"', 'cma = "full"')
+    assert "clock_period = 50" in text and 'cma = "full"' in text and 'name = "mine"' in text
+    path = tmp_path / "mine.toml"
+    path.write_text(text)
+    return path
+
+
 @pytest.mark.slow
-def test_cli_pipeline_tiny_budget(tmp_path):
-    r = dualm("pipeline", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"),
+@pytest.mark.parametrize("source", ["preset", "config"])
+def test_cli_pipeline_tiny_budget(tmp_path, source):
+    config = ("--config", str(_linear_clock_config(tmp_path))) if source == "config" else ()
+    r = dualm("pipeline", *config, "--data", str(tmp_path / "d"), "--out", str(tmp_path / "r"),
               "--episodes", "3", "--max-steps", "25", "--vae-epochs", "1", "--model-epochs", "1",
               "--workers", "1", "--no-progress", "--evolve-seconds", "25", "--evolve-workers", "1",
               "--held-out-episodes", "4")
@@ -229,6 +246,11 @@ def test_cli_pipeline_tiny_budget(tmp_path):
     assert report["seed_stream"] == "held-out" and len(report["seeds"]) == 4
     assert {"mean", "zero policy", "random actions"} <= set(report["policies"])
     assert all(p["episodes"] == 4 == len(p["returns"]) for p in report["policies"].values())
+    # A config file's settings are the ones evolved (its name is no shipped preset's).
+    settings = json.loads((run_dir / "run.json").read_text())
+    hidden, clock, cma = (0, 50, "full") if source == "config" else (32, 0, "sep")
+    assert (settings["policy"]["hidden"], settings["policy"].get("clock_period", 0)) == (hidden, clock)
+    assert settings["evolution"]["cma"] == cma
 
 
 def test_cli_bad_inputs_are_one_line_errors(tmp_path):
