@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-# Two-sided 95% quantiles of Student's t for 1-30 degrees of freedom; beyond, the normal's.
+# Two-sided 95% quantiles of Student's t for 1-30 degrees of freedom; beyond, 2.042 (30's),
+# which errs wide, as rounding the degrees of freedom down does.
 T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
         2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
         2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
@@ -30,7 +31,7 @@ def t975(df: float) -> float:
     k = int(math.floor(df))
     if k < 1:
         return float("inf")
-    return T975[k - 1] if k <= len(T975) else 1.96
+    return T975[min(k, len(T975)) - 1]
 
 
 def score(path: Path, policy: str | None) -> dict:
@@ -45,7 +46,11 @@ def score(path: Path, policy: str | None) -> dict:
         raise SystemExit(f"seed_compare: {path} has no policy {name!r} "
                          f"(it has: {', '.join(policies) or 'none'})")
     p = policies[name]
-    rates = {k: v["pass_rate"] for k, v in (p.get("obstacles") or {}).items()}
+    if not isinstance(p.get("mean"), (int, float)) or not isinstance(p.get("fell"), (int, float)):
+        raise SystemExit(f"seed_compare: {path}: policy {name!r} has no numeric mean and fell "
+                         "(not a `dualm evaluate --json` report?)")
+    # pass_rate is None for an obstacle the walker never reached
+    rates = {k: v.get("pass_rate") for k, v in (p.get("obstacles") or {}).items()}
     return {"file": path.name, "seeds": tuple(data.get("seeds") or ()), "mean": p["mean"],
             "fell": p["fell"], "rates": rates}
 
@@ -59,17 +64,21 @@ def summary(values: list[float]) -> tuple[float, float]:
 
 
 def welch(a: list[float], b: list[float]) -> tuple[float, float, float]:
-    """B - A, its Welch 95% half-width, and the Welch-Satterthwaite degrees of freedom."""
+    """B - A, its Welch 95% half-width, and the Welch-Satterthwaite degrees of freedom (nan
+    when neither setup spreads: then there is no interval to give)."""
     xa, xb = np.asarray(a, np.float64), np.asarray(b, np.float64)
     va, vb = xa.var(ddof=1) / len(xa), xb.var(ddof=1) / len(xb)
     se = math.sqrt(va + vb)
-    df = (va + vb) ** 2 / (va ** 2 / (len(xa) - 1) + vb ** 2 / (len(xb) - 1)) if se > 0 else 1.0
+    if se == 0:
+        return float(xb.mean() - xa.mean()), float("nan"), float("nan")
+    df = (va + vb) ** 2 / (va ** 2 / (len(xa) - 1) + vb ** 2 / (len(xb) - 1))
     return float(xb.mean() - xa.mean()), t975(df) * se, float(df)
 
 
 def report(label: str, rows: list[dict]) -> None:
     for r in rows:
-        rates = "  ".join(f"{k} {100 * v:.0f}%" for k, v in r["rates"].items())
+        rates = "  ".join(f"{k} {'-' if v is None else f'{100 * v:.0f}%'}"
+                          for k, v in r["rates"].items())
         print(f"  {label:>8}  {r['file']:<40} {r['mean']:7.2f}  fell {100 * r['fell']:3.0f}%  {rates}")
     m, h = summary([r["mean"] for r in rows])
     fell = float(np.mean([r["fell"] for r in rows]))

@@ -41,6 +41,8 @@ class UpConfig:
     """Directory of run directories (checkpoints, generations.jsonl)."""
     preset: str | None = None
     """Preset for the untrained bundle and the evolution defaults (default ``fast``)."""
+    config: str | None = None
+    """A TOML config file in place of ``preset`` (wins over it, as ``--config`` does)."""
     slots: int | None = None
     """Slots per worker (None: the count that measured fastest here, ``worker/calibrate.py``)."""
     coordinator_args: tuple[str, ...] = ()
@@ -69,7 +71,7 @@ def _bundle_path(cfg: UpConfig) -> str:
     from dualm.common.bundle import build_untrained_bundle
     from dualm.common.config import resolve
 
-    preset = resolve(cfg.preset)
+    preset = resolve(cfg.preset, cfg.config)
     path = Path(cfg.runs_dir) / "bundles" / f"untrained-{preset.name}.pt"
     if not path.is_file():
         print(f"dualm up: no --bundle given; building an untrained {preset.name} bundle at {path}",
@@ -96,8 +98,7 @@ def main(cfg: UpConfig, stop: threading.Event | None = None) -> int:
     quiet = ["--log-level", "WARNING"] if cfg.monitor else []
     coord_cmd = [*cli, "coordinator", *given, "--run", cfg.run, "--runs-dir",
                  cfg.runs_dir, "--listen", endpoint, *quiet, *cfg.coordinator_args]
-    if cfg.preset:
-        coord_cmd += ["--preset", cfg.preset]
+    coord_cmd += _preset_args(cfg)
     worker_cmd = [*cli, *worker_command(endpoint, cfg.run, slots, cfg.cache_dir, quiet)]
     started: list[subprocess.Popen] = []
     finished = threading.Event()
@@ -183,10 +184,16 @@ def _run_policy(cfg: UpConfig, given: list[str]):
 
     parser = argparse.ArgumentParser(add_help=False)
     command.add_arguments(parser)
-    preset = ["--preset", cfg.preset] if cfg.preset else []
-    args = parser.parse_args([*given, "--run", cfg.run, "--runs-dir", cfg.runs_dir, *preset,
-                              *cfg.coordinator_args])
+    args = parser.parse_args([*given, "--run", cfg.run, "--runs-dir", cfg.runs_dir,
+                              *_preset_args(cfg), *cfg.coordinator_args])
     return command.config_from_args(args).policy
+
+
+def _preset_args(cfg: UpConfig) -> list[str]:
+    """Where the coordinator takes its defaults from: the config file, else the named preset."""
+    if cfg.config:
+        return ["--config", cfg.config]
+    return ["--preset", cfg.preset] if cfg.preset else []
 
 
 def _measured_slots(bundle_path: str, policy, cache_dir: str | None = None) -> int:
@@ -234,6 +241,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", default="local")
     parser.add_argument("--runs-dir", default="runs")
     parser.add_argument("--preset", default=None)
+    parser.add_argument("--config", default=None,
+                        help="TOML config file for the evolution defaults (wins over --preset)")
     parser.add_argument("--slots", type=int, default=None,
                         help="slots per worker (default: the count that measures fastest here)")
     parser.add_argument("--port", type=int, default=None, help="loopback port (default: free)")
@@ -254,6 +263,6 @@ def run(args: argparse.Namespace) -> int:
     if args.resume:
         extra.append("--resume")
     cfg = UpConfig(workers=args.workers, bundle=args.bundle, run=args.run, runs_dir=args.runs_dir,
-                   preset=args.preset, slots=args.slots, coordinator_args=tuple(extra),
+                   preset=args.preset, config=args.config, slots=args.slots, coordinator_args=tuple(extra),
                    port=args.port, monitor=not args.no_monitor, cache_dir=args.cache_dir)
     return main(cfg)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dualm.common.cli import add_config_arguments
-from dualm.common.config import Preset, load_preset, preset_names, resolve
+from dualm.common.config import Preset, resolve
 from dualm.common.device import add_device_argument, resolve_device
 from dualm.common.errors import InvalidInput
 from dualm.pretrain import collect, figures, override, train_models, train_vae
@@ -48,6 +48,8 @@ class PipelineJob:
     """Held-out episodes the final CMA mean is scored on after the evolution stage."""
     device: str = "cpu"
     """Torch device of the VAE and LSTM training (rollouts always run on the CPU)."""
+    config: Path | None = None
+    """The ``--config`` file ``preset`` came from, if any: the evolution stage reads it too."""
 
     @property
     def vae_path(self) -> Path:
@@ -120,11 +122,11 @@ def _evolve(job: PipelineJob, provenance_sha: str) -> dict:
     args = ("--time-budget", str(job.evolve_seconds), *(("--resume",) if resume else ()))
     print(f"[pipeline] evolving for {job.evolve_seconds:.0f} s with {job.evolve_workers} workers "
           f"({'resuming' if resume else 'new run'} {runs_dir / run})")
-    # A shipped preset is named; a --config file's preset travels in the bundle, whose own
-    # preset the coordinator reads when none is named (a file's name need not be a shipped one).
-    named = job.preset.name if _is_shipped(job.preset) else None
+    # A --config file goes to the coordinator as such: its name need not be a shipped preset's,
+    # and a shipped name must not bring back that preset's settings.
+    source = {"config": str(job.config)} if job.config else {"preset": job.preset.name}
     rc = up.main(up.UpConfig(workers=job.evolve_workers, bundle=str(job.bundle_path), run=run,
-                             runs_dir=str(runs_dir), preset=named, coordinator_args=args))
+                             runs_dir=str(runs_dir), coordinator_args=args, **source))
     if rc != 0:
         raise RuntimeError(f"evolution stage failed (coordinator exit code {rc}); "
                            f"its checkpoints are in {runs_dir / run}")
@@ -135,14 +137,6 @@ def _evolve(job: PipelineJob, provenance_sha: str) -> dict:
     held_out = _held_out(job, runs_dir / run)
     return {"run_dir": str(runs_dir / run), "generations": len(history), "best_return": best,
             "episodes": history[-1].get("total_episodes"), "plot": str(plot), "held_out": held_out}
-
-
-def _is_shipped(preset: Preset) -> bool:
-    """A shipped preset's policy and evolution (the pipeline's own overrides touch neither)."""
-    if preset.name not in preset_names():
-        return False
-    shipped = load_preset(preset.name)
-    return (preset.policy, preset.evolution) == (shipped.policy, shipped.evolution)
 
 
 def _held_out(job: PipelineJob, run_dir: Path) -> dict:
@@ -201,7 +195,8 @@ def run(args: argparse.Namespace) -> int:
     job = PipelineJob(preset, args.data or data, args.out or run_dir, args.workers,
                       progress=not args.no_progress, evolve_seconds=args.evolve_seconds,
                       evolve_workers=args.evolve_workers, held_out_episodes=args.held_out_episodes,
-                      device=resolve_device(args.device))
+                      device=resolve_device(args.device),
+                      config=Path(args.config) if args.config else None)
     s = main(job)
     print(f"[pipeline] {s['seconds']['total']:.0f} s in all; validation losses: "
           f"state model {s['state_model_val_loss']:.4f} (next = current "

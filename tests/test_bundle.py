@@ -208,15 +208,15 @@ def test_cli_chain_collect_train_vae_train_models_figures(tmp_path):
 
 
 def _linear_clock_config(tmp_path: Path) -> Path:
-    """The fast preset as a --config file under another name, with a linear policy with a clock
-    and full CMA: settings only the file carries."""
+    """The fast preset as a --config file, still named "fast", with a linear policy with a clock
+    and full CMA: settings only the file carries, which the shipped preset of that name must not
+    replace."""
     from importlib import resources
 
     text = resources.files("dualm.common.presets").joinpath("fast.toml").read_text()
-    text = text.replace('name = "fast"', 'name = "mine"')
     text = text.replace('[policy]\nkind = "dualm"\nhidden = 32', '[policy]\nkind = "dualm"\nhidden = 0\nclock_period = 50')
     text = text.replace('cma = "sep"', 'cma = "full"')
-    assert "clock_period = 50" in text and 'cma = "full"' in text and 'name = "mine"' in text
+    assert "clock_period = 50" in text and 'cma = "full"' in text
     path = tmp_path / "mine.toml"
     path.write_text(text)
     return path
@@ -246,7 +246,7 @@ def test_cli_pipeline_tiny_budget(tmp_path, source):
     assert report["seed_stream"] == "held-out" and len(report["seeds"]) == 4
     assert {"mean", "zero policy", "random actions"} <= set(report["policies"])
     assert all(p["episodes"] == 4 == len(p["returns"]) for p in report["policies"].values())
-    # A config file's settings are the ones evolved (its name is no shipped preset's).
+    # A config file's settings are the ones evolved, whatever its name.
     settings = json.loads((run_dir / "run.json").read_text())
     hidden, clock, cma = (0, 50, "full") if source == "config" else (32, 0, "sep")
     assert (settings["policy"]["hidden"], settings["policy"].get("clock_period", 0)) == (hidden, clock)

@@ -16,7 +16,8 @@ def _file(tmp: Path, name: str, mean: float, seeds=(1, 2, 3)) -> Path:
     path = tmp / f"{name}.test.json"
     path.write_text(json.dumps({"seeds": list(seeds), "policies": {name: {
         "mean": mean, "fell": 0.25,
-        "obstacles": {"pit": {"reached": 4, "passed": 1, "pass_rate": 0.25}}}}}))
+        "obstacles": {"pit": {"reached": 4, "passed": 1, "pass_rate": 0.25},
+                      "stairs_up": {"reached": 0, "passed": 0, "pass_rate": None}}}}}))
     return path
 
 
@@ -43,6 +44,7 @@ def test_report_and_difference(tmp_path, capsys):
     seed_compare.main(["--a", *map(str, a), "--b", *map(str, b)])
     out = capsys.readouterr().out
     assert "B - A: +4.00" in out
+    assert "stairs_up -" in out  # an obstacle never reached has no pass rate
     assert "B above A in 4 of 4 seed pairs" in out
 
 
@@ -57,3 +59,13 @@ def test_refuses_different_terrains_and_single_seeds(tmp_path):
     bad.write_text("{")
     with pytest.raises(SystemExit, match="cannot read"):
         seed_compare.main(["--a", str(bad), "--b", *map(str, b)])
+
+
+def test_no_spread_gives_no_interval_and_bad_reports_one_line(tmp_path):
+    d, h, df = seed_compare.welch([2.0, 2.0], [3.0, 3.0])
+    assert d == 1.0 and h != h and df != df  # nan: no interval without spread
+    assert seed_compare.t975(45.0) == seed_compare.T975[-1]  # beyond the table: 30's, wide
+    bare = tmp_path / "bare.json"
+    bare.write_text(json.dumps({"seeds": [1], "policies": {"x": {"returns": [1.0]}}}))
+    with pytest.raises(SystemExit, match="no numeric mean and fell"):
+        seed_compare.score(bare, None)
