@@ -152,24 +152,3 @@ def test_the_run_info_names_the_clock_and_refuses_a_bad_period():
         payload = msgpack.packb(dict(timed.to_dict(), policy_clock_period=bad))
         with pytest.raises(WireError, match="policy_clock_period"):
             decode(payload, "run_info")
-
-
-def test_widen_policy_gives_an_evolved_linear_walker_the_clock(tmp_path, tiny_bundle_path, monkeypatch):
-    import runpy
-    import sys
-    from pathlib import Path
-
-    preset = load_preset("fast")
-    plain = policy_shape(PolicyConfig(hidden=0), preset)
-    params = np.random.default_rng(4).normal(size=plain.n_params).astype(np.float32)
-    np.save(tmp_path / "lin.npy", params)
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "widen_policy.py"
-    argv = [str(script), str(tmp_path / "lin.npy"), "--bundle", str(tiny_bundle_path),
-            "--policy-hidden", "0", "--out", str(tmp_path / "clk.npy")]
-    monkeypatch.setattr(sys, "argv", [*argv, "--add-clock", "50"])
-    runpy.run_path(str(script), run_name="__main__")
-    timed = policy_shape(PolicyConfig(hidden=0, clock_period=50), preset)
-    assert np.array_equal(np.load(tmp_path / "clk.npy"), with_clock(params, timed))
-    monkeypatch.setattr(sys, "argv", [*argv, "--add-clock", "1"])
-    with pytest.raises(SystemExit, match="--add-clock must be a period of 2 steps or more"):
-        runpy.run_path(str(script), run_name="__main__")

@@ -34,6 +34,15 @@ def _widen(tmp_path, bundle, monkeypatch, *flags: str) -> np.ndarray:
     return np.load(out)
 
 
+def test_add_clock_gives_an_evolved_linear_walker_the_clock(tmp_path, tiny_bundle_path, monkeypatch,
+                                                           linear):
+    got = _widen(tmp_path, tiny_bundle_path, monkeypatch, "--policy-hidden", "0", "--add-clock", "50")
+    timed = policy_shape(PolicyConfig(hidden=0, clock_period=50), load_preset("fast"))
+    assert np.array_equal(got, with_clock(linear, timed))
+    with pytest.raises(SystemExit, match="--add-clock must be a period of 2 steps or more"):
+        _widen(tmp_path, tiny_bundle_path, monkeypatch, "--policy-hidden", "0", "--add-clock", "1")
+
+
 def test_add_lidar_then_clock_keeps_the_clock_last(tmp_path, tiny_bundle_path, monkeypatch, linear):
     got = _widen(tmp_path, tiny_bundle_path, monkeypatch, "--policy-hidden", "0", "--add-lidar",
                  "--add-clock", "40")
