@@ -2,7 +2,7 @@
 
     python benchmarks/rollout_throughput.py [--bundle FILE] [--steps N] [--presets fast paper]
                                             [--action-repeat K] [--policy-hidden H]
-                                            [--expert-gate G]
+                                            [--expert-gate G] [--encoder-runtime R [R ...]]
 
 Prints env-steps/s of gymnasium's BipedalWalkerHardcore-v3 without rendering (random actions:
 the ceiling), and of the rollout engine (render -> VAE encoder -> both LSTMs -> policy -> physics)
@@ -14,7 +14,9 @@ used (the same cost as trained ones). After each preset: where the time goes per
 ``--action-repeat K``: the policy holds each decision for K steps (``policy.action_repeat``, a
 learning setting): the networks and the camera run on one step in K. ``--policy-hidden`` and
 ``--expert-gate`` measure another policy than the preset's (e.g. the linear policy, or two linear
-experts and a gate of G units: the study's best walkers).
+experts and a gate of G units: the study's best walkers). ``--encoder-runtime torch onnxruntime``
+measures each runtime of the encoder's convolutions (``vae.runtime``) in turn, on the same
+tasks (default: the bundle's own).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import numpy as np
 from env_throughput import steps_per_second  # the sibling script (benchmarks/ is on sys.path)
 
 from dualm.common.bundle import build_untrained_bundle, load_bundle
-from dualm.common.config import PolicyConfig, load_preset
+from dualm.common.config import ENCODER_RUNTIMES, PolicyConfig, load_preset
 from dualm.common.policy import PolicyShape
 from dualm.worker.engine import EpisodeTask, RolloutEngine
 
@@ -43,16 +45,18 @@ def ceiling(steps: int) -> float:
 
 
 def closed_loop(bundle, slots: int, steps: int, long: bool = False,
-                action_repeat: int = 1, policy: PolicyConfig | None = None) -> tuple[float, float]:
+                action_repeat: int = 1, policy: PolicyConfig | None = None,
+                runtime: str | None = None) -> tuple[float, float]:
     """(env-steps/s, mean episode length) of the engine over at least ``steps`` env steps.
 
     Tasks look like a generation's: random candidates, 2 episode seeds shared by 32 candidates
     (common random numbers). Random candidates fall within ~200 steps, so resets weigh a lot;
     ``long`` uses candidates near a standing policy (output bias only), whose episodes run long,
-    as they do once evolution has taught the walker not to fall.
+    as they do once evolution has taught the walker not to fall. ``runtime``: the encoder's
+    (None: the bundle's).
     """
     policy = replace(policy or bundle.preset.policy, action_repeat=action_repeat)
-    engine = RolloutEngine(bundle, policy, slots=slots)
+    engine = RolloutEngine(bundle, policy, slots=slots, encoder_runtime=runtime)
     rng = np.random.default_rng(0)
     steps = max(steps, 150 * slots)  # every slot runs several episodes, not just its first
     done_steps, episodes, next_id = 0, 0, 0
@@ -117,11 +121,12 @@ def _groups() -> dict[str, list[tuple[str, int | None, str]]]:
     }
 
 
-def time_split(bundle, slots: int, steps: int, policy: PolicyConfig | None = None) -> dict[str, float]:
+def time_split(bundle, slots: int, steps: int, policy: PolicyConfig | None = None,
+               runtime: str | None = None) -> dict[str, float]:
     """Share of the closed loop's time per component (cProfile), summing to 1."""
     prof = cProfile.Profile()
     prof.enable()
-    closed_loop(bundle, slots, steps, policy=policy)
+    closed_loop(bundle, slots, steps, policy=policy, runtime=runtime)
     prof.disable()
     stats = pstats.Stats(prof).stats
     total = sum(v[2] for v in stats.values())  # every function's own time: the whole run
@@ -146,6 +151,8 @@ def main() -> None:
                         help="the policy's hidden units (0: linear; default: the preset's)")
     parser.add_argument("--expert-gate", type=int, default=0,
                         help="two experts and a gate of this many tanh units (policy.expert_gate)")
+    parser.add_argument("--encoder-runtime", nargs="+", default=[None], choices=ENCODER_RUNTIMES,
+                        help="what runs the encoder's convolutions (default: the bundle's)")
     args = parser.parse_args()
     # This machine is shared and noisy: each measurement is bracketed by two ceiling runs and
     # reported as a ratio to their mean; the spread of the two is printed beside it.
@@ -158,21 +165,31 @@ def main() -> None:
         policy = replace(bundle.preset.policy, hidden=hidden, expert_gate=args.expert_gate)
         label = "" if policy == bundle.preset.policy else \
             f" h={hidden}" + (f" gate={args.expert_gate}" if args.expert_gate else "")
-        for long, slots in ((False, 1), (False, 8), (False, 32), (True, 8), (True, 32)):
-            before = ceiling(args.steps)
-            rate, length = closed_loop(bundle, slots, args.steps, long, args.action_repeat, policy)
-            after = ceiling(args.steps)
-            top = (before + after) / 2
-            kind = "long" if long else "random"
-            held = f" K={args.action_repeat}" if args.action_repeat > 1 else ""
-            print(f"DualM closed loop {name:5s}{held}{label} B={slots:<3d} {kind:6s} {rate:7.0f} steps/s   ceiling "
-                  f"{top:6.0f} steps/s (runs {min(before, after):.0f}-{max(before, after):.0f})   "
-                  f"ratio {rate / top:4.2f}x   (mean episode {length:.0f} steps)", flush=True)
-        shares = time_split(bundle, 32, args.steps, policy)
-        print(f"\nwhere the time goes at {name}{label}, B=32, random candidates (cProfile, share of the run):")
-        for part, share in shares.items():
-            print(f"  {part:48s} {100 * share:5.1f}%")
-        print(flush=True)
+        for runtime in args.encoder_runtime:
+            measure(bundle, name, label, policy, runtime, args)
+
+
+def measure(bundle, name: str, label: str, policy: PolicyConfig, runtime: str | None,
+            args: argparse.Namespace) -> None:
+    """The table's rows for one preset and encoder runtime, then the time split at B = 32."""
+    runtime = runtime or bundle.preset.vae.runtime
+    tag = f" {runtime}"
+    for long, slots in ((False, 1), (False, 8), (False, 32), (True, 8), (True, 32)):
+        before = ceiling(args.steps)
+        rate, length = closed_loop(bundle, slots, args.steps, long, args.action_repeat, policy,
+                                   runtime)
+        after = ceiling(args.steps)
+        top = (before + after) / 2
+        kind = "long" if long else "random"
+        held = f" K={args.action_repeat}" if args.action_repeat > 1 else ""
+        print(f"DualM closed loop {name:5s}{tag}{held}{label} B={slots:<3d} {kind:6s} {rate:7.0f} steps/s   "
+              f"ceiling {top:6.0f} steps/s (runs {min(before, after):.0f}-{max(before, after):.0f})   "
+              f"ratio {rate / top:4.2f}x   (mean episode {length:.0f} steps)", flush=True)
+    shares = time_split(bundle, 32, args.steps, policy, runtime)
+    print(f"\nwhere the time goes at {name}{tag}{label}, B=32, random candidates (cProfile, share of the run):")
+    for part, share in shares.items():
+        print(f"  {part:48s} {100 * share:5.1f}%")
+    print(flush=True)
 
 
 if __name__ == "__main__":

@@ -22,6 +22,9 @@ TERRAIN_KINDS = ("grass", "stairs_up", "stairs_down", "pit", "stump")
 
 PAPER_TERRAIN = ("grass", "stairs_up", "stairs_down", "pit")
 
+ENCODER_RUNTIMES = ("torch", "onnxruntime")
+"""How rollouts run the encoder's convolutions (``VAEConfig.runtime``); training is torch always."""
+
 COLLECT_POLICIES = ("uniform", "ou", "net")
 """The random policies data collection can mix (see CollectConfig.policies)."""
 BASE_GAITS = ("none", "heuristic", "gated")
@@ -127,6 +130,15 @@ class VAEConfig:
     once per env step in every rollout, so it is kept light (it sets the closed loop's speed)."""
     kl_weight: float = 1.0
     """Weight of the KL term of eq. (1) (1.0 is the paper's plain sum)."""
+    runtime: str = "torch"
+    """What runs the encoder's convolutions in rollouts (every env step of evolution and
+    evaluation): ``torch`` (oneDNN, channels-last) or ``onnxruntime`` (its MLAS kernels, 1.3-6x
+    faster on the presets' few-channel stages; ``common/encoder_runtime.py``). Both give every
+    image the same bits at every batch size and run to run, but not the same bits as each other
+    (they differ by ~1e-7), so the runtime is a constant of a bundle: it sits in the bundle's
+    preset, and every worker of a run uses it. Training and the figures use torch either way.
+    The default is ``torch`` so that bundles written before the field existed replay as they
+    did; the shipped presets choose ``onnxruntime``."""
 
     def __post_init__(self) -> None:
         stages = tuple(tuple(s) for s in self.encoder) if isinstance(self.encoder, list | tuple) else ()
@@ -138,6 +150,8 @@ class VAEConfig:
                               f"positive integers, got {self.encoder!r}")
         if self.n_z <= 0 or self.kl_weight < 0:
             raise ConfigError("vae: n_z must be positive and kl_weight >= 0")
+        if self.runtime not in ENCODER_RUNTIMES:
+            raise ConfigError(f"vae.runtime must be one of {ENCODER_RUNTIMES}, got {self.runtime!r}")
 
 
 @dataclass(frozen=True)

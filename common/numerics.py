@@ -35,14 +35,20 @@ def cpu_vendor(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
     return platform.processor() or "unknown"
 
 
-def numerics_class() -> str:
-    """e.g. ``x86_64 AuthenticAMD AVX2 torch-2.13.0+cpu``.
+def numerics_class(encoder_runtime: str = "torch") -> str:
+    """e.g. ``x86_64 AuthenticAMD AVX2 torch-2.13.0+cpu`` (``encoder_runtime`` ``torch``), or
+    with `` onnxruntime-1.32.0`` after it where ONNX Runtime runs the encoder
+    (``vae.runtime``): its kernels then set the encoder's bits.
 
     Machines of different classes give different bits for the same rollout. One class is a
     necessary condition for the same bits, not a proof: MKL and oneDNN also branch on the CPU
     generation within an instruction set and obey environment variables (``MKL_CBWR``,
     ``ONEDNN_MAX_CPU_ISA``), which the class does not capture."""
-    parts = (platform.machine(), cpu_vendor(), torch.backends.cpu.get_cpu_capability(),
-             f"torch-{torch.__version__}")
+    parts = [platform.machine(), cpu_vendor(), torch.backends.cpu.get_cpu_capability(),
+             f"torch-{torch.__version__}"]
+    if encoder_runtime == "onnxruntime":
+        from dualm.common.encoder_runtime import runtime_version
+
+        parts.append(f"onnxruntime-{runtime_version()}")
     # one word per part ("NO AVX", Windows' processor strings), bounded for the wire
     return " ".join(p.replace(" ", "_") for p in parts)[:MAX_CLASS_LEN]

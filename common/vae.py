@@ -12,13 +12,15 @@ strided first stage; see docs/ARCHITECTURE.md): it, not the LSTMs, sets the clos
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import cast
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from dualm.common.config import VAEConfig
+from dualm.common.config import ENCODER_RUNTIMES, VAEConfig
 from dualm.common.errors import InvalidInput
 
 _ONEDNN = torch.backends.mkldnn.is_available()
@@ -68,6 +70,8 @@ class VAE(nn.Module):
         self.kl_weight = cfg.kl_weight
         self._nhwc = False
         self._invariant: dict[tuple, bool] = {}  # convs_batch_invariant, per shape and layout
+        self._onnx: Callable[[np.ndarray], np.ndarray] | None = None
+        self._onnx_weights: tuple = ()  # (id, version) of each stage's tensors when it was built
         stages = cfg.encoder
         sizes = stage_sizes(self.image_shape, stages)
         channels = [c for c, _, _ in stages]
@@ -95,6 +99,26 @@ class VAE(nn.Module):
         self._nhwc = True
         return self
 
+    def _weights_stamp(self) -> tuple:
+        return tuple((id(p), p._version) for p in self.enc.parameters())
+
+    def _rollout_convs(self, images_uint8: Tensor, runtime: str) -> Tensor:
+        """:meth:`_features` on ``runtime`` (``vae.runtime``): torch, or an ONNX Runtime session
+        of the current weights, built on first use and again whenever they have changed."""
+        if runtime == "torch":
+            return self._features(images_uint8)
+        if runtime not in ENCODER_RUNTIMES:
+            raise InvalidInput(f"encoder runtime must be one of {ENCODER_RUNTIMES}, got {runtime!r}")
+        if torch.is_grad_enabled():
+            raise InvalidInput("the onnxruntime encoder has no gradients: train through encode()")
+        stamp = self._weights_stamp()
+        if self._onnx is None or stamp != self._onnx_weights:
+            from dualm.common.encoder_runtime import onnx_convs
+
+            self._onnx, self._onnx_weights = onnx_convs(self), stamp
+        images = images_uint8.numpy()  # a view: rows of the engine's image buffer, or a gather
+        return torch.from_numpy(self._onnx(np.ascontiguousarray(images)))
+
     def _features(self, images_uint8: Tensor) -> Tensor:
         """[B, H, W] uint8 -> [B, C*h*w] flattened bottom feature map (NCHW order)."""
         # Scaled in place: one float image batch fewer to allocate and fault in (250x600 x 8
@@ -116,7 +140,8 @@ class VAE(nn.Module):
         mu, logvar = self.enc_head(self._features(images_uint8)).chunk(2, dim=1)
         return mu, logvar
 
-    def encode_mean(self, images_uint8: Tensor, live: list[int] | None = None) -> Tensor:
+    def encode_mean(self, images_uint8: Tensor, live: list[int] | None = None,
+                    runtime: str = "torch") -> Tensor:
         """[B, H, W] uint8 -> mu [B, N_z]: z_t as the policy and observation model see it.
 
         The rollout engine calls this batched under ``torch.inference_mode``; only the mu half of
@@ -124,18 +149,20 @@ class VAE(nn.Module):
         idle -- the convolutions then run on those rows only and the head on the whole block
         (its shape fixed, like every network call of the engine; idle rows get the bias). A
         live row's z is then bit-identical only where :meth:`convs_batch_invariant` holds.
+        ``runtime``: what runs the convolutions (``vae.runtime``: ``torch`` or ``onnxruntime``).
         """
-        return self.mean_head(self.conv_features(images_uint8, live))
+        return self.mean_head(self.conv_features(images_uint8, live, runtime))
 
-    def conv_features(self, images_uint8: Tensor, live: list[int] | None = None) -> Tensor:
+    def conv_features(self, images_uint8: Tensor, live: list[int] | None = None,
+                      runtime: str = "torch") -> Tensor:
         """[B, H, W] uint8 -> [B, C*h*w]: the convolutions of :meth:`encode_mean`, computed for the
-        ``live`` rows only when given (sorted, distinct; the others are zeros)."""
+        ``live`` rows only when given (sorted, distinct; the others are zeros), on ``runtime``."""
         if live is None:
-            return self._features(images_uint8)
+            return self._rollout_convs(images_uint8, runtime)
         lo, hi = live[0], live[-1] + 1
         # consecutive rows (one episode alone, a block's head): a view instead of an index copy
         rows: slice | list[int] = slice(lo, hi) if hi - lo == len(live) else live
-        gathered = self._features(images_uint8[rows])
+        gathered = self._rollout_convs(images_uint8[rows], runtime)
         features = gathered.new_zeros((images_uint8.shape[0], gathered.shape[1]))
         features[rows] = gathered
         return features
@@ -145,27 +172,29 @@ class VAE(nn.Module):
         w, b = self.enc_head.weight[: self.n_z], self.enc_head.bias[: self.n_z]
         return F.linear(features, w, b)
 
-    def convs_batch_invariant(self, image_shape: tuple[int, int], block: int, trials: int = 2) -> bool:
+    def convs_batch_invariant(self, image_shape: tuple[int, int], block: int, trials: int = 2,
+                              runtime: str = "torch") -> bool:
         """Whether every row of the convolutions' output is bit for bit the same at every batch
         size from 1 to ``block`` (random images; the kernel choice depends on shapes, not values).
 
         oneDNN's channels-last kernels are (measured: every size, both presets); a backend whose
         blocking depends on the batch size is not, and then a block runs whole.
         """
-        key = (tuple(image_shape), block, torch.get_num_threads(), self._nhwc)
+        key = (tuple(image_shape), block, torch.get_num_threads(), self._nhwc, runtime)
         if key not in self._invariant:  # every engine asks; the answer depends on shapes only
-            self._invariant[key] = self._check_invariant(image_shape, block, trials)
+            self._invariant[key] = self._check_invariant(image_shape, block, trials, runtime)
         return self._invariant[key]
 
-    def _check_invariant(self, image_shape: tuple[int, int], block: int, trials: int) -> bool:
+    def _check_invariant(self, image_shape: tuple[int, int], block: int, trials: int,
+                         runtime: str) -> bool:
         g = torch.Generator().manual_seed(0)
         with torch.inference_mode():
             for _ in range(trials):
                 images = torch.randint(0, 256, (block, *image_shape), dtype=torch.uint8, generator=g)
-                whole = self._features(images)
+                whole = self._rollout_convs(images, runtime)
                 for n in range(1, block):
                     rows = torch.randperm(block, generator=g)[:n]
-                    if not torch.equal(self._features(images[rows]), whole[rows]):
+                    if not torch.equal(self._rollout_convs(images[rows], runtime), whole[rows]):
                         return False
         return True
 

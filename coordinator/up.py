@@ -207,7 +207,8 @@ def _measured_slots(bundle_path: str, policy, cache_dir: str | None = None) -> i
 
     bundle = load_bundle(bundle_path)
     cache = slots_cache(cache_dir or DEFAULT_CACHE, bundle.sha256)
-    best, rates = cached_fastest_slots(bundle, cache, numerics_class(), policy)
+    best, rates = cached_fastest_slots(bundle, cache, numerics_class(bundle.preset.vae.runtime),
+                                       policy)
     if rates is None:
         print(f"dualm up: {best} slots per worker (measured before on this CPU class, kept in "
               f"{cache}; delete it to measure again)", file=sys.stderr, flush=True)

@@ -26,6 +26,12 @@ EPISODES = 3
 """Episodes replayed per policy: the first held-out seeds of its `evaluate.json`."""
 
 
+def folder_numerics(folder: Path) -> str:
+    """The CPU class of a results folder's replays: this machine's, for its bundle's encoder
+    runtime (``vae.runtime``)."""
+    return numerics_class(load_bundle(folder / "bundle.pt").preset.vae.runtime)
+
+
 def kept_policies(folder: Path, report: dict) -> list[str]:
     return [n for n in ("validated", "mean", "best")
             if n in report["policies"] and (folder / f"{n}_params.npy").is_file()]
@@ -59,13 +65,14 @@ def references(folder: Path) -> dict[str, dict[str, list[float]]]:
 def record(folder: Path, force: bool = False) -> None:
     path = folder / "replay.json"
     data = json.loads(path.read_text()) if path.is_file() else {"episodes": EPISODES, "classes": {}}
-    if numerics_class() in data["classes"] and not force:
+    cls = folder_numerics(folder)
+    if cls in data["classes"] and not force:
         # Re-recording would turn a failing replay (changed numerics) into a passing one.
-        raise SystemExit(f"{path} already has CPU class {numerics_class()!r}; --force replaces it "
+        raise SystemExit(f"{path} already has CPU class {cls!r}; --force replaces it "
                          "(only after regenerating the committed results)")
-    data["classes"][numerics_class()] = replay(folder, data["episodes"])
+    data["classes"][cls] = replay(folder, data["episodes"])
     write_atomic(path, (json.dumps(data, indent=2) + "\n").encode())
-    print(f"{path}: {numerics_class()}: {data['classes'][numerics_class()]}")
+    print(f"{path}: {cls}: {data['classes'][cls]}")
 
 
 if __name__ == "__main__":

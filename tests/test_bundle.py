@@ -298,3 +298,19 @@ def test_version_1_bundles_still_load_with_raw_inputs(tiny_bundle_path, tmp_path
     torch.save(payload, tmp_path / "v1.pt")
     old = load_bundle(tmp_path / "v1.pt")
     assert not old.policy_inputs.measured and old.sha256 == payload["sha256"]
+
+
+def test_a_bundle_written_before_the_encoder_runtime_existed_reads_as_torch(tiny_bundle_path,
+                                                                            tmp_path):
+    """The committed bundles have no ``vae.runtime`` in their preset: they must replay on torch,
+    as they were scored; the shipped presets' new bundles name onnxruntime."""
+    import io
+
+    payload = torch.load(io.BytesIO(tiny_bundle_path.read_bytes()), weights_only=True)
+    assert payload["preset"]["vae"]["runtime"] == "onnxruntime"  # the fast preset's choice
+    del payload["preset"]["vae"]["runtime"]
+    payload["sha256"] = bundle_module.content_sha256(payload["preset"], payload["provenance"],
+                                                     payload["weights"])
+    torch.save(payload, tmp_path / "old.pt")
+    old = load_bundle(tmp_path / "old.pt")
+    assert old.preset.vae.runtime == "torch" and old.sha256 == payload["sha256"]

@@ -51,22 +51,23 @@ def test_return_is_bit_identical_alone_in_a_full_batch_in_another_slot_and_batch
         assert got.steps == alone.steps
 
 
-def test_a_part_full_block_convolves_its_live_rows_only_and_gets_the_same_bits(bundle):
+@pytest.mark.parametrize("runtime", ["torch", "onnxruntime"])
+def test_a_part_full_block_convolves_its_live_rows_only_and_gets_the_same_bits(bundle, runtime):
     vae = bundle.vae.channels_last()
     h, w = bundle.preset.env.image_shape
-    if not vae.convs_batch_invariant((h, w), KERNEL_BATCH):
+    if not vae.convs_batch_invariant((h, w), KERNEL_BATCH, runtime=runtime):
         pytest.skip("this backend's convolutions depend on the batch size: blocks run whole")
     images = torch.randint(0, 256, (KERNEL_BATCH, h, w), dtype=torch.uint8,
                            generator=torch.Generator().manual_seed(3))
     with torch.inference_mode():
-        whole = vae.encode_mean(images)
+        whole = vae.encode_mean(images, runtime=runtime)
         for live in ([0], [5], [1, 2, 7], list(range(KERNEL_BATCH - 1))):
-            assert torch.equal(vae.encode_mean(images, live)[live], whole[live]), live
+            assert torch.equal(vae.encode_mean(images, live, runtime)[live], whole[live]), live
     # The same episodes with the gather turned off (every block computed whole): same returns.
     params = candidates(bundle, 3, seed=4)
     tasks = [EpisodeTask(i, params[i], seed=20 + i) for i in range(3)]
-    gathered = RolloutEngine(bundle, slots=3, max_episode_steps=STEPS)
-    whole_blocks = RolloutEngine(bundle, slots=3, max_episode_steps=STEPS)
+    gathered = RolloutEngine(bundle, slots=3, max_episode_steps=STEPS, encoder_runtime=runtime)
+    whole_blocks = RolloutEngine(bundle, slots=3, max_episode_steps=STEPS, encoder_runtime=runtime)
     whole_blocks._gather = False
     assert [r.episode_return for r in gathered.run(tasks)] == \
         [r.episode_return for r in whole_blocks.run(tasks)]
@@ -114,10 +115,11 @@ def test_evaluate_is_independent_of_slot_count_and_order(bundle):
     assert len(np.unique(a.returns)) > 1  # different candidates really differ
 
 
-def reference_return(bundle, params: np.ndarray, seed: int, policy: PolicyConfig) -> tuple[float, int, float]:
+def reference_return(bundle, params: np.ndarray, seed: int, policy: PolicyConfig,
+                     runtime: str = "torch") -> tuple[float, int, float]:
     """One episode, one step at a time, written plainly. Every network call gets the engine's
     fixed block shape (KERNEL_BATCH rows, the episode in row 0) -- the numerics the engine
-    promises -- so the two must agree bit for bit."""
+    promises -- so the two must agree bit for bit. ``runtime``: the encoder's (``vae.runtime``)."""
     env = make_env(bundle.preset.env)
     env.max_episode_steps = STEPS
     shape = policy_shape(policy, bundle.preset)
@@ -137,7 +139,7 @@ def reference_return(bundle, params: np.ndarray, seed: int, policy: PolicyConfig
     while not done:
         with torch.inference_mode():
             s = rows(obs["state"])
-            z = bundle.vae.encode_mean(rows(obs["image"]))
+            z = bundle.vae.encode_mean(rows(obs["image"]), runtime=runtime)
             inputs = [s, z, hc_sm[0], hc_om[0]] if shape.uses_hidden_states else [s, z]
             a = net.forward(torch.cat(inputs, dim=1), block)
             if shape.uses_hidden_states:
@@ -154,17 +156,19 @@ def reference_return(bundle, params: np.ndarray, seed: int, policy: PolicyConfig
     return total, steps, effort
 
 
-@pytest.mark.parametrize("kind,hidden,repeat", [("dualm", None, 1), ("so", None, 1), ("dualm", 0, 1),
-                                                ("dualm", None, 3), ("dualm", 0, 2)])
-def test_engine_matches_a_plain_one_episode_loop(bundle, kind, hidden, repeat):
+@pytest.mark.parametrize("kind,hidden,repeat,runtime", [
+    ("dualm", None, 1, None), ("so", None, 1, None), ("dualm", 0, 1, None), ("dualm", None, 3, None),
+    ("dualm", 0, 2, None), ("dualm", None, 1, "torch"), ("dualm", None, 1, "onnxruntime")])
+def test_engine_matches_a_plain_one_episode_loop(bundle, kind, hidden, repeat, runtime):
     policy = PolicyConfig(kind=kind, hidden=bundle.preset.policy.hidden if hidden is None else hidden,
                           action_repeat=repeat)
     params = candidates(bundle, 3, seed=3, policy=policy)
-    engine = RolloutEngine(bundle, policy, slots=4, max_episode_steps=STEPS)
+    engine = RolloutEngine(bundle, policy, slots=4, max_episode_steps=STEPS, encoder_runtime=runtime)
+    runtime = engine.encoder_runtime  # None: the bundle's
     tasks = [EpisodeTask((k, e), params[k], seed) for k in range(3) for e, seed in enumerate([21, 22])]
     for task, got in zip(tasks, engine.run(tasks), strict=True):
         k, _ = task.task_id
-        total, steps, effort = reference_return(bundle, params[k], task.seed, policy)
+        total, steps, effort = reference_return(bundle, params[k], task.seed, policy, runtime)
         assert (got.episode_return, got.steps) == (total, steps)
         # The motor effort is the same sum, in float64 either way (a float32 sum would differ).
         assert got.effort == pytest.approx(effort, rel=1e-12) and 0 < got.effort <= 4 * steps

@@ -76,7 +76,9 @@ def test_evaluate_report_is_complete_and_consistent(tiny_run, tmp_path):
     assert out.returncode == 0, out.stderr
     report = json.loads((tmp_path / "e.json").read_text())
     assert report["seeds"] == held_out_seeds(6) and report["seed_stream"] == "held-out"
-    assert report["numerics"] == numerics_class()  # the CPU class its digits belong to
+    # the CPU class its digits belong to, with the bundle's encoder runtime (the fast preset's)
+    assert report["encoder_runtime"] == "onnxruntime"
+    assert report["numerics"] == numerics_class("onnxruntime") and "onnxruntime-" in report["numerics"]
     assert set(report["policies"]) == {"validated", "mean", "best"}
     assert report["policies"]["mean"]["generation"] == 3
     # the validated mean is one the run scored on validation terrains, not on these test ones

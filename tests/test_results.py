@@ -17,7 +17,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from replay_reference import EPISODES, kept_policies, references, replay, replay_params
+from replay_reference import (
+    EPISODES,
+    folder_numerics,
+    kept_policies,
+    references,
+    replay,
+    replay_params,
+)
 
 from dualm.common.numerics import numerics_class
 
@@ -51,15 +58,16 @@ def test_every_replay_reference_covers_the_kept_policies(preset):
 def test_committed_policies_reproduce_their_held_out_returns(preset):
     folder = RESULTS / preset
     got = replay(folder)
-    expected = references(folder).get(numerics_class())
+    cls = folder_numerics(folder)
+    expected = references(folder).get(cls)
     if expected is None:
         again = replay(folder, episodes=1)
         assert all(again[n] == got[n][:1] for n in got), "the replay is not deterministic here"
-        pytest.skip(f"no replay reference for CPU class {numerics_class()!r}: check "
+        pytest.skip(f"no replay reference for CPU class {cls!r}: check "
                     f"`dualm evaluate {folder}` against evaluate.json, then "
                     f"`python tests/replay_reference.py {folder}`")
     assert got == expected, (
-        f"{folder}: the returns differ from the committed ones of CPU class {numerics_class()!r}. "
+        f"{folder}: the returns differ from the committed ones of CPU class {cls!r}. "
         "Either the numerics changed (then regenerate the committed results), or this machine "
         "differs from the one that recorded them in what the class does not capture "
         "(common/numerics.py): compare `dualm evaluate` with the committed statistics")
@@ -84,11 +92,12 @@ def _replay_bare(stem: Path, episodes: int) -> tuple[dict, list[float]]:
 def test_the_best_study_policies_reproduce_their_held_out_returns(stem):
     report, got = _replay_bare(stem, EPISODES)
     (entry,) = report["policies"].values()
-    if report["numerics"] != numerics_class():
+    here = numerics_class(report.get("encoder_runtime", "torch"))
+    if report["numerics"] != here:
         _, again = _replay_bare(stem, 1)
         assert again == got[:1], "the replay is not deterministic here"
         pytest.skip(f"{stem.name} was scored on CPU class {report['numerics']!r}, this is "
-                    f"{numerics_class()!r}: compare `dualm evaluate --params {stem}.npy` by hand")
+                    f"{here!r}: compare `dualm evaluate --params {stem}.npy` by hand")
     assert got == entry["returns"][:EPISODES], (
         f"{stem}: the returns differ from the committed ones; the numerics changed (regenerate "
         "the committed results) or this machine differs in what the CPU class does not capture")

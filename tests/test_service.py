@@ -26,7 +26,7 @@ import zenoh
 
 from dualm.common import wire
 from dualm.common.bundle import load_bundle, save_bundle
-from dualm.common.config import ConfigError, EvolutionConfig
+from dualm.common.config import ConfigError, EvolutionConfig, load_preset
 from dualm.common.errors import InvalidInput
 from dualm.common.numerics import cpu_vendor, numerics_class
 from dualm.common.zenoh_config import ZenohConfig, free_port, loopback_endpoint, open_session
@@ -45,6 +45,10 @@ from dualm.worker.service import WorkerConfig
 # method="thread": a test blocked inside a native Zenoh call still ends (the signal method would
 # wait for the call to return).
 pytestmark = pytest.mark.timeout(120, method="thread")
+
+FLEET_CLASS = numerics_class(load_preset("fast").vae.runtime)
+"""The CPU class the tests' workers report: this machine's, for the fast preset's encoder runtime
+(the tiny bundles are built from that preset)."""
 
 CLI = [sys.executable, "-m", "dualm.common.cli"]
 EVO = EvolutionConfig(popsize=6, sigma0=0.1, episodes=1, generations=4, cma="sep", seed=7)
@@ -204,7 +208,7 @@ def test_two_workers_evaluate_every_candidate_once_and_match_in_process(
     assert sum(st.per_worker_completed.values()) == st.completed
     assert np.array_equal(out.mean, reference_means[2])
     # both workers said their CPU class: this machine's, one class, so no mixed-fleet warning
-    assert ct.coord.numerics.keys() == {numerics_class()}
+    assert ct.coord.numerics.keys() == {FLEET_CLASS}
     rows = history(tmp_path / "e2e")
     assert [r["generation"] for r in rows] == [0, 1, 2] and rows[-1]["final"]
     assert rows[-1]["live_workers"] == 2 and all(r["evaluations"] == 6 for r in rows)
@@ -290,6 +294,11 @@ def test_a_mixed_fleet_is_warned_about_once_per_new_cpu_class(tmp_path):
     assert cpu_vendor(cpuinfo) == "GenuineIntel"
     capability = torch.backends.cpu.get_cpu_capability().replace(" ", "_")
     assert numerics_class().split()[2] == capability and len(numerics_class()) <= wire.MAX_CLASS_LEN
+    import onnxruntime
+
+    with_ort = numerics_class("onnxruntime")  # its kernels set the encoder's bits there
+    assert with_ort == f"{numerics_class()} onnxruntime-{onnxruntime.__version__}"
+    assert len(with_ort) <= wire.MAX_CLASS_LEN
 
 
 def test_x0_starts_the_run_from_a_given_policy_and_is_part_of_its_identity(
@@ -353,7 +362,7 @@ def test_auto_slots_are_measured_once_per_bundle_and_change_no_return(
     assert "slots (measured: 8:" in logs[0] and "env-steps/s" in logs[0]
     assert "slots (kept in" in logs[1] and "slots (measured" not in logs[1]
     kept = json.loads(next((tmp_path / "cache").glob("*.slots.json")).read_text())
-    assert kept["numerics"] == numerics_class()
+    assert kept["numerics"] == FLEET_CLASS
     [choice] = kept["choices"].values()  # one entry: the run's policy
     assert choice["slots"] in (8, 16, 32)
 
@@ -426,7 +435,7 @@ def test_kill_9_of_the_coordinator_then_resume_is_identical(
         sub.undeclare()
     before = load_checkpoint(latest_checkpoint(tmp_path / "kill-c"))
     assert 2 <= before.generation < EVO.generations
-    assert before.numerics == (numerics_class(),)  # the fleet's CPU class, recorded
+    assert before.numerics == (FLEET_CLASS,)  # the fleet's CPU class, recorded
     # As if the run so far had been computed on another CPU class: the resume says so.
     other = "x86_64 OtherVendor AVX512 torch-0"
     save_checkpoint(tmp_path / "kill-c", replace(before, numerics=(other,)))
@@ -435,7 +444,7 @@ def test_kill_9_of_the_coordinator_then_resume_is_identical(
     log = second.log_path.read_text()
     assert f"but the run before this resume ran on {other!r}" in log and "bit for bit" in log
     ck = load_checkpoint(latest_checkpoint(tmp_path / "kill-c"))
-    assert ck.generation == EVO.generations and ck.numerics == (other, numerics_class())
+    assert ck.generation == EVO.generations and ck.numerics == (other, FLEET_CLASS)
     mean = Evolution.from_state_bytes(ck.evolution_state, ck.identity["n_params"], EVO).mean
     assert np.array_equal(mean, reference_means[-1])
     assert [r["generation"] for r in history(tmp_path / "kill-c")] == list(range(EVO.generations))

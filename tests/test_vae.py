@@ -98,3 +98,50 @@ def test_loss_goes_down_by_a_clear_margin():
         losses.append(loss.item())
         assert kl.item() >= 0
     assert np.mean(losses[-5:]) < 0.3 * losses[0]
+
+
+@pytest.mark.parametrize("name", ["fast", "paper"])
+def test_the_onnxruntime_encoder_is_the_torch_one_within_rounding_and_batch_invariant(name):
+    """``vae.runtime = "onnxruntime"``: the same convolutions (to float rounding), every image
+    the same bits alone or in a batch, and run to run -- what the engine's blocks rely on."""
+    preset = load_preset(name)
+    torch.manual_seed(0)
+    vae = VAE(preset.env.image_shape, preset.vae).eval().channels_last()
+    x = torch.randint(0, 256, (8, *preset.env.image_shape), dtype=torch.uint8)
+    with torch.inference_mode():
+        ort = vae.conv_features(x, runtime="onnxruntime")
+        ref = vae.conv_features(x, runtime="torch")
+        assert ort.shape == ref.shape and ort.dtype == torch.float32
+        assert torch.allclose(ort, ref, rtol=0, atol=1e-5)
+        assert torch.equal(vae.conv_features(x, runtime="onnxruntime"), ort)
+        for live in ([0], [3], [1, 2, 6]):
+            assert torch.equal(vae.conv_features(x, live, "onnxruntime")[live], ort[live]), live
+        assert torch.allclose(vae.encode_mean(x, runtime="onnxruntime"), vae.encode_mean(x),
+                              atol=1e-5)
+    assert vae.convs_batch_invariant(preset.env.image_shape, 8, runtime="onnxruntime")
+
+
+def test_the_onnxruntime_encoder_follows_changed_weights_and_refuses_gradients():
+    torch.manual_seed(0)
+    vae = VAE((64, 160), VAEConfig()).eval()
+    x = torch.randint(0, 256, (2, 64, 160), dtype=torch.uint8)
+    with torch.inference_mode():
+        before = vae.conv_features(x, runtime="onnxruntime")
+    with torch.no_grad():
+        vae.enc[0].bias.add_(0.5)  # as an optimiser step would: the session is rebuilt
+    with torch.inference_mode():
+        after = vae.conv_features(x, runtime="onnxruntime")
+        assert not torch.equal(after, before)
+        assert torch.allclose(after, vae.conv_features(x, runtime="torch"), atol=1e-5)
+    with pytest.raises(ValueError, match="no gradients"):
+        vae.conv_features(x, runtime="onnxruntime")
+    with pytest.raises(ValueError, match="runtime"):
+        vae.conv_features(x, runtime="tvm")
+
+
+def test_a_wrong_encoder_runtime_is_a_config_error():
+    from dualm.common.config import ConfigError
+
+    with pytest.raises(ConfigError, match="vae.runtime"):
+        VAEConfig(runtime="onnx")
+    assert load_preset("fast").vae.runtime == load_preset("paper").vae.runtime == "onnxruntime"

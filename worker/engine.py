@@ -152,9 +152,12 @@ class RolloutEngine:
         max_episode_steps: int | None = None,
         render: bool = False,
         stall_progress: float = PROGRESS_EPS,
+        encoder_runtime: str | None = None,
     ):
         """``render``: the envs also draw gymnasium's colour view (``envs[i].render()``), for videos.
-        ``stall_progress``: the progress (world units) each ``early_stop_steps`` window must add."""
+        ``stall_progress``: the progress (world units) each ``early_stop_steps`` window must add.
+        ``encoder_runtime``: what runs the encoder's convolutions (``vae.runtime``); None: the
+        bundle's own, as every worker of a run does (a local tool may ask for the other)."""
         if slots < 1:
             raise ValueError(f"slots must be at least 1, got {slots}")
         if early_stop_steps is not None and early_stop_steps < 1:
@@ -162,8 +165,9 @@ class RolloutEngine:
         if not stall_progress > 0:
             raise ValueError(f"stall_progress must be positive, got {stall_progress}")
         torch.set_num_threads(1)
-        bundle.vae.channels_last()  # the encoder runs every step: its fastest CPU layout
         preset = bundle.preset
+        self.encoder_runtime = encoder_runtime or preset.vae.runtime
+        bundle.vae.channels_last()  # the encoder runs every step: torch's fastest CPU layout
         self.bundle = bundle
         policy = policy or preset.policy
         self.shape = policy_shape(policy, preset)
@@ -202,13 +206,16 @@ class RolloutEngine:
         self._slots: list[_Slot | None] = [None] * slots
         # A block with idle rows (one episode alone, a generation's tail) convolves only its live
         # images where that gives the same bits; the encoder is most of a block's network time.
-        self._gather = bundle.vae.convs_batch_invariant(env_cfg.image_shape, KERNEL_BATCH)
+        runtime = self.encoder_runtime
+        self._gather = bundle.vae.convs_batch_invariant(env_cfg.image_shape, KERNEL_BATCH,
+                                                        runtime=runtime)
         # Where the convolutions give every image the same bits at any batch size up to the slot
         # count, all live images of a step go through them in one call (a quarter less time per
         # image at 32 than at 8, for small images); the head, policy and LSTMs keep their fixed
         # blocks.
         self._convs_at_once = slots > KERNEL_BATCH and slots * h * w <= AT_ONCE_PIXELS \
-            and self._gather and bundle.vae.convs_batch_invariant(env_cfg.image_shape, slots)
+            and self._gather and bundle.vae.convs_batch_invariant(env_cfg.image_shape, slots,
+                                                                  runtime=runtime)
 
     # --------------------------------------------------------------------------------- queries
     @property
@@ -278,7 +285,8 @@ class RolloutEngine:
         if deciding:
             with torch.inference_mode():
                 whole = len(deciding) == len(self._image)
-                features = self.bundle.vae.conv_features(self._image_t, None if whole else deciding)
+                features = self.bundle.vae.conv_features(self._image_t, None if whole else deciding,
+                                                         self.encoder_runtime)
         for start in range(0, len(self._slots), KERNEL_BATCH):
             block = self._slots[start:start + KERNEL_BATCH]
             live = [i for i, s in enumerate(block) if s is not None]
@@ -306,7 +314,8 @@ class RolloutEngine:
             s = self._state_t[rows]
             if features is None:
                 gather = self._gather and len(live) < KERNEL_BATCH
-                features = b.vae.conv_features(self._image_t[rows], live if gather else None)
+                features = b.vae.conv_features(self._image_t[rows], live if gather else None,
+                                               self.encoder_runtime)
             z = b.vae.mean_head(features)
             parts = [s, z]
             if self.shape.uses_hidden_states:

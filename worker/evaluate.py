@@ -278,7 +278,8 @@ def main(cfg: EvaluateConfig) -> dict[str, Any]:
     report: dict[str, Any] = {
         "bundle": cfg.bundle, "policy": asdict(cfg.policy), "seeds": list(cfg.seeds),
         "seed_stream": "held-out" if cfg.seeds == tuple(held_out_seeds(len(cfg.seeds))) else "file",
-        "numerics": numerics_class(), "policies": {},
+        "numerics": numerics_class(preset.vae.runtime), "encoder_runtime": preset.vae.runtime,
+        "policies": {},
     }
     scored = list(cfg.policies)
     if cfg.baselines and scored:

@@ -319,7 +319,8 @@ class Worker:
         from dualm.worker.calibrate import cached_fastest_slots, slots_cache
 
         cache = slots_cache(self.cfg.cache_dir, info.bundle_sha256)
-        best, rates = cached_fastest_slots(bundle, cache, self.numerics, _policy_of(info))
+        numerics = numerics_class(bundle.preset.vae.runtime)
+        best, rates = cached_fastest_slots(bundle, cache, numerics, _policy_of(info))
         how = ("measured: " + ", ".join(f"{s}: {r:.0f}" for s, r in rates.items()) + " env-steps/s"
                if rates else f"kept in {cache}")
         log.info("worker %s: %d slots (%s)", self.worker_id, best, how)
@@ -335,6 +336,8 @@ class Worker:
         if engine.n_params != info.n_params:
             raise InvalidInput(f"the bundle's policy has {engine.n_params} parameters, the run "
                              f"info says {info.n_params}")
+        # the bundle's encoder runtime is part of what sets this worker's bits
+        self.numerics = numerics_class(engine.encoder_runtime)
         return engine
 
 

@@ -1,0 +1,98 @@
+"""The encoder's two runtimes (``vae.runtime``: torch / onnxruntime), interleaved in one process.
+
+    python benchmarks/encoder_runtime_ab.py [--bundle FILE] [--presets fast paper] [--rounds 3]
+                                            [--steps 3000]
+
+For each preset: first the convolutions alone (``VAE.conv_features``, best of 7 repeats, B = 1,
+8, 32 images), then the whole closed loop (``rollout_throughput.closed_loop``, random
+candidates, the same tasks for both) at B = 1, 8, 32, the two runtimes alternating which goes
+first in each round. Prints each runtime's median env-steps/s and the ratio onnxruntime / torch
+(above 1: ONNX Runtime is faster), and checks on the way that both runtimes give every image
+the same bits at every batch size (``VAE.convs_batch_invariant``) and how far apart they are.
+Ratios within one run are what count on a shared machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+from rollout_throughput import closed_loop  # the sibling script (benchmarks/ is on sys.path)
+
+from dualm.common.bundle import build_untrained_bundle, load_bundle
+from dualm.common.config import ENCODER_RUNTIMES, load_preset
+
+RUNTIMES = ENCODER_RUNTIMES  # ("torch", "onnxruntime")
+
+
+def best_us(fn, calls: int, repeats: int = 7) -> float:
+    """Fastest mean time of ``calls`` calls of ``fn`` over ``repeats`` repeats, in microseconds."""
+    for _ in range(3):
+        fn()
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        best = min(best, (time.perf_counter() - start) / calls * 1e6)
+    return best
+
+
+def convs_alone(bundle, name: str) -> None:
+    vae = bundle.vae.channels_last()
+    shape = bundle.preset.env.image_shape
+    rng = np.random.default_rng(0)
+    for b in (1, 8, 32):
+        images = torch.from_numpy(rng.integers(0, 256, (b, *shape), dtype=np.uint8))
+        calls = max(3, 4000 // (b * (1 if shape[0] * shape[1] <= 64 * 160 else 8)))
+        with torch.inference_mode():
+            times = {r: best_us(lambda r=r, x=images: vae.conv_features(x, runtime=r), calls)
+                     for r in RUNTIMES}
+            gap = (vae.conv_features(images, runtime="onnxruntime")
+                   - vae.conv_features(images, runtime="torch")).abs().max().item()
+        print(f"{name} convolutions B={b:<3d} torch {times['torch']:8.0f} us   onnxruntime "
+              f"{times['onnxruntime']:8.0f} us   ratio {times['torch'] / times['onnxruntime']:4.2f}x"
+              f"   max |difference| {gap:.1e}", flush=True)
+    for r in RUNTIMES:
+        print(f"{name} {r}: the same bits at every batch size up to 32: "
+              f"{vae.convs_batch_invariant(shape, 32, runtime=r)}", flush=True)
+
+
+def loop_ab(bundle, name: str, slots: int, steps: int, rounds: int) -> None:
+    rates: dict[str, list[float]] = {r: [] for r in RUNTIMES}
+    for k in range(rounds):
+        for r in (RUNTIMES if k % 2 == 0 else RUNTIMES[::-1]):
+            rates[r].append(closed_loop(bundle, slots, steps, runtime=r)[0])
+    med = {r: statistics.median(v) for r, v in rates.items()}
+    runs = "  ".join(f"{r} " + "/".join(f"{x:.0f}" for x in v) for r, v in rates.items())
+    print(f"{name} closed loop B={slots:<3d} torch {med['torch']:6.0f} steps/s   onnxruntime "
+          f"{med['onnxruntime']:6.0f} steps/s   ratio {med['onnxruntime'] / med['torch']:4.2f}x"
+          f"   (rounds: {runs})", flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--bundle", default=None, help="a trained bundle (default: untrained nets)")
+    parser.add_argument("--presets", nargs="+", default=["fast", "paper"])
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=3000, help="env steps per measurement")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(f"torch {torch.__version__}, {torch.backends.cpu.get_cpu_capability()}, one thread",
+          flush=True)
+    for name in args.presets:
+        preset = load_preset(name)
+        bundle = load_bundle(args.bundle) if args.bundle else None
+        if bundle is None or bundle.preset.env.image_shape != preset.env.image_shape:
+            bundle = build_untrained_bundle(preset, seed=0)
+        convs_alone(bundle, name)
+        steps = args.steps if name == "fast" else max(args.steps // 2, 1)
+        for slots in (1, 8, 32):
+            loop_ab(bundle, name, slots, steps, args.rounds)
+
+
+if __name__ == "__main__":
+    main()

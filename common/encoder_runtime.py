@@ -1,0 +1,86 @@
+"""The encoder's convolutions as an ONNX Runtime session, for rollouts (``vae.runtime``).
+
+The rollout engine runs the encoder once per env step and slot. Its stages have 1-32 channels,
+where oneDNN's per-call set-up outweighs the arithmetic at 64x160 (README, "Rollout engine");
+ONNX Runtime's MLAS kernels run the same graph 2-6x faster there. The graph is the encoder's
+convolution stack as ``VAE.conv_features`` computes it -- uint8 [N, H, W] -> float, / 255, each
+stage's Conv + ReLU, flattened in NCHW order -- built from the VAE's own weights, so the head,
+the policy and the LSTMs downstream are unchanged.
+
+Determinism: one intra-op thread, sequential execution. MLAS computes every image of a batch by
+the same kernel, so an image gets the same bits at every batch size (checked at engine start,
+``VAE.convs_batch_invariant``, as for torch) and run to run; the bits differ from torch's by
+about 1e-7 (other kernels), which is why the runtime is a constant of a bundle.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:  # the VAE imports this module lazily; no cycle at run time
+    from dualm.common.vae import VAE
+
+OPSET = 17
+"""The ONNX operator set of the graph (Conv, Relu, Cast, Mul, Unsqueeze, Flatten: all stable)."""
+
+
+def runtime_version() -> str:
+    """ONNX Runtime's version (its kernels set the bits, as torch's do): part of the CPU class."""
+    import onnxruntime
+
+    return str(onnxruntime.__version__)
+
+
+def encoder_graph(vae: VAE) -> bytes:
+    """The serialised ONNX model of ``vae``'s convolutions: images [N, H, W] uint8 -> features
+    [N, C*h*w] float32 (what ``VAE.conv_features`` returns)."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    h, w = vae.image_shape
+    weights = [numpy_helper.from_array(np.array([1], np.int64), "channel_axis"),
+               numpy_helper.from_array(np.array(1.0 / 255.0, np.float32), "to_unit")]
+    nodes = [helper.make_node("Unsqueeze", ["images", "channel_axis"], ["grey"]),
+             helper.make_node("Cast", ["grey"], ["grey_f"], to=TensorProto.FLOAT),
+             helper.make_node("Mul", ["grey_f", "to_unit"], ["x0"])]
+    x = "x0"
+    for i, conv in enumerate(vae.enc):
+        c = conv  # nn.Conv2d: square kernels, strides and paddings (``vae._padding``)
+        weight = c.weight.detach().contiguous()  # OIHW, whatever layout the engine gave it
+        weights += [numpy_helper.from_array(weight.numpy().astype(np.float32), f"w{i}"),
+                    numpy_helper.from_array(c.bias.detach().numpy().astype(np.float32), f"b{i}")]
+        k, s, p = c.kernel_size[0], c.stride[0], c.padding[0]
+        nodes += [helper.make_node("Conv", [x, f"w{i}", f"b{i}"], [f"conv{i}"],
+                                   kernel_shape=[k, k], strides=[s, s], pads=[p, p, p, p]),
+                  helper.make_node("Relu", [f"conv{i}"], [f"relu{i}"])]
+        x = f"relu{i}"
+    nodes.append(helper.make_node("Flatten", [x], ["features"], axis=1))
+    graph = helper.make_graph(
+        nodes, "dualm_encoder_convs",
+        [helper.make_tensor_value_info("images", TensorProto.UINT8, ["n", h, w])],
+        [helper.make_tensor_value_info("features", TensorProto.FLOAT, ["n", None])], weights)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
+    model.ir_version = 8  # readable by every ONNX Runtime the package accepts
+    return bytes(model.SerializeToString())
+
+
+def onnx_convs(vae: VAE) -> Callable[[np.ndarray], np.ndarray]:
+    """A function images [N, H, W] uint8 (C-contiguous) -> features [N, C*h*w] float32 running
+    ``vae``'s convolutions on ONNX Runtime, one thread."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1  # a worker is one core; more threads would also vary the bits
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    session = ort.InferenceSession(encoder_graph(vae), options, providers=["CPUExecutionProvider"])
+    outputs = ["features"]
+
+    def convs(images: np.ndarray) -> np.ndarray:
+        return session.run(outputs, {"images": images})[0]
+
+    return convs
