@@ -99,8 +99,17 @@ class VAE(nn.Module):
         self._nhwc = True
         return self
 
+    def __getstate__(self) -> dict:
+        # An ONNX Runtime session does not pickle: a copy (deepcopy, a process pool) builds its own.
+        state = self.__dict__.copy()
+        state["_onnx"], state["_onnx_weights"] = None, ()
+        return state
+
     def _weights_stamp(self) -> tuple:
-        return tuple((id(p), p._version) for p in self.enc.parameters())
+        # An optimiser step or load_state_dict bumps a tensor's version; tensors made under
+        # inference_mode (a bundle loaded there) keep none, and are then told apart by storage.
+        return tuple((id(p), p.data_ptr(), -1 if p.is_inference() else p._version)
+                     for p in self.enc.parameters())
 
     def _rollout_convs(self, images_uint8: Tensor, runtime: str) -> Tensor:
         """:meth:`_features` on ``runtime`` (``vae.runtime``): torch, or an ONNX Runtime session

@@ -135,6 +135,14 @@ def test_the_onnxruntime_encoder_follows_changed_weights_and_refuses_gradients()
         assert torch.allclose(after, vae.conv_features(x, runtime="torch"), atol=1e-5)
     with pytest.raises(ValueError, match="no gradients"):
         vae.conv_features(x, runtime="onnxruntime")
+    import copy
+    import pickle
+
+    twin = copy.deepcopy(vae)  # the session stays behind; the copy builds its own
+    with torch.inference_mode():
+        assert torch.equal(twin.conv_features(x, runtime="onnxruntime"), after)
+        assert torch.equal(pickle.loads(pickle.dumps(vae)).conv_features(x, runtime="onnxruntime"),
+                           after)
     with pytest.raises(ValueError, match="runtime"):
         vae.conv_features(x, runtime="tvm")
 
