@@ -3,7 +3,7 @@
     python benchmarks/encoder_runtime_ab.py [--bundle FILE] [--presets fast paper] [--rounds 3]
                                             [--steps 3000]
 
-For each preset: first the convolutions alone (``VAE.conv_features``, best of 7 repeats, B = 1,
+For each preset: first the convolutions alone (``VAE.rollout_convs``, best of 7 repeats, B = 1,
 8, 32 images), then the whole closed loop (``rollout_throughput.closed_loop``, random
 candidates, the same tasks for both) at B = 1, 8, 32, the two runtimes alternating which goes
 first in each round. Prints each runtime's median env-steps/s and the ratio onnxruntime / torch
@@ -48,11 +48,10 @@ def convs_alone(bundle, name: str) -> None:
     for b in (1, 8, 32):
         images = torch.from_numpy(rng.integers(0, 256, (b, *shape), dtype=np.uint8))
         calls = max(3, 4000 // (b * (1 if shape[0] * shape[1] <= 64 * 160 else 8)))
+        convs = {r: vae.rollout_convs(r) for r in RUNTIMES}  # bound once, as the engine does
         with torch.inference_mode():
-            times = {r: best_us(lambda r=r, x=images: vae.conv_features(x, runtime=r), calls)
-                     for r in RUNTIMES}
-            gap = (vae.conv_features(images, runtime="onnxruntime")
-                   - vae.conv_features(images, runtime="torch")).abs().max().item()
+            times = {r: best_us(lambda f=f, x=images: f(x), calls) for r, f in convs.items()}
+            gap = (convs["onnxruntime"](images) - convs["torch"](images)).abs().max().item()
         print(f"{name} convolutions B={b:<3d} torch {times['torch']:8.0f} us   onnxruntime "
               f"{times['onnxruntime']:8.0f} us   ratio {times['torch'] / times['onnxruntime']:4.2f}x"
               f"   max |difference| {gap:.1e}", flush=True)

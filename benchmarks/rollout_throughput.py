@@ -115,7 +115,7 @@ def _groups() -> dict[str, list[tuple[str, int | None, str]]]:
         "terrain strip drawing (per new course)": [("env.py", None, "_draw_terrain")],
         "render (slice strip + draw walker)": [("env.py", None, "_frame")],
         # the engine calls the two halves of encode_mean itself (the convolutions for all slots)
-        "VAE encoder": [("vae.py", None, "conv_features"), ("vae.py", None, "mean_head")],
+        "VAE encoder": [("vae.py", None, "live_rows"), ("vae.py", None, "mean_head")],
         "LSTM steps (both models)": [("dual_models.py", None, "advance")],
         "policy (batched matmul)": [("policy.py", None, "forward")],
     }

@@ -44,6 +44,24 @@ def _padding(kernel: int, stride: int) -> int:
     return max((kernel - stride + 1) // 2, 0)
 
 
+Convs = Callable[[Tensor], Tensor]
+"""images [B, H, W] uint8 -> features [B, C*h*w]: the encoder's convolutions on one runtime."""
+
+
+def live_rows(convs: Convs, images_uint8: Tensor, live: list[int] | None = None) -> Tensor:
+    """``convs`` of every image, or of the ``live`` rows only (sorted, distinct; the other rows
+    of the result are zeros): a block with idle rows convolves its busy ones alone."""
+    if live is None:
+        return convs(images_uint8)
+    lo, hi = live[0], live[-1] + 1
+    # consecutive rows (one episode alone, a block's head): a view instead of an index copy
+    rows: slice | list[int] = slice(lo, hi) if hi - lo == len(live) else live
+    gathered = convs(images_uint8[rows])
+    features = gathered.new_zeros((images_uint8.shape[0], gathered.shape[1]))
+    features[rows] = gathered
+    return features
+
+
 def stage_sizes(image_shape: tuple[int, int], stages) -> list[tuple[int, int]]:
     """Feature-map (H, W) after each encoder stage."""
     h, w = image_shape
@@ -111,22 +129,30 @@ class VAE(nn.Module):
         return tuple((id(p), p.data_ptr(), -1 if p.is_inference() else p._version)
                      for p in self.enc.parameters())
 
-    def _rollout_convs(self, images_uint8: Tensor, runtime: str) -> Tensor:
-        """:meth:`_features` on ``runtime`` (``vae.runtime``): torch, or an ONNX Runtime session
-        of the current weights, built on first use and again whenever they have changed."""
+    def rollout_convs(self, runtime: str = "torch") -> Convs:
+        """The convolutions of :meth:`conv_features` on ``runtime`` (``vae.runtime``), bound to
+        the current weights: torch's, or an ONNX Runtime session built from the weights (reused
+        while they are unchanged). The engine takes this once, at its start: the VAE is frozen
+        while rollouts run (Algorithm 1, step 4), and a check per step would cost more than
+        the convolutions of one small image."""
         if runtime == "torch":
-            return self._features(images_uint8)
+            return self._features
         if runtime not in ENCODER_RUNTIMES:
             raise InvalidInput(f"encoder runtime must be one of {ENCODER_RUNTIMES}, got {runtime!r}")
-        if torch.is_grad_enabled():
-            raise InvalidInput("the onnxruntime encoder has no gradients: train through encode()")
         stamp = self._weights_stamp()
         if self._onnx is None or stamp != self._onnx_weights:
             from dualm.common.encoder_runtime import onnx_convs
 
             self._onnx, self._onnx_weights = onnx_convs(self), stamp
-        images = images_uint8.numpy()  # a view: rows of the engine's image buffer, or a gather
-        return torch.from_numpy(self._onnx(np.ascontiguousarray(images)))
+        session = self._onnx
+
+        def convs(images_uint8: Tensor) -> Tensor:
+            if torch.is_grad_enabled():
+                raise InvalidInput("the onnxruntime encoder has no gradients: train through encode()")
+            # a view of the engine's image rows, or a gather (already contiguous)
+            return torch.from_numpy(session(np.ascontiguousarray(images_uint8.numpy())))
+
+        return convs
 
     def _features(self, images_uint8: Tensor) -> Tensor:
         """[B, H, W] uint8 -> [B, C*h*w] flattened bottom feature map (NCHW order)."""
@@ -166,15 +192,7 @@ class VAE(nn.Module):
                       runtime: str = "torch") -> Tensor:
         """[B, H, W] uint8 -> [B, C*h*w]: the convolutions of :meth:`encode_mean`, computed for the
         ``live`` rows only when given (sorted, distinct; the others are zeros), on ``runtime``."""
-        if live is None:
-            return self._rollout_convs(images_uint8, runtime)
-        lo, hi = live[0], live[-1] + 1
-        # consecutive rows (one episode alone, a block's head): a view instead of an index copy
-        rows: slice | list[int] = slice(lo, hi) if hi - lo == len(live) else live
-        gathered = self._rollout_convs(images_uint8[rows], runtime)
-        features = gathered.new_zeros((images_uint8.shape[0], gathered.shape[1]))
-        features[rows] = gathered
-        return features
+        return live_rows(self.rollout_convs(runtime), images_uint8, live)
 
     def mean_head(self, features: Tensor) -> Tensor:
         """[B, C*h*w] -> mu [B, N_z]: the mu half of the encoder's head."""
@@ -197,13 +215,14 @@ class VAE(nn.Module):
     def _check_invariant(self, image_shape: tuple[int, int], block: int, trials: int,
                          runtime: str) -> bool:
         g = torch.Generator().manual_seed(0)
+        convs = self.rollout_convs(runtime)
         with torch.inference_mode():
             for _ in range(trials):
                 images = torch.randint(0, 256, (block, *image_shape), dtype=torch.uint8, generator=g)
-                whole = self._rollout_convs(images, runtime)
+                whole = convs(images)
                 for n in range(1, block):
                     rows = torch.randperm(block, generator=g)[:n]
-                    if not torch.equal(self._rollout_convs(images[rows], runtime), whole[rows]):
+                    if not torch.equal(convs(images[rows]), whole[rows]):
                         return False
         return True
 

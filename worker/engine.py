@@ -45,6 +45,7 @@ from dualm.common.env import N_STATE, DualMWalker, make_env, motor_effort
 from dualm.common.gait import HeuristicGait
 from dualm.common.policy import BatchedWeights, check_params, clock_inputs, policy_shape
 from dualm.common.spaces import N_ACTION, N_CLOCK, N_LIDAR
+from dualm.common.vae import live_rows
 from dualm.common.wire import Result, TaskKey
 
 KERNEL_BATCH = 8
@@ -168,6 +169,7 @@ class RolloutEngine:
         preset = bundle.preset
         self.encoder_runtime = encoder_runtime or preset.vae.runtime
         bundle.vae.channels_last()  # the encoder runs every step: torch's fastest CPU layout
+        self._convs = bundle.vae.rollout_convs(self.encoder_runtime)  # bound to the frozen VAE
         self.bundle = bundle
         policy = policy or preset.policy
         self.shape = policy_shape(policy, preset)
@@ -285,8 +287,7 @@ class RolloutEngine:
         if deciding:
             with torch.inference_mode():
                 whole = len(deciding) == len(self._image)
-                features = self.bundle.vae.conv_features(self._image_t, None if whole else deciding,
-                                                         self.encoder_runtime)
+                features = live_rows(self._convs, self._image_t, None if whole else deciding)
         for start in range(0, len(self._slots), KERNEL_BATCH):
             block = self._slots[start:start + KERNEL_BATCH]
             live = [i for i, s in enumerate(block) if s is not None]
@@ -314,8 +315,7 @@ class RolloutEngine:
             s = self._state_t[rows]
             if features is None:
                 gather = self._gather and len(live) < KERNEL_BATCH
-                features = b.vae.conv_features(self._image_t[rows], live if gather else None,
-                                               self.encoder_runtime)
+                features = live_rows(self._convs, self._image_t[rows], live if gather else None)
             z = b.vae.mean_head(features)
             parts = [s, z]
             if self.shape.uses_hidden_states:
