@@ -6,8 +6,8 @@
 For each preset: first the convolutions alone (``VAE.rollout_convs``, best of 7 repeats, B = 1,
 8, 32 images), then the whole closed loop (``rollout_throughput.closed_loop``, random
 candidates, the same tasks for both) at B = 1, 8, 32, the two runtimes alternating which goes
-first in each round. Prints each runtime's median env-steps/s and the ratio onnxruntime / torch
-(above 1: ONNX Runtime is faster), and checks on the way that both runtimes give every image
+first in each round. Prints each runtime's median env-steps/s and the ratio onnxruntime / torch of
+each round and their median (above 1: ONNX Runtime is faster), and checks on the way that both runtimes give every image
 the same bits at every batch size (``VAE.convs_batch_invariant``) and how far apart they are.
 Ratios within one run are what count on a shared machine.
 """
@@ -66,10 +66,12 @@ def loop_ab(bundle, name: str, slots: int, steps: int, rounds: int) -> None:
         for r in (RUNTIMES if k % 2 == 0 else RUNTIMES[::-1]):
             rates[r].append(closed_loop(bundle, slots, steps, runtime=r)[0])
     med = {r: statistics.median(v) for r, v in rates.items()}
+    # the pair of one round saw the same machine: their ratio is the figure, the spread its noise
+    paired = [o / t for o, t in zip(rates["onnxruntime"], rates["torch"], strict=True)]
     runs = "  ".join(f"{r} " + "/".join(f"{x:.0f}" for x in v) for r, v in rates.items())
     print(f"{name} closed loop B={slots:<3d} torch {med['torch']:6.0f} steps/s   onnxruntime "
-          f"{med['onnxruntime']:6.0f} steps/s   ratio {med['onnxruntime'] / med['torch']:4.2f}x"
-          f"   (rounds: {runs})", flush=True)
+          f"{med['onnxruntime']:6.0f} steps/s   paired ratio median {statistics.median(paired):4.2f}x"
+          f" (rounds {', '.join(f'{x:.2f}' for x in paired)})   (steps/s: {runs})", flush=True)
 
 
 def main() -> None:

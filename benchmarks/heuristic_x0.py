@@ -60,7 +60,8 @@ def demonstrations(bundle, episodes: int, noise: float, seed: int, round_: int =
         with torch.inference_mode():
             while not done:
                 s = torch.from_numpy(np.asarray(obs["state"], np.float32))[None]
-                z = bundle.vae.encode_mean(torch.from_numpy(obs["image"])[None])
+                z = bundle.vae.encode_mean(torch.from_numpy(obs["image"])[None],
+                                           runtime=bundle.preset.vae.runtime)
                 x = torch.cat([s, z, hidden[0], hidden[2]], dim=1)
                 xs.append(x[0].numpy())
                 target = gait.step_heuristic(np.concatenate([obs["state"], np.zeros(10)]))

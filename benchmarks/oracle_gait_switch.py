@@ -114,7 +114,8 @@ def publish(title: str, report: dict, results, courses, json_path: str | None, h
         print(f"  {n:3d}  {how} {at}{', ' + after if after else ''}")
     if json_path:
         with open(json_path, "w") as f:
-            json.dump({**header, "seed_stream": "held-out", "numerics": numerics_class(),
+            runtime = header["encoder_runtime"]  # the bundle's: its kernels set the bits
+            json.dump({**header, "seed_stream": "held-out", "numerics": numerics_class(runtime),
                        "policies": {name: {**report,
                                            "returns": [r.episode_return for r in results]}}},
                       f, indent=1)
@@ -169,7 +170,7 @@ def main() -> None:
         (f"{a.params} with the gait {'away from' if a.invert else 'at'} {a.at} ({a.before:g} before, {a.after:g} after, clear "
          f"{a.clear}{', fresh' if a.fresh else ''}; {share:.1%} of the steps)")
     publish(title, report, results, courses, a.json,
-            {"bundle": a.bundle, "seeds": seeds,
+            {"bundle": a.bundle, "seeds": seeds, "encoder_runtime": engine.encoder_runtime,
              "switch": {"policy": a.params, "at": a.at, "before": a.before, "after": a.after,
                         "clear": a.clear, "fresh": a.fresh, "invert": a.invert,
                         "gait_share": share}},

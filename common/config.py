@@ -132,13 +132,14 @@ class VAEConfig:
     """Weight of the KL term of eq. (1) (1.0 is the paper's plain sum)."""
     runtime: str = "torch"
     """What runs the encoder's convolutions in rollouts (every env step of evolution and
-    evaluation): ``torch`` (oneDNN, channels-last) or ``onnxruntime`` (its MLAS kernels, 1.3-6x
-    faster on the presets' few-channel stages; ``common/encoder_runtime.py``). Both give every
+    evaluation): ``torch`` (oneDNN, channels-last) or ``onnxruntime`` (its MLAS kernels, 2-4x
+    faster on the `fast` preset's few-channel stages; ``common/encoder_runtime.py``). Both give every
     image the same bits at every batch size and run to run, but not the same bits as each other
     (they differ by ~1e-7), so the runtime is a constant of a bundle: it sits in the bundle's
     preset, and every worker of a run uses it. Training and the figures use torch either way.
     The default is ``torch`` so that bundles written before the field existed replay as they
-    did; the shipped presets choose ``onnxruntime``."""
+    did; the shipped presets choose ``onnxruntime``. A VAE trained under either setting serves
+    under both (:meth:`architecture`)."""
 
     def __post_init__(self) -> None:
         stages = tuple(tuple(s) for s in self.encoder) if isinstance(self.encoder, list | tuple) else ()
@@ -152,6 +153,11 @@ class VAEConfig:
             raise ConfigError("vae: n_z must be positive and kl_weight >= 0")
         if self.runtime not in ENCODER_RUNTIMES:
             raise ConfigError(f"vae.runtime must be one of {ENCODER_RUNTIMES}, got {self.runtime!r}")
+
+    def architecture(self) -> VAEConfig:
+        """These settings but the rollout runtime: what the trained weights depend on (a VAE
+        trained under one runtime setting is the same network under the other)."""
+        return dataclasses.replace(self, runtime="torch")
 
 
 @dataclass(frozen=True)
@@ -576,7 +582,11 @@ def with_current_evolution(bundled: Preset) -> Preset:
     if bundled.name not in preset_names():
         return bundled
     shipped = load_preset(bundled.name)
-    same = dataclasses.replace(bundled, evolution=shipped.evolution, train=shipped.train) == shipped
+    # The bundle keeps its own encoder runtime (its rollouts' bits): bundles written before
+    # ``vae.runtime`` existed read as torch, where the shipped presets now say onnxruntime.
+    same = dataclasses.replace(bundled, evolution=shipped.evolution, train=shipped.train,
+                               vae=bundled.vae.architecture()) == \
+        dataclasses.replace(shipped, vae=shipped.vae.architecture())
     return dataclasses.replace(bundled, evolution=shipped.evolution) if same else bundled
 
 

@@ -2,7 +2,7 @@
 
 The rollout engine runs the encoder once per env step and slot. Its stages have 1-32 channels,
 where oneDNN's per-call set-up outweighs the arithmetic at 64x160 (README, "Rollout engine");
-ONNX Runtime's MLAS kernels run the same graph 2-6x faster there. The graph is the encoder's
+ONNX Runtime's MLAS kernels run the same graph 2-4x faster there. The graph is the encoder's
 convolution stack as ``VAE.conv_features`` computes it -- uint8 [N, H, W] -> float, / 255, each
 stage's Conv + ReLU, flattened in NCHW order -- built from the VAE's own weights, so the head,
 the policy and the LSTMs downstream are unchanged.

@@ -12,6 +12,7 @@ strided first stage; see docs/ARCHITECTURE.md): it, not the LSTMs, sets the clos
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 from typing import cast
 
@@ -87,9 +88,9 @@ class VAE(nn.Module):
         self.n_z = cfg.n_z
         self.kl_weight = cfg.kl_weight
         self._nhwc = False
-        self._invariant: dict[tuple, bool] = {}  # convs_batch_invariant, per shape and layout
+        self._invariant: dict[tuple, bool] = {}  # convs_batch_invariant, per shape, layout, runtime
         self._onnx: Callable[[np.ndarray], np.ndarray] | None = None
-        self._onnx_weights: tuple = ()  # (id, version) of each stage's tensors when it was built
+        self._onnx_weights = b""  # _weights_digest() of the weights the session was built from
         stages = cfg.encoder
         sizes = stage_sizes(self.image_shape, stages)
         channels = [c for c, _, _ in stages]
@@ -119,36 +120,43 @@ class VAE(nn.Module):
 
     def __getstate__(self) -> dict:
         # An ONNX Runtime session does not pickle: a copy (deepcopy, a process pool) builds its own.
-        state = self.__dict__.copy()
-        state["_onnx"], state["_onnx_weights"] = None, ()
+        state = dict(super().__getstate__())
+        state["_onnx"], state["_onnx_weights"] = None, b""
         return state
 
-    def _weights_stamp(self) -> tuple:
-        # An optimiser step or load_state_dict bumps a tensor's version; tensors made under
-        # inference_mode (a bundle loaded there) keep none, and are then told apart by storage.
-        return tuple((id(p), p.data_ptr(), -1 if p.is_inference() else p._version)
-                     for p in self.enc.parameters())
+    def _weights_digest(self) -> bytes:
+        """sha256 of the convolutions' weights: tells whether a built session still holds
+        them, whatever wrote them (an optimiser, ``load_state_dict``, ``.data``, inference mode)."""
+        h = hashlib.sha256()
+        for p in self.enc.parameters():
+            h.update(p.detach().contiguous().numpy().tobytes())
+        return h.digest()
 
     def rollout_convs(self, runtime: str = "torch") -> Convs:
         """The convolutions of :meth:`conv_features` on ``runtime`` (``vae.runtime``), bound to
         the current weights: torch's, or an ONNX Runtime session built from the weights (reused
         while they are unchanged). The engine takes this once, at its start: the VAE is frozen
         while rollouts run (Algorithm 1, step 4), and a check per step would cost more than
-        the convolutions of one small image."""
+        the convolutions of one small image. So weights written after this call reach torch's
+        function and not a session already handed out: ask again after changing them."""
         if runtime == "torch":
             return self._features
         if runtime not in ENCODER_RUNTIMES:
             raise InvalidInput(f"encoder runtime must be one of {ENCODER_RUNTIMES}, got {runtime!r}")
-        stamp = self._weights_stamp()
-        if self._onnx is None or stamp != self._onnx_weights:
+        digest = self._weights_digest()
+        if getattr(self, "_onnx", None) is None or digest != self._onnx_weights:
             from dualm.common.encoder_runtime import onnx_convs
 
-            self._onnx, self._onnx_weights = onnx_convs(self), stamp
-        session = self._onnx
+            self._onnx, self._onnx_weights = onnx_convs(self), digest
+        session, shape = self._onnx, self.image_shape
+        assert session is not None  # built above
 
         def convs(images_uint8: Tensor) -> Tensor:
             if torch.is_grad_enabled():
                 raise InvalidInput("the onnxruntime encoder has no gradients: train through encode()")
+            if images_uint8.dtype != torch.uint8 or tuple(images_uint8.shape[1:]) != shape:
+                raise InvalidInput(f"the encoder takes [B, {shape[0]}, {shape[1]}] uint8 images, got "
+                                   f"{list(images_uint8.shape)} {images_uint8.dtype}")
             # a view of the engine's image rows, or a gather (already contiguous)
             return torch.from_numpy(session(np.ascontiguousarray(images_uint8.numpy())))
 
@@ -204,8 +212,9 @@ class VAE(nn.Module):
         """Whether every row of the convolutions' output is bit for bit the same at every batch
         size from 1 to ``block`` (random images; the kernel choice depends on shapes, not values).
 
-        oneDNN's channels-last kernels are (measured: every size, both presets); a backend whose
-        blocking depends on the batch size is not, and then a block runs whole.
+        oneDNN's channels-last kernels are, and so are ONNX Runtime's (``runtime``; measured:
+        every size, both presets); a backend whose blocking depends on the batch size is not,
+        and then a block runs whole.
         """
         key = (tuple(image_shape), block, torch.get_num_threads(), self._nhwc, runtime)
         if key not in self._invariant:  # every engine asks; the answer depends on shapes only

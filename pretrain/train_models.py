@@ -224,8 +224,11 @@ def measure_policy_inputs(state_model: DualModel, obs_model: DualModel, states: 
 
 
 def check_vae_sections(vae_bundle: ModelBundle, path: Path, preset: Preset) -> None:
-    for section in ("env", "vae"):
-        if getattr(vae_bundle.preset, section) != getattr(preset, section):
+    # the rollout runtime (vae.runtime) is not a training setting: a VAE serves under either
+    pairs = {"env": (vae_bundle.preset.env, preset.env),
+             "vae": (vae_bundle.preset.vae.architecture(), preset.vae.architecture())}
+    for section, (trained, wanted) in pairs.items():
+        if trained != wanted:
             raise InvalidInput(f"the VAE in {path} was trained with different [{section}] settings "
                              f"than preset {preset.name!r}; run train-vae with the same preset")
 
@@ -260,7 +263,8 @@ def init_bundle(path: Path, preset: Preset, vae_bundle: ModelBundle | None) -> M
     init = load_bundle(path)
     if init.provenance.get("stage") != "complete":
         raise InvalidInput(f"--init {path} is not a complete bundle (no trained dual models)")
-    if init.preset.models != preset.models or init.preset.vae != preset.vae:
+    if init.preset.models != preset.models or \
+            init.preset.vae.architecture() != preset.vae.architecture():
         raise InvalidInput(f"--init {path} has other [models] or [vae] sizes than preset {preset.name!r}")
     if vae_bundle is not None and init.provenance.get("vae_bundle_sha256") != vae_bundle.sha256:
         raise InvalidInput(f"--init {path} was trained on another VAE's latents than --vae; "

@@ -309,8 +309,16 @@ def test_a_bundle_written_before_the_encoder_runtime_existed_reads_as_torch(tiny
     payload = torch.load(io.BytesIO(tiny_bundle_path.read_bytes()), weights_only=True)
     assert payload["preset"]["vae"]["runtime"] == "onnxruntime"  # the fast preset's choice
     del payload["preset"]["vae"]["runtime"]
+    payload["preset"]["evolution"]["popsize"] = 16  # the defaults of its day
     payload["sha256"] = bundle_module.content_sha256(payload["preset"], payload["provenance"],
                                                      payload["weights"])
     torch.save(payload, tmp_path / "old.pt")
     old = load_bundle(tmp_path / "old.pt")
     assert old.preset.vae.runtime == "torch" and old.sha256 == payload["sha256"]
+    # Still a bundle of the shipped preset: today's evolution defaults, its own runtime.
+    from dualm.common.config import load_preset, with_current_evolution
+    from dualm.pretrain.train_models import check_vae_sections
+
+    current = with_current_evolution(old.preset)
+    assert current.evolution == load_preset("fast").evolution and current.vae.runtime == "torch"
+    check_vae_sections(old, tmp_path / "old.pt", load_preset("fast"))  # the same VAE: no error

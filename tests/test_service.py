@@ -299,6 +299,8 @@ def test_a_mixed_fleet_is_warned_about_once_per_new_cpu_class(tmp_path):
     with_ort = numerics_class("onnxruntime")  # its kernels set the encoder's bits there
     assert with_ort == f"{numerics_class()} onnxruntime-{onnxruntime.__version__}"
     assert len(with_ort) <= wire.MAX_CLASS_LEN
+    with pytest.raises(ValueError, match="runtime"):
+        numerics_class("onnx")
 
 
 def test_x0_starts_the_run_from_a_given_policy_and_is_part_of_its_identity(

@@ -133,6 +133,14 @@ def test_the_onnxruntime_encoder_follows_changed_weights_and_refuses_gradients()
         after = vae.conv_features(x, runtime="onnxruntime")
         assert not torch.equal(after, before)
         assert torch.allclose(after, vae.conv_features(x, runtime="torch"), atol=1e-5)
+    with torch.no_grad():
+        vae.enc[1].weight.data.mul_(2)  # through .data: no version bump, still seen
+    with torch.inference_mode():
+        assert torch.allclose(vae.conv_features(x, runtime="onnxruntime"),
+                              vae.conv_features(x, runtime="torch"), atol=1e-5)
+        vae.enc[1].weight.data.mul_(0.5)
+        with pytest.raises(ValueError, match="uint8"):
+            vae.conv_features(x.float(), runtime="onnxruntime")
     with pytest.raises(ValueError, match="no gradients"):
         vae.conv_features(x, runtime="onnxruntime")
     import copy

@@ -40,7 +40,7 @@ from typing import NamedTuple, cast
 import numpy as np
 import torch
 
-from dualm.common.config import STALL_PROGRESS_1CM, PolicyConfig
+from dualm.common.config import ENCODER_RUNTIMES, STALL_PROGRESS_1CM, PolicyConfig
 from dualm.common.env import N_STATE, DualMWalker, make_env, motor_effort
 from dualm.common.gait import HeuristicGait
 from dualm.common.policy import BatchedWeights, check_params, clock_inputs, policy_shape
@@ -167,7 +167,10 @@ class RolloutEngine:
             raise ValueError(f"stall_progress must be positive, got {stall_progress}")
         torch.set_num_threads(1)
         preset = bundle.preset
-        self.encoder_runtime = encoder_runtime or preset.vae.runtime
+        if encoder_runtime is not None and encoder_runtime not in ENCODER_RUNTIMES:
+            raise ValueError(f"encoder_runtime must be one of {ENCODER_RUNTIMES} or None, got "
+                             f"{encoder_runtime!r}")
+        self.encoder_runtime = preset.vae.runtime if encoder_runtime is None else encoder_runtime
         bundle.vae.channels_last()  # the encoder runs every step: torch's fastest CPU layout
         self._convs = bundle.vae.rollout_convs(self.encoder_runtime)  # bound to the frozen VAE
         self.bundle = bundle
