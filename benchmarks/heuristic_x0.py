@@ -51,6 +51,7 @@ def demonstrations(bundle, episodes: int, noise: float, seed: int, round_: int =
     env = make_env(bundle.preset.env)
     rng = np.random.default_rng([seed, round_])
     xs, ys = [], []
+    convs = bundle.vae.rollout_convs(bundle.preset.vae.runtime)  # bound once, as the engine does
     for i, terrain in enumerate(episode_seeds(DEMO_RUN_SEED, round_, episodes)):
         obs, _ = env.reset(seed=terrain)
         gait = BipedalWalkerHeuristics()
@@ -60,8 +61,7 @@ def demonstrations(bundle, episodes: int, noise: float, seed: int, round_: int =
         with torch.inference_mode():
             while not done:
                 s = torch.from_numpy(np.asarray(obs["state"], np.float32))[None]
-                z = bundle.vae.encode_mean(torch.from_numpy(obs["image"])[None],
-                                           runtime=bundle.preset.vae.runtime)
+                z = bundle.vae.mean_head(convs(torch.from_numpy(obs["image"])[None]))
                 x = torch.cat([s, z, hidden[0], hidden[2]], dim=1)
                 xs.append(x[0].numpy())
                 target = gait.step_heuristic(np.concatenate([obs["state"], np.zeros(10)]))
