@@ -16,11 +16,11 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 
 import numpy as np
 import torch
-from rollout_throughput import closed_loop  # the sibling script (benchmarks/ is on sys.path)
+from call_overhead import per_call_us  # sibling scripts (benchmarks/ is on sys.path)
+from rollout_throughput import closed_loop
 
 from dualm.common.bundle import build_untrained_bundle, load_bundle
 from dualm.common.config import ENCODER_RUNTIMES, load_preset
@@ -29,16 +29,8 @@ RUNTIMES = ENCODER_RUNTIMES  # ("torch", "onnxruntime")
 
 
 def best_us(fn, calls: int, repeats: int = 7) -> float:
-    """Fastest mean time of ``calls`` calls of ``fn`` over ``repeats`` repeats, in microseconds."""
-    for _ in range(3):
-        fn()
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(calls):
-            fn()
-        best = min(best, (time.perf_counter() - start) / calls * 1e6)
-    return best
+    """Fastest of ``repeats`` per-call times over ``calls`` calls, in microseconds."""
+    return min(per_call_us(fn, calls) for _ in range(repeats))
 
 
 def convs_alone(bundle, name: str) -> None:

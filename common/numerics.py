@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from dualm.common.config import ENCODER_RUNTIMES
 from dualm.common.wire import MAX_CLASS_LEN
 
 
@@ -46,8 +47,8 @@ def numerics_class(encoder_runtime: str = "torch") -> str:
     ``ONEDNN_MAX_CPU_ISA``), which the class does not capture."""
     parts = [platform.machine(), cpu_vendor(), torch.backends.cpu.get_cpu_capability(),
              f"torch-{torch.__version__}"]
-    if encoder_runtime not in ("torch", "onnxruntime"):  # vae.runtime's values
-        raise ValueError(f"encoder runtime must be 'torch' or 'onnxruntime', got {encoder_runtime!r}")
+    if encoder_runtime not in ENCODER_RUNTIMES:
+        raise ValueError(f"encoder runtime must be one of {ENCODER_RUNTIMES}, got {encoder_runtime!r}")
     if encoder_runtime == "onnxruntime":
         from dualm.common.encoder_runtime import runtime_version
 
