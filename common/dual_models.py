@@ -11,6 +11,8 @@ Hidden states are passed as ``(h, c)``, each ``[B, hidden]`` (no layer axis).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor, nn
 
@@ -83,11 +85,24 @@ class DualModel(nn.Module):
         h' = s(o) tanh(c')) in one call instead of a dozen from Python, bit for bit the same as
         writing them out (``tests/test_dual_models.py``).
         """
+        return self.rollout_advance()(x, a, hc)
+
+    def rollout_advance(self) -> Callable[[Tensor, Tensor, HiddenState], HiddenState]:
+        """:meth:`advance` with this model's tensors looked up once, for a rollout engine, which
+        binds it at start (as it binds the encoder): the same ops and bits, without the dozen
+        module look-ups per call that cost a third of a block's cell time. The bound tensors
+        are the parameters themselves, so in-place changes to them still take effect."""
         lstm = self.lstm
-        w_ih, b_ih, w_hh, b_hh = (getattr(lstm, n) for n in ("weight_ih_l0", "bias_ih_l0",
-                                                            "weight_hh_l0", "bias_hh_l0"))
-        h, c = torch.lstm_cell(self._inputs(x, a), hc, w_ih, w_hh, b_ih, b_hh)
-        return h, c
+        w_ih, b_ih = lstm.weight_ih_l0, lstm.bias_ih_l0
+        w_hh, b_hh = lstm.weight_hh_l0, lstm.bias_hh_l0
+        shift, scale = self.x_shift, self.x_scale
+
+        def advance(x: Tensor, a: Tensor, hc: HiddenState) -> HiddenState:
+            inputs = torch.cat([(x - shift) / scale, a], dim=-1)  # ``_inputs``
+            h, c = torch.lstm_cell(inputs, hc, w_ih, w_hh, b_ih, b_hh)
+            return h, c
+
+        return advance
 
 
 class StateModel(DualModel):

@@ -414,6 +414,7 @@ class DualMWalker(gym.Env):
         self._colour_cam = _Camera(VIEW_H, VIEW_W, top_px=VIEW_H)
         self._grey_strip: np.ndarray | None = None
         self._colour_strip: np.ndarray | None = None
+        self._image_out: np.ndarray | None = None
         self._x = 0.0
         self._steps = 0
 
@@ -470,6 +471,18 @@ class DualMWalker(gym.Env):
         truncated = not terminated and self._steps >= self.max_episode_steps
         return full, float(reward), terminated, truncated, self._info(fell)
 
+    def draw_into(self, out: np.ndarray | None) -> None:
+        """Draw every observed frame straight into ``out`` (uint8 [H, W], C-contiguous: a row of
+        the rollout engine's image buffer) instead of a new array; the observation's image is
+        then ``out`` itself, overwritten by the next ``reset`` or ``step``. ``None``: a new array
+        per frame (gymnasium's contract, for callers that keep frames). At 250x600 this saves
+        two 150 kB copies a step, one of them into freshly mapped pages."""
+        if out is not None and (out.shape != self.image_shape or out.dtype != np.uint8
+                                or not out.flags.c_contiguous):
+            raise ValueError(f"draw_into needs a C-contiguous uint8 array of shape "
+                             f"{self.image_shape}, got {out.dtype} {out.shape}")
+        self._image_out = out
+
     def render(self):
         if self.render_mode != "rgb_array":
             return None
@@ -505,7 +518,7 @@ class DualMWalker(gym.Env):
 
     def _observation(self, full: np.ndarray) -> dict[str, np.ndarray]:
         assert self._grey_strip is not None  # drawn at reset
-        image = self._frame(self._grey_cam, self._grey_strip, grey=True)
+        image = self._frame(self._grey_cam, self._grey_strip, grey=True, out=self._image_out)
         return {"state": np.asarray(full[:N_STATE], dtype=np.float32), "image": image}
 
     def _walker_seed(self, seed: int | None) -> int:
@@ -589,9 +602,15 @@ class DualMWalker(gym.Env):
         flag = np.asarray([[x, y2], [x, y2 - 10 / bw.SCALE], [x + 25 / bw.SCALE, y2 - 5 / bw.SCALE]])
         _fill(strip, cam.to_px(flag), colour(FLAG))
 
-    def _frame(self, cam: _Camera, strip: np.ndarray, grey: bool) -> np.ndarray:
+    def _frame(self, cam: _Camera, strip: np.ndarray, grey: bool,
+               out: np.ndarray | None = None) -> np.ndarray:
         left = cam.scroll_px(self.walker.body.position.x)
-        frame = strip[:, left : left + cam.width].copy()
+        view = strip[:, left : left + cam.width]
+        if out is None:
+            frame = view.copy()
+        else:
+            frame = out
+            np.copyto(frame, view)
         sprite = self._sprite
         pts = cam.to_px(sprite.world_points(), x_origin_px=left)
         fills, edges = (sprite.grey_fill, sprite.grey_edge) if grey else (sprite.fill, sprite.edge)

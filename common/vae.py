@@ -204,8 +204,17 @@ class VAE(nn.Module):
 
     def mean_head(self, features: Tensor) -> Tensor:
         """[B, C*h*w] -> mu [B, N_z]: the mu half of the encoder's head."""
+        return self.rollout_head()(features)
+
+    def rollout_head(self) -> Callable[[Tensor], Tensor]:
+        """:meth:`mean_head` with its weight and bias views taken once, for a rollout engine
+        (``DualModel.rollout_advance`` says why); views, so in-place changes take effect."""
         w, b = self.enc_head.weight[: self.n_z], self.enc_head.bias[: self.n_z]
-        return F.linear(features, w, b)
+
+        def mean_head(features: Tensor) -> Tensor:
+            return F.linear(features, w, b)
+
+        return mean_head
 
     def convs_batch_invariant(self, image_shape: tuple[int, int], block: int, trials: int = 2,
                               runtime: str = "torch") -> bool:

@@ -179,3 +179,19 @@ def test_advance_is_the_written_out_cell_bit_for_bit():
             with torch.inference_mode():
                 got, want = model.advance(x, a, hc), written_out_cell(model, x, a, hc)
             assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+
+
+def test_the_bound_rollout_cell_follows_in_place_changes_to_the_weights():
+    """A rollout engine binds ``rollout_advance`` once; a model changed in place (a
+    ``load_state_dict``, an optimiser step) must not leave it on the old weights."""
+    torch.manual_seed(4)
+    model = StateModel(14, 4, DualModelConfig(state_hidden=28, obs_hidden=32))
+    advance = model.rollout_advance()
+    x, a = torch.randn(8, 14), torch.rand(8, 4) * 2 - 1
+    hc = model.initial_state(8)
+    with torch.no_grad():
+        model.lstm.weight_ih_l0.mul_(0.5)
+        model.x_scale.fill_(2.0)
+    with torch.inference_mode():
+        got, want = advance(x, a, hc), written_out_cell(model, x, a, hc)
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])

@@ -121,6 +121,42 @@ def test_the_onnxruntime_encoder_is_the_torch_one_within_rounding_and_batch_inva
     assert vae.convs_batch_invariant(preset.env.image_shape, 8, runtime="onnxruntime")
 
 
+def _cast_then_mul(model_bytes: bytes) -> bytes:
+    """The encoder graph with its input stage in its first form: Unsqueeze, Cast, Mul by 1/255."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    model = onnx.load_from_string(model_bytes)
+    nodes = list(model.graph.node)
+    assert [n.op_type for n in nodes[:2]] == ["DequantizeLinear", "Unsqueeze"]
+    first = [helper.make_node("Unsqueeze", ["images", "channel_axis"], ["grey_u8"]),
+             helper.make_node("Cast", ["grey_u8"], ["grey_f"], to=TensorProto.FLOAT),
+             helper.make_node("Mul", ["grey_f", "to_unit"], ["x0"])]
+    del model.graph.node[:]
+    model.graph.node.extend(first + nodes[2:])
+    return model.SerializeToString()
+
+
+@pytest.mark.parametrize("name", ["fast", "paper"])
+def test_the_onnxruntime_input_stage_keeps_the_bits_of_cast_then_mul(name):
+    """The graph turns pixels to [0, 1] with one DequantizeLinear; the bits must stay those of
+    its first form (Cast, then Mul by float32(1/255)), which earlier ORT runs were made with."""
+    import onnxruntime as ort
+
+    from dualm.common.encoder_runtime import encoder_graph, onnx_convs, session_options
+
+    preset = load_preset(name)
+    torch.manual_seed(0)
+    vae = VAE(preset.env.image_shape, preset.vae).eval()
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (3, *preset.env.image_shape), dtype=np.uint8)
+    images[0].flat[:256] = np.arange(256)  # every pixel value at least once
+    first_form = ort.InferenceSession(_cast_then_mul(encoder_graph(vae)), session_options(),
+                                      providers=["CPUExecutionProvider"])
+    expected = first_form.run(["features"], {"images": images})[0]
+    assert np.array_equal(onnx_convs(vae)(images), expected)
+
+
 def test_the_onnxruntime_encoder_follows_changed_weights_and_refuses_gradients():
     torch.manual_seed(0)
     vae = VAE((64, 160), VAEConfig()).eval()

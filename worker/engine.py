@@ -173,6 +173,9 @@ class RolloutEngine:
         self.encoder_runtime = preset.vae.runtime if encoder_runtime is None else encoder_runtime
         bundle.vae.channels_last()  # the encoder runs every step: torch's fastest CPU layout
         self._convs = bundle.vae.rollout_convs(self.encoder_runtime)  # bound to the frozen VAE
+        self._head = bundle.vae.rollout_head()
+        self._sm_advance = bundle.state_model.rollout_advance()
+        self._om_advance = bundle.obs_model.rollout_advance()
         self.bundle = bundle
         policy = policy or preset.policy
         self.shape = policy_shape(policy, preset)
@@ -194,6 +197,8 @@ class RolloutEngine:
         self._image = np.zeros((rows, h, w), np.uint8)
         self._state_t = torch.from_numpy(self._state)
         self._image_t = torch.from_numpy(self._image)
+        for row, env in enumerate(self.envs):  # frames are drawn in place: no copy per step
+            env.draw_into(self._image[row])
         # The lidar diagnostic's values, cast per step only when the policy sees them.
         self._lidar = np.ones((rows, N_LIDAR), np.float32) if self.shape.lidar else None
         self._lidar_t = None if self._lidar is None else torch.from_numpy(self._lidar)
@@ -319,7 +324,7 @@ class RolloutEngine:
             if features is None:
                 gather = self._gather and len(live) < KERNEL_BATCH
                 features = live_rows(self._convs, self._image_t[rows], live if gather else None)
-            z = b.vae.mean_head(features)
+            z = self._head(features)
             parts = [s, z]
             if self.shape.uses_hidden_states:
                 parts += [self._h_sm[rows], self._h_om[rows]]
@@ -340,8 +345,8 @@ class RolloutEngine:
                 a = self._with_gait(a, rows.start, live, gate)
             if self.shape.uses_hidden_states:
                 # The hidden states the policy sees at t+1 summarise (s, z, a) up to t (Fig. 2).
-                sm = b.state_model.advance(s, a, (self._h_sm[rows], self._c_sm[rows]))
-                om = b.obs_model.advance(z, a, (self._h_om[rows], self._c_om[rows]))
+                sm = self._sm_advance(s, a, (self._h_sm[rows], self._c_sm[rows]))
+                om = self._om_advance(z, a, (self._h_om[rows], self._c_om[rows]))
                 self._keep(rows, live, (self._h_sm, self._c_sm, self._h_om, self._c_om), sm + om)
         return a.numpy()
 
@@ -404,9 +409,9 @@ class RolloutEngine:
                              slot.effort)
 
     def _observe(self, row: int, obs: dict) -> None:
-        """Slot ``row``'s new observation into the engine's input buffers."""
+        """Slot ``row``'s new observation into the engine's input buffers (its env has drawn
+        the image into ``self._image[row]`` already: ``draw_into``)."""
         self._state[row] = obs["state"]
-        self._image[row] = obs["image"]
         if self._lidar is not None:
             self._lidar[row] = self.envs[row].lidar_ranges()
 
