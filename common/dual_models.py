@@ -12,6 +12,7 @@ Hidden states are passed as ``(h, c)``, each ``[B, hidden]`` (no layer axis).
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -93,8 +94,8 @@ class DualModel(nn.Module):
         module look-ups per call that cost a third of a block's cell time. The bound tensors
         are the parameters themselves, so in-place changes to them still take effect."""
         lstm = self.lstm
-        w_ih, b_ih = lstm.weight_ih_l0, lstm.bias_ih_l0
-        w_hh, b_hh = lstm.weight_hh_l0, lstm.bias_hh_l0
+        w_ih, b_ih, w_hh, b_hh = (cast(Tensor, getattr(lstm, n)) for n in (
+            "weight_ih_l0", "bias_ih_l0", "weight_hh_l0", "bias_hh_l0"))
         shift, scale = self.x_shift, self.x_scale
 
         def advance(x: Tensor, a: Tensor, hc: HiddenState) -> HiddenState:
