@@ -183,6 +183,8 @@ def main() -> None:
     ap.add_argument("expert", help="the walker in charge inside them (.npy, the same policy shape)")
     ap.add_argument("--bundle", default="results/fast/bundle.pt")
     ap.add_argument("--policy-hidden", type=int, default=0)
+    ap.add_argument("--clock-period", type=int, default=0,
+                    help="both walkers have a clock of this period (PolicyConfig.clock_period)")
     ap.add_argument("--at", default="pit", help="obstacle kinds where the expert takes over, comma-separated")
     ap.add_argument("--before", type=float, default=6.0, help="world units before an obstacle's start")
     ap.add_argument("--after", type=float, default=1.0, help="world units past its end")
@@ -221,7 +223,7 @@ def main() -> None:
                          "alone), for dualm evaluate --expert-gate H or evolution's --x0")
     a = ap.parse_args()
     bundle = load_bundle(a.bundle)
-    policy = replace(bundle.preset.policy, hidden=a.policy_hidden)
+    policy = replace(bundle.preset.policy, hidden=a.policy_hidden, clock_period=a.clock_period)
     params = load_params(a.params).astype(np.float32)
     expert = load_params(a.expert).astype(np.float32)
 
@@ -241,8 +243,9 @@ def main() -> None:
         on_z = gate.on_latents(bundle.preset.vae.n_z)
         shape = policy_shape(replace(policy, expert_gate=len(on_z.b1)), bundle.preset)
         np.save(a.experts_out, join_experts(params, expert, on_z, shape))
-        print(f"{a.experts_out}: {shape.n_params} parameters (--policy-hidden {a.policy_hidden} "
-              f"--expert-gate {len(on_z.b1)})", flush=True)
+        clock = f" --clock-period {a.clock_period}" if a.clock_period else ""
+        print(f"{a.experts_out}: {shape.n_params} parameters (--policy-hidden {a.policy_hidden}"
+              f"{clock} --expert-gate {len(on_z.b1)})", flush=True)
     engine = switched(gate, record=gate is not None)
     seeds = held_out_seeds(a.episodes)
     results = engine.run([EpisodeTask(i, params, s, full=True) for i, s in enumerate(seeds)])
@@ -259,7 +262,8 @@ def main() -> None:
              f"clear {a.clear}; {share:.1%} of the steps)")
     publish(title, report, results, courses, a.json,
             {"bundle": a.bundle, "seeds": seeds,
-             "switch": {"policy": a.params, "expert": a.expert, "at": a.at, "before": a.before,
+             "switch": {"policy": a.params, "expert": a.expert, "clock_period": a.clock_period,
+                        "at": a.at, "before": a.before,
                         "after": a.after, "clear": a.clear, "expert_share": share,
                         "gate": a.gate or a.fit_gate,
                         "gate_inputs": a.gate_inputs if gate is not None else None,

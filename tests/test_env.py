@@ -123,6 +123,29 @@ def test_reset_and_step_are_deterministic_for_a_seed():
     )
 
 
+@pytest.mark.parametrize("shape", [FAST, (250, 600)])
+def test_frames_drawn_into_a_buffer_are_the_frames_drawn_anew(shape):
+    """``draw_into`` (the engine's in-place frames) changes where a frame goes, not its pixels."""
+    actions = np.random.default_rng(1).uniform(-1, 1, (40, 4)).astype(np.float32)
+    own = DualMWalker(image_shape=shape)
+    into = DualMWalker(image_shape=shape)
+    buffer = np.zeros((2, *shape), np.uint8)
+    into.draw_into(buffer[1])
+    for seed in (5, 6):  # a second episode on the same env and buffer
+        expected, _, _, _ = rollout(own, seed, actions)
+        obs, _ = into.reset(seed=seed)
+        assert np.shares_memory(obs["image"], buffer[1])
+        assert np.array_equal(buffer[1], expected[0]["image"])
+        for a, want in zip(actions, expected[1:]):
+            obs, *_ = into.step(a)
+            assert np.array_equal(buffer[1], want["image"])
+    assert not buffer[0].any()  # nothing outside its row
+    with pytest.raises(ValueError, match="draw_into needs"):
+        into.draw_into(np.zeros(shape, np.float32))
+    with pytest.raises(ValueError, match="draw_into needs"):
+        into.draw_into(np.zeros((shape[0], shape[1] * 2), np.uint8)[:, ::2])
+
+
 def test_scripted_fall_gives_minus_ten_and_terminates():
     env = DualMWalker(image_shape=FAST)
     env.reset(seed=0)
