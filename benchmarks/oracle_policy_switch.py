@@ -261,7 +261,7 @@ def main() -> None:
     title = (f"{a.params} with {a.expert} at {a.at} ({a.before:g} before, {a.after:g} after, "
              f"clear {a.clear}; {share:.1%} of the steps)")
     publish(title, report, results, courses, a.json,
-            {"bundle": a.bundle, "seeds": seeds,
+            {"bundle": a.bundle, "seeds": seeds, "encoder_runtime": engine.encoder_runtime,
              "switch": {"policy": a.params, "expert": a.expert, "clock_period": a.clock_period,
                         "at": a.at, "before": a.before,
                         "after": a.after, "clear": a.clear, "expert_share": share,
