@@ -2,16 +2,17 @@
 
     python benchmarks/revision_ab.py --base REV [--rounds 4] [--steps 3000]
                                      [--presets fast paper] [--slots 1 8 32]
+                                     [--candidates random|long]
 
 A change that keeps every bit (a copy saved, a look-up hoisted) cannot be switched off inside
 one process, so this runs the working tree and ``REV`` (checked out into a temporary git
 worktree and imported from there) one after the other, alternating which goes first in each
 round, and prints each revision's median env-steps/s and the ratio working tree / ``REV`` of each
 round's pair with their median (above 1: the working tree is faster). Each process measures
-every preset and slot count on untrained bundles (the presets' own encoder runtime), random
-candidates as in ``rollout_throughput.closed_loop``, and the physics-only ceiling around each
-measurement, printed as the ratio that the README's tables use. On a shared machine the paired
-ratios are what count.
+every preset and slot count on untrained bundles (the presets' own encoder runtime), with
+random candidates or long episodes (``--candidates``) as in ``rollout_throughput.closed_loop``,
+and the physics-only ceiling around each measurement, printed as the ratio that the README's
+tables use. On a shared machine the paired ratios are what count.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ for name in sys.argv[3].split(","):
     bundle = build_untrained_bundle(load_preset(name), seed=0)
     for slots in map(int, sys.argv[4].split(",")):
         before = rt.ceiling(int(sys.argv[2]))
-        rate, _ = rt.closed_loop(bundle, slots, int(sys.argv[2]))
+        rate, _ = rt.closed_loop(bundle, slots, int(sys.argv[2]), long=sys.argv[5] == "long")
         after = rt.ceiling(int(sys.argv[2]))
         out[f"{name} B={slots}"] = [rate, (before + after) / 2]
 print(json.dumps(out))
@@ -65,7 +66,7 @@ def measure(tree: Path, shim: Path | None, args: argparse.Namespace) -> dict[str
     if shim is not None:
         env["PYTHONPATH"] = f"{shim}{os.pathsep}{env.get('PYTHONPATH', '')}"
     out = subprocess.run([sys.executable, "-c", CHILD, str(tree), str(args.steps),
-                          ",".join(args.presets), ",".join(map(str, args.slots))],
+                          ",".join(args.presets), ",".join(map(str, args.slots)), args.candidates],
                          cwd=tree, env=env, check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
@@ -77,6 +78,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3000, help="env steps per measurement")
     parser.add_argument("--presets", nargs="+", default=["fast", "paper"])
     parser.add_argument("--slots", nargs="+", type=int, default=[1, 8, 32])
+    parser.add_argument("--candidates", choices=("random", "long"), default="random",
+                        help="random candidates, or near a standing policy (long episodes)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="revision_ab_") as tmp:
         base_tree = checkout(args.base, Path(tmp))
