@@ -53,6 +53,9 @@ class Gate:
 
     def logits(self, x: np.ndarray) -> np.ndarray:
         g = self.arrays
+        # A gate fitted on walkers without the lidar or the clock reads the first columns: the
+        # policy's inputs are (s, z, h_sm, h_om), then the lidar, then the clock, appended last.
+        x = x[:, :len(g["wg"] if "wg" in g else g["w1"])]
         if "wg" in g:
             return x @ g["wg"] + g["bg"]
         return np.tanh(x @ g["w1"] + g["b1"]) @ g["w2"] + g["b2"]
