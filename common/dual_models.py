@@ -60,7 +60,7 @@ class DualModel(nn.Module):
         return zeros, zeros.clone()
 
     def _inputs(self, x: Tensor, a: Tensor) -> Tensor:
-        return torch.cat([(x - self.x_shift) / self.x_scale, a], dim=-1)
+        return _lstm_inputs(x, a, self.x_shift, self.x_scale)
 
     def forward(
         self, x: Tensor, a: Tensor, hc: HiddenState | None = None
@@ -99,11 +99,15 @@ class DualModel(nn.Module):
         shift, scale = self.x_shift, self.x_scale
 
         def advance(x: Tensor, a: Tensor, hc: HiddenState) -> HiddenState:
-            inputs = torch.cat([(x - shift) / scale, a], dim=-1)  # ``_inputs``
-            h, c = torch.lstm_cell(inputs, hc, w_ih, w_hh, b_ih, b_hh)
+            h, c = torch.lstm_cell(_lstm_inputs(x, a, shift, scale), hc, w_ih, w_hh, b_ih, b_hh)
             return h, c
 
         return advance
+
+
+def _lstm_inputs(x: Tensor, a: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
+    """The LSTM's input: x standardised by the training pairs' statistics, then the action."""
+    return torch.cat([(x - shift) / scale, a], dim=-1)
 
 
 class StateModel(DualModel):

@@ -476,7 +476,7 @@ class DualMWalker(gym.Env):
         the rollout engine's image buffer) instead of a new array; the observation's image is
         then ``out`` itself, overwritten by the next ``reset`` or ``step``. ``None``: a new array
         per frame (gymnasium's contract, for callers that keep frames). At 250x600 this saves
-        two 150 kB copies a step, one of them into freshly mapped pages."""
+        one of a step's two 150 kB copies, and the fresh (freshly mapped) array of the other."""
         if out is not None and (out.shape != self.image_shape or out.dtype != np.uint8
                                 or not out.flags.c_contiguous):
             raise ValueError(f"draw_into needs a C-contiguous uint8 array of shape "
