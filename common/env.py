@@ -187,6 +187,56 @@ class _CourseCache:
 _COURSES = _CourseCache()
 
 
+OBSTACLE_SCALE_RANGE = (0.1, 1.0)
+"""Allowed ``obstacle_scale`` values (``DualMWalker.reset``): below 0.1 the pit walls and stair
+blocks would be slivers of ground."""
+
+
+def scaled_course(c: _Course, scale: float) -> _Course:
+    """The same course with every obstacle's height changes times ``scale`` (a curriculum, not the
+    paper: stairs ``scale`` times as high, pits ``scale`` times as deep; positions, widths and the
+    grass between them unchanged).
+
+    Each obstacle section's heights are scaled about the ground where it begins, and the ground
+    after it is shifted by what its stairs no longer climb or descend, so the terrain stays
+    continuous. The obstacle bodies (stair blocks, pit walls) get the same vertical map as the
+    ground of their section; the walker's RNG state is the course's, so the initial push is the
+    same draw as on the full-height course.
+    """
+    step = bw.TERRAIN_STEP
+    y = np.asarray(c.terrain_y, np.float64)
+    out = y.copy()
+    sections: list[tuple[float, float, float]] = []  # (x0, ground where it begins, shift)
+    shift, grass_from = 0.0, 0
+    for (_, x0), x1 in zip(c.course, c.course_ends, strict=True):
+        i0, i1 = round(x0 / step), min(round(x1 / step), len(y))
+        if i0 >= len(y):  # drawn on the terrain's last step: never laid
+            break
+        out[grass_from:i0] = y[grass_from:i0] - shift
+        base = float(y[i0])
+        out[i0:i1] = base - shift + scale * (y[i0:i1] - base)
+        sections.append((x0, base, shift))
+        shift += (1.0 - scale) * (float(y[i1 - 1]) - base)
+        grass_from = i1
+    out[grass_from:] = y[grass_from:] - shift
+
+    def body_map(vertices: list) -> list:
+        x_min = min(v[0] for v in vertices)
+        x0, base, s = next((sec for sec in reversed(sections) if sec[0] <= x_min + 1e-6),
+                           (0.0, 0.0, 0.0))
+        return [(vx, base - s + scale * (vy - base)) for vx, vy in vertices]
+
+    terrain_y = out.tolist()
+    xs = c.terrain_x
+    polygons = [(k, body_map(v), c1, c2) for k, v, c1, c2 in c.bodies if k == "polygon"]
+    edges = [(k, [(xs[i], terrain_y[i]), (xs[i + 1], terrain_y[i + 1])], c1, c2)
+             for i, (k, _, c1, c2) in enumerate(b for b in c.bodies if b[0] == "edge")]
+    poly = [([(xs[i], terrain_y[i]), (xs[i + 1], terrain_y[i + 1]), (xs[i + 1], 0), (xs[i], 0)], colour)
+            for i, (_, colour) in enumerate(c.terrain_poly)]
+    return _Course(list(xs), terrain_y, poly, polygons + edges, list(c.course),
+                   list(c.course_ends), dict(c.rng_state))
+
+
 class _CourseWalker(bw.BipedalWalker):
     """gymnasium's walker whose hardcore course draws obstacles only from ``obstacles``."""
 
@@ -199,12 +249,22 @@ class _CourseWalker(bw.BipedalWalker):
         self._cached: _Course | None = None
         self.drawn_from = obstacles
         """The obstacle kinds this episode's course draws from."""
+        self.obstacle_scale = 1.0
+        """This episode's obstacle heights as a share of gymnasium's (``scaled_course``)."""
 
     def reset(self, *, seed: int | None = None, options: dict | None = None,
-              drawn_from: tuple[str, ...] | None = None):
+              drawn_from: tuple[str, ...] | None = None, obstacle_scale: float = 1.0):
         """``drawn_from``: the obstacle kinds of this course instead of ``obstacles`` (the seed's
-        own spacing); ``()`` is a course of grass only."""
-        self.drawn_from = self.obstacles if drawn_from is None else drawn_from
+        own spacing); ``()`` is a course of grass only. ``obstacle_scale``: the course with its
+        obstacles' heights scaled (``scaled_course``; needs a seed)."""
+        drawn_from = self.obstacles if drawn_from is None else drawn_from
+        scaled = None
+        if obstacle_scale != 1.0:
+            if seed is None:
+                raise ValueError("a scaled course needs a seed")
+            scaled = self._scaled(int(seed), drawn_from, float(obstacle_scale))
+        self.drawn_from = drawn_from
+        self.obstacle_scale = float(obstacle_scale)
         self.hardcore = bool(self.drawn_from)
         # A fresh Box2D world per episode: a reused world keeps broad-phase state from the bodies
         # of earlier episodes, so the same seed would not replay bit for bit on a reused env.
@@ -215,7 +275,24 @@ class _CourseWalker(bw.BipedalWalker):
         self.world.RayCast = _no_ray_cast
         self._key = None if seed is None else (self.drawn_from, int(seed))
         self._cached = _COURSES.get(self._key) if self._key is not None else None
+        if scaled is not None:  # rebuilt from its geometry; never stored under the full course's key
+            self._key, self._cached = None, scaled
         return super().reset(seed=seed, options=options)
+
+    def _scaled(self, seed: int, drawn_from: tuple[str, ...], scale: float) -> _Course:
+        """The scaled course of a seed, from the cache or made from the full-height one (which a
+        plain reset generates and caches first)."""
+        key = (drawn_from, seed, scale)
+        course = _COURSES.get(key)
+        if course is None:
+            full = _COURSES.get((drawn_from, seed))
+            if full is None:
+                self.reset(seed=seed, drawn_from=drawn_from)
+                full = _COURSES.get((drawn_from, seed))
+                assert full is not None  # the reset just put it there
+            course = scaled_course(full, scale)
+            _COURSES.put(key, course)
+        return course
 
     @property
     def body(self) -> Box2D.b2Body:
@@ -375,7 +452,8 @@ class DualMWalker(gym.Env):
     the grass just before an obstacle of the course, both drawn from the episode seed;
     ``reset(options={"start": "flat"})`` starts it on the pad of an obstacle-free (grass only)
     course, ``reset(options={"start": "pits"})`` on the pad of the seed's course with every
-    obstacle a pit.
+    obstacle a pit. ``reset(options={"obstacle_scale": a})`` (0.1 <= a <= 1, a curriculum for
+    training, not the paper) scales the course's stair heights and pit depths by a.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": bw.FPS}
@@ -433,14 +511,18 @@ class DualMWalker(gym.Env):
         if start == "pits" and "pit" not in self.walker.obstacles:
             raise ValueError(f"a 'pits' start needs pits in the terrain, which is {self.config.terrain}")
         drawn_from = {"flat": (), "pits": ("pit",)}.get(start)  # None: the terrain's own kinds
-        full, _ = self.walker.reset(seed=walker_seed, drawn_from=drawn_from)
+        scale = float(options.get("obstacle_scale", 1.0))
+        if not OBSTACLE_SCALE_RANGE[0] <= scale <= OBSTACLE_SCALE_RANGE[1]:
+            raise ValueError(f"reset option 'obstacle_scale' must be in {list(OBSTACLE_SCALE_RANGE)}, "
+                             f"got {scale}")
+        full, _ = self.walker.reset(seed=walker_seed, drawn_from=drawn_from, obstacle_scale=scale)
         start_x = self._start_x(options)
         if start_x is not None:
             full = self._move_to(start_x)
         self._x = self.hull_x
         self._steps = 0
         self._sprite = _WalkerSprite(self.walker)
-        key = (self.config, walker_seed, self.walker.drawn_from)
+        key = (self.config, walker_seed, self.walker.drawn_from, scale)
         self._grey_strip = _STRIPS.get(key)
         if self._grey_strip is None:
             self._grey_strip = self._draw_terrain(self._grey_cam, grey=True)

@@ -263,6 +263,20 @@ def test_obstacle_start_is_deterministic_and_starts_further_along(bundle):
     assert a.start_x > pad.start_x
 
 
+def test_a_scaled_course_reaches_the_env_and_replays_in_any_slot(bundle):
+    params = candidates(bundle, 1, seed=4)[0]
+    engine = RolloutEngine(bundle, slots=3, max_episode_steps=STEPS)
+    row = engine.submit(EpisodeTask("s", params, 21, obstacle_scale=0.5), row=2)
+    assert engine.envs[row].walker.obstacle_scale == 0.5
+    engine.cancel(["s"])
+    a, b, full = engine.run([EpisodeTask("a", params, 21, obstacle_scale=0.5),
+                             EpisodeTask("b", params, 21, obstacle_scale=0.5),
+                             EpisodeTask("f", params, 21)])
+    assert a.episode_return == b.episode_return and a.steps == b.steps
+    assert engine.run([EpisodeTask("x", params, 21)])[0].episode_return == full.episode_return
+    assert engine.envs[0].walker.obstacle_scale == 1.0  # the slot that ran "x"
+
+
 def test_standardised_inputs_change_actions_but_not_determinism(bundle, tiny_bundle_path):
     import dataclasses
 

@@ -351,3 +351,69 @@ def test_pits_start_is_the_same_seed_with_every_obstacle_a_pit():
     with pytest.raises(ValueError, match="needs pits"):
         DualMWalker(image_shape=(64, 160), terrain=("grass", "stairs_up")).reset(
             seed=0, options={"start": "pits"})
+
+
+def test_scaled_obstacles_keep_the_course_and_scale_its_heights():
+    env = DualMWalker(image_shape=FAST)
+    env.reset(seed=5)
+    full_y = np.asarray(env.walker.terrain_y)
+    full_obstacles = env.obstacles
+    full_boxes = _obstacle_boxes(env)
+    env.reset(seed=5, options={"obstacle_scale": 0.4})
+    y = np.asarray(env.walker.terrain_y)
+    assert env.obstacles == full_obstacles  # where they are is the seed's
+    assert np.array_equal(np.asarray(env.walker.terrain_x), np.arange(len(y)) * bw.TERRAIN_STEP)
+    first = round(full_obstacles[0].start / bw.TERRAIN_STEP)
+    assert np.array_equal(y[:first + 1], full_y[:first + 1])  # the grass before the first one
+    for ob in full_obstacles:
+        i0, i1 = round(ob.start / bw.TERRAIN_STEP), round(ob.end / bw.TERRAIN_STEP)
+        if i1 > len(y):
+            continue
+        # every height change inside an obstacle is 0.4 of the full course's
+        assert np.allclose(np.diff(y[i0:i1]), 0.4 * np.diff(full_y[i0:i1]))
+        if ob.kind == "pit":
+            assert np.isclose(y[i0:i1].min() - y[i0], 0.4 * (full_y[i0:i1].min() - full_y[i0]))
+    # the grass between obstacles keeps its shape, shifted by what the stairs no longer climb
+    grass = [i for i in range(1, len(y)) if not any(
+        o.start <= (i - 1) * bw.TERRAIN_STEP + 1e-9 and i * bw.TERRAIN_STEP <= o.end + 1e-9
+        for o in full_obstacles)]
+    assert np.allclose(np.diff(y)[np.asarray(grass) - 1], np.diff(full_y)[np.asarray(grass) - 1])
+    # the bodies: as many, at the same x, the stair steps and pit walls 0.4 as tall
+    boxes = _obstacle_boxes(env)
+    assert len(boxes) == len(full_boxes)
+    for b, fb in zip(boxes, full_boxes, strict=True):
+        assert np.allclose(b[:, 0], fb[:, 0])
+        assert np.isclose(np.ptp(b[:, 1]), 0.4 * np.ptp(fb[:, 1]))
+
+
+def test_a_scaled_course_replays_bit_for_bit_and_leaves_the_full_course_as_it_was():
+    actions = np.random.default_rng(1).uniform(-1, 1, (120, 4)).astype(np.float32)
+
+    def run(env: DualMWalker, scale: float):
+        obs, _ = env.reset(seed=11, options={"obstacle_scale": scale})
+        frames, rewards = [obs["image"].copy()], []
+        for a in actions:
+            obs, r, term, trunc, _ = env.step(a)
+            frames.append(obs["image"].copy())
+            rewards.append(r)
+            if term or trunc:
+                break
+        return frames, rewards
+
+    env = DualMWalker(image_shape=FAST)
+    full = run(env, 1.0)
+    first = run(DualMWalker(image_shape=FAST), 0.5)  # a new env: the course is made for it
+    again = run(env, 0.5)                            # a reused one: from the cache
+    assert first[1] == again[1] and all(np.array_equal(a, b) for a, b in zip(first[0], again[0]))
+    assert first[1][0] == full[1][0]  # the same initial push on the same pad
+    back = run(env, 1.0)
+    assert back[1] == full[1] and all(np.array_equal(a, b) for a, b in zip(back[0], full[0]))
+    env.reset(seed=11, options={"obstacle_scale": 0.5})
+    assert not np.array_equal(np.asarray(env.walker.terrain_y),
+                              np.asarray(env_module._COURSES.get((env.walker.obstacles, 11)).terrain_y))
+
+
+@pytest.mark.parametrize("scale", [0.05, 1.5])
+def test_an_obstacle_scale_out_of_range_is_refused(scale):
+    with pytest.raises(ValueError, match="obstacle_scale' must be in"):
+        DualMWalker(image_shape=FAST).reset(seed=0, options={"obstacle_scale": scale})

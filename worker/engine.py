@@ -77,6 +77,9 @@ class EpisodeTask:
     full: bool = False
     """A full episode (held-out evaluation): the env's own step limit, no early stop and no
     training cap, whatever the engine's settings."""
+    obstacle_scale: float = 1.0
+    """The course's stair heights and pit depths as a share of gymnasium's (a training
+    curriculum, ``scaled_course``); held-out episodes keep 1."""
 
 
 @dataclass(frozen=True)
@@ -262,8 +265,7 @@ class RolloutEngine:
             row = self._slots.index(None)
         elif self._slots[row] is not None:
             raise ValueError(f"slot {row} is busy")
-        return self._start(row, EpisodeTask(task.task_id, params, int(task.seed), task.start,
-                                            task.full))
+        return self._start(row, dataclasses.replace(task, params=params, seed=int(task.seed)))
 
     def cancel(self, task_ids) -> int:
         """Abandon the episodes of ``task_ids`` (a backup someone else finished, a closed
@@ -276,7 +278,10 @@ class RolloutEngine:
 
     def _start(self, row: int, task: EpisodeTask) -> int:
         env = self.envs[row]
-        obs, _ = env.reset(seed=task.seed, options={"start": task.start})
+        options: dict = {"start": task.start}
+        if task.obstacle_scale != 1.0:
+            options["obstacle_scale"] = task.obstacle_scale
+        obs, _ = env.reset(seed=task.seed, options=options)
         self._observe(row, obs)
         for t in (self._h_sm, self._c_sm, self._h_om, self._c_om):
             t[row].zero_()
