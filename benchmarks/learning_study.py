@@ -6,7 +6,7 @@ terrains as it learns.
         --obstacle-starts 0 --flat-starts 0 --train-fall-penalty -10 --early-stop-steps 100]
         [--budget-episodes 12000 --time-budget 2700 --eval-every 1500 --eval-episodes 32]
         [--x0 MEAN.npy: start from an evolved policy, e.g. on a retrained bundle]
-        [--obstacle-ramp 0.3:4000: a curriculum of lower stairs and shallower pits]
+        [--obstacle-scale 0.3 --obstacle-scale-until 6144: lower stairs and shallower pits first]
 
 The same computation as `dualm up` with those flags (the service's own ``Evolution``,
 ``Generation`` and ``RolloutEngine``; the distributed run equals the in-process one bit for bit,
@@ -39,7 +39,6 @@ import numpy as np
 from dualm.common.atomic import write_atomic
 from dualm.common.bundle import load_bundle
 from dualm.common.config import EvolutionConfig, PolicyConfig, with_current_evolution
-from dualm.common.env import OBSTACLE_SCALE_RANGE
 from dualm.common.options import add_flags, given
 from dualm.common.policy import initial_stds, policy_shape
 from dualm.common.run_dir import load_params
@@ -85,10 +84,6 @@ def main() -> None:
     ap.add_argument("--save-means", default=None, metavar="FILE.npy",
                     help="also keep the CMA mean after every generation, stacked (float32 rows; "
                          "rewritten every 10 generations): for averaging the mean's trajectory")
-    ap.add_argument("--obstacle-ramp", default=None, metavar="A0:EPISODES", type=obstacle_ramp,
-                    help="a curriculum (not the paper): training courses with their stair heights "
-                         "and pit depths scaled by A0 (0.1-1) at the start, rising linearly to 1 "
-                         "at EPISODES training episodes; held-out scoring stays at full height")
     ap.add_argument("--resume", action="store_true",
                     help="continue the run of --out from its checkpoint (<out>.ckpt), same flags")
     ap.add_argument("--terrains", choices=("test", "validation"), default="validation",
@@ -112,11 +107,8 @@ def main() -> None:
                           stall_progress=ev.stall_progress)
     scorer = RolloutEngine(bundle, policy, slots=a.slots)
     out = Path(a.out)
-    settings = {"type": "config", "bundle": a.bundle, "terrains": a.terrains, "x0": a.x0,
-                "policy": policy.__dict__, "evolution": ev.__dict__}
-    if a.obstacle_ramp is not None:  # absent otherwise: older runs' config lines resume as they were
-        settings["obstacle_ramp"] = list(a.obstacle_ramp)
-    config = json.dumps(settings) + "\n"
+    config = json.dumps({"type": "config", "bundle": a.bundle, "terrains": a.terrains, "x0": a.x0,
+                         "policy": policy.__dict__, "evolution": ev.__dict__}) + "\n"
     ckpt = out.with_name(out.name + ".ckpt")
     run = {"wall": 0.0, "episodes": 0, "steps": 0, "next_eval": 0, "scored": -1}
     means: list[np.ndarray] = []
@@ -148,8 +140,7 @@ def main() -> None:
         t0 = time.perf_counter()
         gen = Generation(evo.generation, ev, evo.ask(), evo.mean)
         tasks = [gen.task(k) for k in gen.task_keys()]
-        scale = obstacle_scale(a.obstacle_ramp, episodes)
-        results = train.run([EpisodeTask(t.key, t.params, t.seed, t.start, t.full, scale)
+        results = train.run([EpisodeTask(t.key, t.params, t.seed, t.start, t.full, t.obstacle_scale)
                              for t in tasks])
         for r in results:  # run() keeps each task's id: its key
             gen.accept(r.as_result())
@@ -168,33 +159,12 @@ def main() -> None:
                                 **ranking_fields(gen.training_returns()),
                                 "fell": round(float(np.mean([r.fell for r in results])), 3),
                                 "stalled": round(float(np.mean([r.stalled for r in results])), 3),
-                                **({"obstacle_scale": scale} if a.obstacle_ramp else {}),
+                                **({"obstacle_scale": gen.obstacle_scale}
+                                   if ev.obstacle_scale < 1.0 else {}),
                                 "abs_action": finite_or_none(gen.abs_action())})
                     + "\n")
         checkpoint(ckpt, out, evo, dict(wall=wall, episodes=episodes, steps=steps,
                                         next_eval=next_eval, scored=scored), means)
-
-
-def obstacle_ramp(text: str) -> tuple[float, int]:
-    """``A0:EPISODES`` -> (A0, EPISODES), checked (argparse type)."""
-    try:
-        a0, until = text.split(":")
-        ramp = (float(a0), int(until))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--obstacle-ramp wants A0:EPISODES, got {text!r}") from None
-    if not OBSTACLE_SCALE_RANGE[0] <= ramp[0] <= OBSTACLE_SCALE_RANGE[1] or ramp[1] < 1:
-        raise argparse.ArgumentTypeError(f"--obstacle-ramp {text}: A0 must be in "
-                                         f"{list(OBSTACLE_SCALE_RANGE)} and EPISODES >= 1")
-    return ramp
-
-
-def obstacle_scale(ramp: tuple[float, int] | None, episodes: int) -> float:
-    """The obstacle scale of a generation that starts after ``episodes`` training episodes:
-    linear from A0 to 1 (rounded to 1/1000, so a course's scale prints as it is used)."""
-    if ramp is None:
-        return 1.0
-    a0, until = ramp
-    return round(min(1.0, a0 + (1.0 - a0) * episodes / until), 3)
 
 
 def finite_or_none(v: float) -> float | None:

@@ -38,6 +38,9 @@ RANK_MU_RATE_MAX = 1000.0
 """The largest ``evolution.rank_mu_rate`` accepted (``Evolution`` also refuses c1 + cmu of 1 or more)."""
 POLICY_BLOCKS = ("W1", "b1", "W2", "b2", "Ws", "Wg", "bg", "X", "G")
 """The policy's parameter blocks, in the flat vector's order (``evolution.block_sigma`` names them)."""
+OBSTACLE_SCALE_RANGE = (0.1, 1.0)
+"""Allowed obstacle scales (``DualMWalker.reset``'s ``obstacle_scale``): below 0.1 the pit walls
+and stair blocks would be slivers of ground."""
 
 
 class ConfigError(InvalidInput):
@@ -395,6 +398,15 @@ class EvolutionConfig:
     pits in the env's terrain): the walkers fall mostly at pits, and a pit course meets them
     three times as often as one whose obstacles are drawn from three kinds (a deviation;
     held-out episodes keep the env's own terrain)."""
+    obstacle_scale: float = 1.0
+    """The training courses' stair heights and pit depths at the run's start, as a share of
+    gymnasium's (0.1-1; 1: the paper's courses throughout). Below 1 they rise linearly to full
+    height at ``obstacle_scale_until`` training episodes: a curriculum on which the first
+    climbs and crossings are in reach of a walker that has just learned to walk (a deviation;
+    held-out episodes are always at full height)."""
+    obstacle_scale_until: int = 0
+    """Training episodes at which the obstacles reach full height (needed when
+    ``obstacle_scale`` is below 1)."""
     train_fall_penalty: float = -10.0
     """The fall reward CMA-ES ranks with; evaluation always uses the paper's -10."""
     train_stall_penalty: float = 0.0
@@ -457,6 +469,12 @@ class EvolutionConfig:
         if not (min(shares) >= 0.0 and sum(shares) <= 1.0):
             raise ConfigError("evolution.obstacle_starts, flat_starts and pit_starts must be >= 0 "
                               f"and sum to at most 1, got {', '.join(map(str, shares))}")
+        if not OBSTACLE_SCALE_RANGE[0] <= self.obstacle_scale <= OBSTACLE_SCALE_RANGE[1]:
+            raise ConfigError(f"evolution.obstacle_scale must be in {list(OBSTACLE_SCALE_RANGE)}, "
+                              f"got {self.obstacle_scale}")
+        if self.obstacle_scale_until < 0 or (self.obstacle_scale < 1.0 and not self.obstacle_scale_until):
+            raise ConfigError("evolution.obstacle_scale_until must be >= 1 where obstacle_scale is "
+                              f"below 1 (when the obstacles reach full height), got {self.obstacle_scale_until}")
         if self.flat_starts_until < 0:
             raise ConfigError(f"evolution.flat_starts_until must be >= 0, got {self.flat_starts_until}")
         if self.held_out_every < 0 or self.held_out_episodes < 1:
@@ -492,6 +510,16 @@ class EvolutionConfig:
         if self.train_stall_penalty and not self.early_stop_steps:
             raise ConfigError("evolution.train_stall_penalty needs early_stop_steps > 0 "
                               "(no episode stalls without the early-stop rule)")
+
+    def obstacle_scale_at(self, generation: int) -> float:
+        """The obstacle scale of a generation's training courses: linear in the training
+        episodes before it, from ``obstacle_scale`` to 1 at ``obstacle_scale_until``, rounded
+        to 1/1000 (so the scale a generation prints is the one its courses have)."""
+        if self.obstacle_scale >= 1.0:
+            return 1.0
+        done = generation * self.popsize * self.episodes
+        rise = (1.0 - self.obstacle_scale) * done / self.obstacle_scale_until
+        return round(min(1.0, self.obstacle_scale + rise), 3)
 
 
 @dataclass(frozen=True)

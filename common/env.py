@@ -24,7 +24,7 @@ from gymnasium import spaces
 from gymnasium.envs.box2d import bipedal_walker as bw
 
 from dualm.common import ENV_ID  # noqa: F401  (registered on package import)
-from dualm.common.config import EnvConfig
+from dualm.common.config import OBSTACLE_SCALE_RANGE, EnvConfig
 from dualm.common.seeds import HELD_OUT_BIT, START_KINDS
 from dualm.common.spaces import FALL_PENALTY, N_ACTION, N_LIDAR, N_STATE
 
@@ -185,11 +185,6 @@ class _CourseCache:
 
 
 _COURSES = _CourseCache()
-
-
-OBSTACLE_SCALE_RANGE = (0.1, 1.0)
-"""Allowed ``obstacle_scale`` values (``DualMWalker.reset``): below 0.1 the pit walls and stair
-blocks would be slivers of ground."""
 
 
 def scaled_course(c: _Course, scale: float) -> _Course:

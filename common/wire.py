@@ -42,12 +42,13 @@ from dualm.common.config import (
     BASE_GAITS,
     MAX_ACTION_REPEAT,
     MAX_CLOCK_PERIOD,
+    OBSTACLE_SCALE_RANGE,
     STALL_PROGRESS_1CM,
     STALL_PROGRESS_MAX,
 )
 from dualm.common.errors import InvalidInput
 
-SCHEMA_VERSION = 12
+SCHEMA_VERSION = 13
 """2: tasks carry their start and full-episode flag, results whether the walker fell and how far
 it got, the run info the input standardisation, summaries the held-out curve. 3: every task
 carries its lease token and every result echoes it; task and result batches name the
@@ -61,7 +62,8 @@ would act on every step of a run whose policy holds each action for k). 10: resu
 episode's motor effort (a version-9 worker's results would read as effortless, which a run with a
 ``train_torque_cost`` would rank above every honest one; it now hears a version mismatch). 11:
 the run info names the expert gate. 12: and the policy's clock period (a version-11 worker would
-run such a policy without its clock inputs)."""
+run such a policy without its clock inputs). 13: tasks carry their courses' obstacle scale (a
+version-12 worker would run a curriculum's lowered courses at full height)."""
 MAX_TOKEN = (1 << 62) - 1
 """Lease tokens are random integers in [1, MAX_TOKEN]; 0 is "no token"."""
 PREFIX = "dualm"
@@ -206,6 +208,15 @@ def _effort(v: Any) -> float:
     if not 0.0 <= effort <= 4.0 * MAX_STEPS:
         raise WireError("range", f"effort={effort} outside [0, {4 * MAX_STEPS}]")
     return effort
+
+
+def _obstacle_scale(v: Any) -> float:
+    """A task's obstacle scale: a number in ``OBSTACLE_SCALE_RANGE``."""
+    scale = _float({"obstacle_scale": v}, "obstacle_scale")
+    lo, hi = OBSTACLE_SCALE_RANGE
+    if not lo <= scale <= hi:
+        raise WireError("range", f"obstacle_scale={scale} outside [{lo}, {hi}]")
+    return scale
 
 
 def _opt_int(d: dict, key: str, lo: int = 0, hi: int = MAX_INDEX) -> int | None:
@@ -428,6 +439,8 @@ class Task:
     """A held-out evaluation episode: no early stop, no training cap."""
     token: int = 0
     """The lease's unguessable token: the result must echo it to be accepted."""
+    obstacle_scale: float = 1.0
+    """The course's stair heights and pit depths as a share of gymnasium's (a curriculum)."""
 
     @property
     def key(self) -> TaskKey:
@@ -471,7 +484,7 @@ class TaskBatch:
             "n_params": self.n_params,
             "params": [[g, c, b] for (g, c), b in params.items()],
             "tasks": [[t.generation, t.candidate, t.episode, t.seed, START_CODES.index(t.start),
-                       t.full, t.token] for t in self.tasks],
+                       t.full, t.token, t.obstacle_scale] for t in self.tasks],
             "cancel": [list(k) for k in self.cancel],
             "finished": self.finished,
             "queued": self.queued,
@@ -489,17 +502,18 @@ class TaskBatch:
             params[(g, c)] = params_from_bytes(item[2], n_params)
         tasks = []
         for item in _list(d, "tasks", MAX_TASKS_PER_MESSAGE):
-            if not isinstance(item, list) or len(item) != 7:
+            if not isinstance(item, list) or len(item) != 8:
                 raise WireError("malformed", "tasks entries must be [generation, candidate, "
-                                "episode, seed, start, full, token]")
+                                "episode, seed, start, full, token, obstacle_scale]")
             g, c, e = _key_tuple(item[:3], "tasks")
             seed = _as_int(item[3], "seed", 0, MAX_SEED)
             start = START_CODES[_as_int(item[4], "start", 0, len(START_CODES) - 1)]
             full = _bool({"full": item[5]}, "full")
             token = _as_int(item[6], "token", 1, MAX_TOKEN)
+            scale = _obstacle_scale(item[7])
             if (g, c) not in params:
                 raise WireError("malformed", f"task ({g}, {c}, {e}) has no parameter vector")
-            tasks.append(Task(g, c, e, seed, params[(g, c)], start, full, token))
+            tasks.append(Task(g, c, e, seed, params[(g, c)], start, full, token, scale))
         cancel = tuple(_key_tuple(k, "cancel") for k in _list(d, "cancel", 1 << 20))
         return cls(
             run=_run(d),

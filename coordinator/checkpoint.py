@@ -74,6 +74,8 @@ class RunIdentity:
     flat_starts: float = 0.0
     flat_starts_until: int = 0
     pit_starts: float = 0.0
+    obstacle_scale: float = 1.0
+    obstacle_scale_until: int = 0
     train_fall_penalty: float = -10.0
     train_stall_penalty: float = 0.0
     train_step_cost: float = 0.0

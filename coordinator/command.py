@@ -33,6 +33,7 @@ EVOLUTION_FIELDS = ("popsize", "sigma0", "episodes", "generations", "seed", "cma
                     "rank_mu_rate", "mirrored",
                     "max_episode_steps", "early_stop_steps", "stall_progress", "init_scale", "block_sigma",
                     "obstacle_starts", "flat_starts", "flat_starts_until", "pit_starts",
+                    "obstacle_scale", "obstacle_scale_until",
                     "train_fall_penalty", "train_stall_penalty", "train_step_cost",
                     "train_torque_cost", "train_weight_cost", "mean_norm_bound",
                     "held_out_every", "held_out_episodes")

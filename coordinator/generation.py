@@ -55,6 +55,8 @@ class Generation:
         if cfg.flat_starts_until and index * cfg.popsize * cfg.episodes >= cfg.flat_starts_until:
             flat = 0.0  # the gait curriculum is over: the course's own terrain from here on
         self.starts = episode_starts(index, cfg.episodes, cfg.obstacle_starts, flat, cfg.pit_starts)
+        self.obstacle_scale = cfg.obstacle_scale_at(index)
+        """The training courses' obstacle heights (a curriculum; held-out tasks keep 1)."""
         every = cfg.held_out_every
         # The run's learning curve: validation terrains (held out from training and from the
         # test terrains `dualm evaluate` reports on, common/seeds.py).
@@ -87,7 +89,8 @@ class Generation:
         g, c, e = key
         if c == self.cfg.popsize:
             return Task(g, c, e, self.held_out[e], self.cma_mean, "pad", full=True)
-        return Task(g, c, e, self.seeds[e], self.population[c], self.starts[e])
+        return Task(g, c, e, self.seeds[e], self.population[c], self.starts[e],
+                    obstacle_scale=self.obstacle_scale)
 
     # -- results ----------------------------------------------------------------------------------
     def accept(self, r: Result) -> None:

@@ -189,6 +189,19 @@ def test_flat_starts_stop_after_their_episode_budget():
     assert 15 <= early.count("flat") <= 25 and late.count("flat") == 0
 
 
+def test_the_obstacle_scale_rises_to_full_height_on_the_training_tasks_only():
+    cfg = EvolutionConfig(popsize=4, episodes=4, held_out_every=1, held_out_episodes=2,
+                          obstacle_scale=0.3, obstacle_scale_until=64)  # 16 episodes a generation
+    scales = [generation(g, cfg).obstacle_scale for g in range(6)]
+    assert scales == [0.3, 0.475, 0.65, 0.825, 1.0, 1.0]
+    gen = generation(1, cfg)
+    tasks = [gen.task(key) for key in gen.task_keys()]
+    assert {t.obstacle_scale for t in tasks if not t.full} == {0.475}
+    assert {t.obstacle_scale for t in tasks if t.full} == {1.0}  # held-out: full height
+    assert {generation(g, EvolutionConfig(popsize=4, episodes=4)).obstacle_scale
+            for g in range(3)} == {1.0}  # no curriculum: gymnasium's courses
+
+
 def test_pit_starts_reach_the_tasks():
     cfg = EvolutionConfig(popsize=4, episodes=4, pit_starts=0.5)
     gens = [generation(g, cfg) for g in range(10)]

@@ -216,7 +216,7 @@ def test_two_workers_evaluate_every_candidate_once_and_match_in_process(
         "gen-000001.ckpt", "gen-000002.ckpt", "gen-000003.ckpt"]
 
 
-def stall_reference(bundle_path: Path, evo_cfg: EvolutionConfig) -> np.ndarray:
+def stall_reference(bundle_path: Path, evo_cfg: EvolutionConfig, stalls: bool = True) -> np.ndarray:
     """Final CMA mean of ``evo_cfg`` in-process through ``Generation`` (the learning study's
     path), with the engine's early-stop rule on: what the fleet must compute."""
     from dualm.common.bundle import load_bundle
@@ -227,19 +227,34 @@ def stall_reference(bundle_path: Path, evo_cfg: EvolutionConfig) -> np.ndarray:
     bundle = load_bundle(bundle_path)
     evo = Evolution(policy_param_count(bundle.preset.policy, bundle), evo_cfg)
     engine = RolloutEngine(bundle, bundle.preset.policy, slots=3,
-                           early_stop_steps=evo_cfg.early_stop_steps, max_episode_steps=MAX_STEPS,
+                           early_stop_steps=evo_cfg.early_stop_steps or None, max_episode_steps=MAX_STEPS,
                            stall_progress=evo_cfg.stall_progress)
     stalled = 0
     for g in range(evo_cfg.generations):
         gen = Generation(g, evo_cfg, evo.ask(), evo.mean)
         tasks = [gen.task(k) for k in gen.task_keys()]
-        results = engine.run([EpisodeTask(t.key, t.params, t.seed, t.start, t.full) for t in tasks])
+        results = engine.run([EpisodeTask(t.key, t.params, t.seed, t.start, t.full, t.obstacle_scale)
+                              for t in tasks])
         for r in results:
             gen.accept(r.as_result())
             stalled += r.stalled
         evo.tell(gen.training_returns())
-    assert stalled  # the rule fired, so the penalty had something to change
+    assert stalled or not stalls  # the rule fired, so the penalty had something to change
     return evo.mean
+
+
+def test_the_obstacle_curriculum_reaches_the_fleets_courses(tiny_bundle_path, tmp_path, fleet):
+    # Starts before an obstacle: the lowered one is in view (and in reach) within the short
+    # episodes, so the scale changes the returns.
+    curriculum = dict(obstacle_starts=1.0, obstacle_scale=0.3, obstacle_scale_until=10_000,
+                      generations=2)
+    want = stall_reference(tiny_bundle_path, replace(EVO, **curriculum), stalls=False)
+    full = stall_reference(tiny_bundle_path, replace(EVO, **dict(curriculum, obstacle_scale=1.0)),
+                           stalls=False)
+    assert not np.array_equal(want, full)
+    cfg = coord_cfg(tiny_bundle_path, "curriculum", tmp_path, fleet, **curriculum)
+    out = CoordinatorThread(cfg, wait_workers=2).result()
+    assert out.generation == 2 and np.array_equal(out.mean, want)
 
 
 @pytest.mark.parametrize("pace", [{}, {"stall_progress": 0.02}], ids=["1cm", "paced"])

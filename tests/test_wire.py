@@ -40,7 +40,7 @@ def task_batch(n: int = 5, params=None) -> TaskBatch:
     p = [rng.normal(size=n).astype(np.float32) for _ in range(2)] if params is None else params
     tasks = (Task(4, 0, 0, 11, p[0], token=5), Task(4, 0, 1, 12, p[0], "obstacle", token=6),
              Task(4, 1, 0, 11, p[1], full=True, token=wire.MAX_TOKEN),
-             Task(4, 1, 1, 12, p[1], "pits", token=7))
+             Task(4, 1, 1, 12, p[1], "pits", token=7, obstacle_scale=0.35))
     return TaskBatch(run="r1", generation=4, n_params=n, tasks=tasks, cancel=((3, 2, 1),),
                      coordinator_id="c1")
 
@@ -155,14 +155,19 @@ def test_bad_task_batches_are_rejected():
     assert _reason(msgpack.packb(short), "task_batch") == "length"
     orphan = dict(good, params=good["params"][:1])
     assert _reason(msgpack.packb(orphan), "task_batch") == "malformed"
-    bad_seed = dict(good, tasks=[[4, 0, 0, -1, 0, False, 5]])
+    bad_seed = dict(good, tasks=[[4, 0, 0, -1, 0, False, 5, 1.0]])
     assert _reason(msgpack.packb(bad_seed), "task_batch") == "range"
-    bad_start = dict(good, tasks=[[4, 0, 0, 11, len(wire.START_CODES), False, 5]])
+    bad_start = dict(good, tasks=[[4, 0, 0, 11, len(wire.START_CODES), False, 5, 1.0]])
     assert _reason(msgpack.packb(bad_start), "task_batch") == "range"
     old_shape = dict(good, tasks=[[4, 0, 0, 11, 0, False]])  # schema 2: no lease token
     assert _reason(msgpack.packb(old_shape), "task_batch") == "malformed"
-    no_token = dict(good, tasks=[[4, 0, 0, 11, 0, False, 0]])
+    no_scale = dict(good, tasks=[[4, 0, 0, 11, 0, False, 5]])  # schema 12: no obstacle scale
+    assert _reason(msgpack.packb(no_scale), "task_batch") == "malformed"
+    no_token = dict(good, tasks=[[4, 0, 0, 11, 0, False, 0, 1.0]])
     assert _reason(msgpack.packb(no_token), "task_batch") == "range"
+    for scale, reason in ((0.05, "range"), (1.5, "range"), (math.nan, "nonfinite"), ("1", "malformed")):
+        bad_scale = dict(good, tasks=[[4, 0, 0, 11, 0, False, 5, scale]])
+        assert _reason(msgpack.packb(bad_scale), "task_batch") == reason
     too_many = dict(good, n_params=wire.MAX_PARAMS + 1)
     assert _reason(msgpack.packb(too_many), "task_batch") == "range"
 
