@@ -666,6 +666,10 @@ class GenerationSummary:
     """Mean of min(|a|, 1) over the generation's training steps and joints: 1 is a bang-bang
     population (full torque on every joint at every step). Absent (NaN) in summaries of older
     coordinators."""
+    obstacle_scale: float = 1.0
+    """The training courses' obstacle heights this generation (``evolution.obstacle_scale``):
+    below 1, its training returns are on lowered courses and not comparable with full-height
+    ones. Absent in summaries of older coordinators (decoded as 1, their only courses)."""
     final: bool = False
     """The run stops after this generation."""
     stop_reason: str = ""
@@ -676,7 +680,8 @@ class GenerationSummary:
     _FLOATS = ("best", "mean", "median", "std", "worst", "sigma", "best_so_far", "seconds",
                "evaluations_per_s", "env_steps_per_s", "eta_s", "overhead_s", "time", "elapsed_s",
                "held_out_mean", "held_out_ci95", "held_out_fell", "held_out_distance",
-               "ranking_snr", "ranking_f", "candidate_std", "episode_noise", "abs_action")
+               "ranking_snr", "ranking_f", "candidate_std", "episode_noise", "abs_action",
+               "obstacle_scale")
     _INTS = ("generation", "evaluations", "env_steps", "live_workers", "duplicates", "rejected",
              "reissued", "total_episodes", "held_out_episodes")
 
@@ -692,6 +697,8 @@ class GenerationSummary:
         kw: dict[str, Any] = {k: _opt_float(d, k) for k in cls._FLOATS}
         kw.update({k: _int(d, k, 0, 1 << 62) for k in cls._INTS})
         kw["best_generation"] = _int(d, "best_generation", -1)
+        if d.get("obstacle_scale") is None:
+            kw["obstacle_scale"] = 1.0
         return cls(run=_run(d), final=_bool(d, "final"),
                    stop_reason=_str(d, "stop_reason", 256), **kw)
 

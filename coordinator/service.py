@@ -489,11 +489,12 @@ class Coordinator:
         if self._stop_reason is None:
             self._begin_generation()  # resets self._busy for the new generation
         self._writer.submit(self._write_generation, summary, closed)
-        log.info("gen %d: best %.2f mean %.2f sigma %.4f | %.1f eval/s, %d workers%s%s%s",
+        log.info("gen %d: best %.2f mean %.2f sigma %.4f | %.1f eval/s, %d workers%s%s%s%s",
                  gen.index, stats.best, stats.mean, stats.sigma, summary.evaluations_per_s,
                  len(self.live_workers), f" | held-out {held.mean:.2f}" if held else "",
                  f" | rank-snr {summary.ranking_snr:.2f}" if math.isfinite(summary.ranking_snr) else "",
-                 f" | |a| {summary.abs_action:.2f}" if math.isfinite(summary.abs_action) else "")
+                 f" | |a| {summary.abs_action:.2f}" if math.isfinite(summary.abs_action) else "",
+                 f" | obstacles x{gen.obstacle_scale:.2f}" if gen.obstacle_scale < 1.0 else "")
         self._busy += time.perf_counter() - t1
 
     def _summary(self, closed: Closed, seconds: float, overhead: float) -> GenerationSummary:
@@ -512,7 +513,7 @@ class Coordinator:
             duplicates=st.duplicates + st.stale, rejected=sum(self._rejected_counts().values()),
             reissued=st.reissued, total_episodes=self.run.evaluations, elapsed_s=self._elapsed(),
             **_held_out_fields(closed.held_out), **ranking_signal(gen.training_returns()).fields(),
-            abs_action=gen.abs_action(),
+            abs_action=gen.abs_action(), obstacle_scale=gen.obstacle_scale,
             final=self._stop_reason is not None,
             stop_reason=self._stop_reason or "", time=time.time(),
         )

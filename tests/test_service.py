@@ -255,6 +255,9 @@ def test_the_obstacle_curriculum_reaches_the_fleets_courses(tiny_bundle_path, tm
     cfg = coord_cfg(tiny_bundle_path, "curriculum", tmp_path, fleet, **curriculum)
     out = CoordinatorThread(cfg, wait_workers=2).result()
     assert out.generation == 2 and np.array_equal(out.mean, want)
+    per_generation = EVO.popsize * EVO.episodes * 0.7 / 10_000  # the scale's rise per generation
+    assert [h["obstacle_scale"] for h in history(tmp_path / "curriculum")] == [
+        0.3, round(0.3 + per_generation, 3)]
 
 
 @pytest.mark.parametrize("pace", [{}, {"stall_progress": 0.02}], ids=["1cm", "paced"])

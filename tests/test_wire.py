@@ -61,16 +61,19 @@ def test_round_trips():
     assert back.results[0] == res.results[0] and back.results[2] == res.results[2]
     assert math.isnan(back.results[1].episode_return)  # nil on the wire = non-finite engine return
     s = summary(ranking_snr=0.31, ranking_f=1.0961, candidate_std=0.9, episode_noise=8.2,
-                abs_action=0.93)
+                abs_action=0.93, obstacle_scale=0.475)
     back = decode(encode(s), "generation_summary")
+    assert back.obstacle_scale == 0.475
     assert back.best == s.best and math.isnan(back.eta_s) and back.generation == 3
     assert (back.ranking_snr, back.candidate_std, back.episode_noise) == (0.31, 0.9, 8.2)
     assert back.abs_action == 0.93
     # A coordinator from before the ranking fields: its summaries still decode, as NaN there.
     old = {k: v for k, v in msgpack.unpackb(encode(s)).items()
-           if k not in ("ranking_snr", "ranking_f", "candidate_std", "episode_noise", "abs_action")}
+           if k not in ("ranking_snr", "ranking_f", "candidate_std", "episode_noise", "abs_action",
+                        "obstacle_scale")}
     back = decode(msgpack.packb(old), "generation_summary")
     assert math.isnan(back.ranking_snr) and math.isnan(back.abs_action)
+    assert back.obstacle_scale == 1.0  # an older coordinator's courses: full height
 
 
 def test_task_batch_round_trip_sends_each_candidate_once():
