@@ -140,8 +140,7 @@ def main() -> None:
         t0 = time.perf_counter()
         gen = Generation(evo.generation, ev, evo.ask(), evo.mean)
         tasks = [gen.task(k) for k in gen.task_keys()]
-        results = train.run([EpisodeTask(t.key, t.params, t.seed, t.start, t.full, t.obstacle_scale)
-                             for t in tasks])
+        results = train.run([EpisodeTask.of(t) for t in tasks])
         for r in results:  # run() keeps each task's id: its key
             gen.accept(r.as_result())
         stats = evo.tell(gen.training_returns())

@@ -217,8 +217,8 @@ def scaled_course(c: _Course, scale: float) -> _Course:
 
     def body_map(vertices: list) -> list:
         x_min = min(v[0] for v in vertices)
-        x0, base, s = next((sec for sec in reversed(sections) if sec[0] <= x_min + 1e-6),
-                           (0.0, 0.0, 0.0))
+        _, base, s = next((sec for sec in reversed(sections) if sec[0] <= x_min + 1e-6),
+                          (0.0, 0.0, 0.0))
         return [(vx, base - s + scale * (vy - base)) for vx, vy in vertices]
 
     terrain_y = out.tolist()
@@ -268,10 +268,11 @@ class _CourseWalker(bw.BipedalWalker):
         # The paper replaces the lidar with the camera image, so gymnasium's ten lidar ray casts
         # per step are skipped (a quarter of its step time); those values are not observed.
         self.world.RayCast = _no_ray_cast
-        self._key = None if seed is None else (self.drawn_from, int(seed))
-        self._cached = _COURSES.get(self._key) if self._key is not None else None
         if scaled is not None:  # rebuilt from its geometry; never stored under the full course's key
             self._key, self._cached = None, scaled
+        else:
+            self._key = None if seed is None else (self.drawn_from, int(seed))
+            self._cached = _COURSES.get(self._key) if self._key is not None else None
         return super().reset(seed=seed, options=options)
 
     def _scaled(self, seed: int, drawn_from: tuple[str, ...], scale: float) -> _Course:

@@ -233,8 +233,7 @@ def stall_reference(bundle_path: Path, evo_cfg: EvolutionConfig, stalls: bool = 
     for g in range(evo_cfg.generations):
         gen = Generation(g, evo_cfg, evo.ask(), evo.mean)
         tasks = [gen.task(k) for k in gen.task_keys()]
-        results = engine.run([EpisodeTask(t.key, t.params, t.seed, t.start, t.full, t.obstacle_scale)
-                              for t in tasks])
+        results = engine.run([EpisodeTask.of(t) for t in tasks])
         for r in results:
             gen.accept(r.as_result())
             stalled += r.stalled

@@ -46,7 +46,7 @@ from dualm.common.gait import HeuristicGait
 from dualm.common.policy import BatchedWeights, check_params, clock_inputs, policy_shape
 from dualm.common.spaces import N_ACTION, N_CLOCK, N_LIDAR
 from dualm.common.vae import live_rows
-from dualm.common.wire import Result, TaskKey
+from dualm.common.wire import Result, Task, TaskKey
 
 KERNEL_BATCH = 8
 """Rows of every network call. Part of the numerics: changing it changes returns (not determinism)."""
@@ -80,6 +80,12 @@ class EpisodeTask:
     obstacle_scale: float = 1.0
     """The course's stair heights and pit depths as a share of gymnasium's (a training
     curriculum, ``scaled_course``); held-out episodes keep 1."""
+
+    @classmethod
+    def of(cls, task: Task) -> EpisodeTask:
+        """The episode of a coordinator's task, identified by its key (one place that knows
+        which of a task's fields the engine runs with)."""
+        return cls(task.key, task.params, task.seed, task.start, task.full, task.obstacle_scale)
 
 
 @dataclass(frozen=True)
@@ -278,10 +284,8 @@ class RolloutEngine:
 
     def _start(self, row: int, task: EpisodeTask) -> int:
         env = self.envs[row]
-        options: dict = {"start": task.start}
-        if task.obstacle_scale != 1.0:
-            options["obstacle_scale"] = task.obstacle_scale
-        obs, _ = env.reset(seed=task.seed, options=options)
+        obs, _ = env.reset(seed=task.seed,
+                           options={"start": task.start, "obstacle_scale": task.obstacle_scale})
         self._observe(row, obs)
         for t in (self._h_sm, self._c_sm, self._h_om, self._c_om):
             t[row].zero_()

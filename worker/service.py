@@ -483,8 +483,7 @@ class _RunLoop:
         while self.buffer and self.engine.free_slots:
             t = self.buffer.popleft()
             try:
-                self.engine.submit(EpisodeTask(t.key, t.params, t.seed, t.start, t.full,
-                                               t.obstacle_scale))
+                self.engine.submit(EpisodeTask.of(t))
             except ValueError as exc:  # the engine's own check of the parameter vector
                 self.w.rejects.note("params", f"task {t.key}: {exc}")
 
