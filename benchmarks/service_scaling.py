@@ -260,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_pool:
         print(f"fleet (2 workers) vs Pool(2): {ratio(names[1], names[2], 'evals_per_s'):.3f}x "
               f"wall-clock, {ratio(names[1], names[2], 'uncontended_evals_per_s'):.3f}x "
-              f"uncontended (target >= 0.97x)")
+              f"uncontended (target >= 0.98x)")
     for name in variants:
         print(f"{name} vs default: {ratio(name, names[1], 'evals_per_s'):.3f}x wall-clock, "
               f"{ratio(name, names[1], 'uncontended_evals_per_s'):.3f}x uncontended")
