@@ -1,7 +1,7 @@
 """Two setups compared over independent seeds, from their `dualm evaluate --json` files.
 
     python benchmarks/seed_compare.py --a runs/x/noclk_s*.test.json --b runs/x/clk_s*.test.json \
-        [--label-a none --label-b clock]
+        [--label-a none --label-b clock] [--plot seeds.png]
 
 Each file is one seed's policy scored on the held-out terrains (the first policy in it, or
 ``--policy NAME``). Two evolution runs with different inputs diverge from their first generation,
@@ -9,6 +9,7 @@ so a seed does not pair them: the spread between seeds of one setup (often +-3) 
 difference has to beat. This prints each seed's score, each setup's mean over its seeds with a
 Student-t 95% interval, and the difference B - A with Welch's interval (unequal variances,
 degrees of freedom rounded down, so the interval errs wide), plus the fall and obstacle rates.
+``--plot PNG`` draws each seed's score beside its setup's mean and interval.
 """
 
 from __future__ import annotations
@@ -85,6 +86,29 @@ def report(label: str, rows: list[dict]) -> None:
     print(f"  {label:>8}  mean over {len(rows)} seeds: {m:.2f} +- {h:.2f} (t 95%), fell {100 * fell:.0f}%")
 
 
+def plot(path: Path, labels: tuple[str, str], setups: tuple[list[dict], list[dict]],
+         policy: str | None) -> None:
+    """Each seed's held-out score as a dot, its setup's mean and t interval as a bar."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.5, 4))
+    for x, rows in enumerate(setups):
+        values = [r["mean"] for r in rows]
+        jitter = np.linspace(-0.12, 0.12, len(values))
+        ax.plot(x + jitter, values, "o", alpha=0.7)
+        m, h = summary(values)
+        ax.errorbar(x + 0.3, m, yerr=h, fmt="s", color="black", capsize=4)
+    ax.set_xticks([0, 1], labels)
+    ax.set_xlim(-0.5, 1.6)
+    ax.set_ylabel(f"held-out return ({policy or 'first policy'}), one dot per seed")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--a", nargs="+", type=Path, required=True, help="the reference's files")
@@ -92,6 +116,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--label-a", default="A")
     ap.add_argument("--label-b", default="B")
     ap.add_argument("--policy", default=None, help="the policy in each file (default: its first)")
+    ap.add_argument("--plot", type=Path, default=None, help="also draw the seeds to this PNG")
     args = ap.parse_args(argv)
     a = [score(f, args.policy) for f in args.a]
     b = [score(f, args.policy) for f in args.b]
@@ -106,6 +131,8 @@ def main(argv: list[str] | None = None) -> None:
     wins = sum(rb["mean"] > ra["mean"] for ra in a for rb in b)
     print(f"{args.label_b} - {args.label_a}: {d:+.2f} +- {h:.2f} (Welch 95%, {df:.1f} df); "
           f"{args.label_b} above {args.label_a} in {wins} of {len(a) * len(b)} seed pairs")
+    if args.plot:
+        plot(args.plot, (args.label_a, args.label_b), (a, b), args.policy)
 
 
 if __name__ == "__main__":

@@ -48,6 +48,15 @@ def test_report_and_difference(tmp_path, capsys):
     assert "B above A in 4 of 4 seed pairs" in out
 
 
+def test_plot_draws_the_seeds_to_a_png(tmp_path, capsys):
+    a = [_file(tmp_path, f"a{i}", m) for i, m in enumerate((1.0, 3.0, 2.0))]
+    b = [_file(tmp_path, f"b{i}", m) for i, m in enumerate((5.0, 7.0))]
+    png = tmp_path / "seeds.png"
+    seed_compare.main(["--a", *map(str, a), "--b", *map(str, b), "--plot", str(png)])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5_000
+    assert "B - A: +4.00" in capsys.readouterr().out  # the table is printed as without it
+
+
 def test_refuses_different_terrains_and_single_seeds(tmp_path):
     a = [_file(tmp_path, "a0", 1.0), _file(tmp_path, "a1", 2.0, seeds=(9,))]
     b = [_file(tmp_path, "b0", 1.0), _file(tmp_path, "b1", 2.0)]
