@@ -227,6 +227,14 @@ class PolicyConfig:
     """T > 0: append sin(2 pi t / T) and cos(2 pi t / T) of the episode's env step t to the
     policy's inputs (after the lidar, if any): a clock a gait can be timed by, as central pattern
     generators time legged walkers. The paper's policy has no clock (a deviation). 0: none."""
+    symmetric: bool = False
+    """Make the policy mirror-symmetric between the legs: leg 2 acts on the inputs as leg 1 acts
+    on their mirror image (the two legs' joint values and contacts swapped, the clock half a
+    period on; hull, latents, hidden states and lidar as they are), so a gait's two half cycles
+    are one set of weights. Half the parameters for CMA-ES to search (the symmetric network of
+    Abdolhosseini et al. 2019, "On learning symmetric locomotion"; a deviation from the paper's
+    unconstrained policy). Needs an even ``hidden`` (mirror pairs of units), no skip path, base
+    gait or expert gate."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("dualm", "so"):
@@ -268,6 +276,12 @@ class PolicyConfig:
             # the bundle's input statistics were measured without the clock
             raise ConfigError("policy.clock_period and policy.standardise_inputs "
                               "(--clock-period, --standardise-inputs) cannot be combined")
+        if self.symmetric and self.hidden % 2:
+            raise ConfigError(f"policy.symmetric (--policy-symmetric) needs an even policy.hidden "
+                              f"(its units come in mirror pairs), got {self.hidden}")
+        if self.symmetric and (self.skip or self.base_gait != "none" or self.expert_gate):
+            raise ConfigError("policy.symmetric (--policy-symmetric) cannot be combined with "
+                              "policy.skip, policy.base_gait or policy.expert_gate")
 
 
 @dataclass(frozen=True)

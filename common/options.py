@@ -122,8 +122,9 @@ def to_argv(args: argparse.Namespace, flags: tuple[Flag, ...]) -> list[str]:
 
 POLICY_FLAGS = flags_of(PolicyConfig, "policy", ("kind", "hidden", "standardise_inputs", "base_gait",
                                                   "lidar", "skip", "action_repeat",
-                                                  "expert_gate", "clock_period"),
+                                                  "expert_gate", "clock_period", "symmetric"),
                         choices={"kind": ("dualm", "so"), "base_gait": BASE_GAITS},
-                        rename={"kind": "policy", "hidden": "policy_hidden", "skip": "policy_skip"})
+                        rename={"kind": "policy", "hidden": "policy_hidden", "skip": "policy_skip",
+                                "symmetric": "policy_symmetric"})
 """The evolved network's flags: ``dualm coordinator``/``up``'s, and those of ``dualm evaluate
 --params`` and ``dualm collect-policy`` (the policy a bare vector or a run evolved)."""

@@ -14,7 +14,10 @@ b2], then Ws (4 x n_in) for a ``skip`` policy; [W (4 x n_in), b] for a linear po
 W1, b1 with W2, b2 empty); a ``gated`` policy (``base_gait``) appends its gate, Wg (n_in) and bg.
 An ``expert_gate`` policy of H units is that layout twice, the first and the second expert (block
 X), then its gate on z (block G): Gw1 (H x n_z), Gb1 (H), Gw2 (H), Gb2 (1). A ``clock`` policy
-reads two inputs more, last: the phase of the episode's step (``clock_inputs``).
+reads two inputs more, last: the phase of the episode's step (``clock_inputs``). A ``symmetric``
+policy's vector holds only leg 1's rows of each layer (W1 and b1 for the first half of the
+hidden units, or for leg 1's two actions in a linear policy; W2 and b2 for leg 1's actions);
+``unflatten`` mirrors them into the rest (``mirror_inputs``).
 Many
 candidates are evaluated at once as a batch of weight sets (``BatchedWeights``), one per rollout
 slot.
@@ -58,10 +61,16 @@ class PolicyShape:
     clock_period: int = 0
     """T > 0: the last N_CLOCK inputs are the clock, ``clock_inputs(t, T)``
     (``PolicyConfig.clock_period``)."""
+    symmetric: bool = False
+    """Mirror-symmetric between the legs (``PolicyConfig.symmetric``): the flat vector holds
+    leg 1's half of each layer and ``unflatten`` mirrors it into leg 2's."""
 
     def __post_init__(self) -> None:
         if self.skip and self.hidden == 0:
             raise ValueError("a skip path needs a hidden layer (a linear policy is its own)")
+        if self.symmetric and (self.hidden % 2 or self.skip or self.gate or self.expert_gate):
+            raise ValueError("a symmetric policy needs an even hidden width and no skip path, "
+                             "gate or expert gate")
         if self.expert_gate and (self.gate or self.n_z <= 0):
             raise ValueError("an expert gate needs n_z > 0 and no base-gait gate")
 
@@ -101,7 +110,7 @@ def policy_shape(policy: PolicyConfig, preset: Preset) -> PolicyShape:
     return PolicyShape(kind=policy.kind, n_in=n_in, hidden=policy.hidden, lidar=policy.lidar,
                        skip=policy.skip, gate=policy.base_gait == "gated",
                        expert_gate=policy.expert_gate, n_z=preset.vae.n_z,
-                       clock_period=policy.clock_period)
+                       clock_period=policy.clock_period, symmetric=policy.symmetric)
 
 
 def clock_inputs(t: int, period: int) -> tuple[float, float]:
@@ -115,9 +124,10 @@ def block_sizes(shape: PolicyShape) -> dict[str, int]:
     """Entries of each block of the flat vector, in its order (a linear policy's W and b are its
     W1 and b1; blocks a shape lacks are absent)."""
     h, n_in, n_out = shape.hidden, shape.n_in, shape.n_out
-    sizes = {"W1": shape.first_width * n_in, "b1": shape.first_width}
+    half = 2 if shape.symmetric else 1  # a symmetric policy stores leg 1's half of each layer
+    sizes = {"W1": shape.first_width // half * n_in, "b1": shape.first_width // half}
     if not shape.linear:
-        sizes.update(W2=n_out * h, b2=n_out)
+        sizes.update(W2=n_out // half * h, b2=n_out // half)
     if shape.skip:
         sizes["Ws"] = n_out * n_in
     if shape.gate:
@@ -243,6 +253,8 @@ def unflatten(params: np.ndarray, shape: PolicyShape) -> PolicyWeights:
     p = check_params(params, shape)
     sizes = block_sizes(shape)
     block = dict(zip(sizes, np.split(p, np.cumsum(list(sizes.values()))[:-1]), strict=True))
+    if shape.symmetric:
+        return _mirrored(block, shape)
     n_in, n_out, f = shape.n_in, shape.n_out, shape.first_width
     empty = p[:0]
     return PolicyWeights(
@@ -251,6 +263,44 @@ def unflatten(params: np.ndarray, shape: PolicyShape) -> PolicyWeights:
         block.get("b2", empty),
         block["Ws"].reshape(n_out, n_in) if "Ws" in block else _NO_SKIP,
         block.get("Wg", _NO_GATE), block.get("bg", _NO_GATE))
+
+
+LEG_STATE = (slice(4, 9), slice(9, 14))
+"""Each leg's state values (hip angle and speed, knee angle and speed, foot contact; gymnasium's
+order, ``common/env.py``); actions [0, 1] and [2, 3] are the same leg's hip and knee."""
+
+
+def mirror_inputs(shape: PolicyShape) -> tuple[np.ndarray, np.ndarray]:
+    """(perm, sign) of the input mirror M: (M x)[i] = sign[i] x[perm[i]]. It swaps the legs'
+    state values and moves the clock half a period on (sin, cos -> -sin, -cos); the hull, the
+    latents, the hidden states and the lidar are their own mirror. M M = I."""
+    perm, sign = np.arange(shape.n_in), np.ones(shape.n_in, np.float32)
+    first, second = LEG_STATE
+    perm[first], perm[second] = np.arange(shape.n_in)[second], np.arange(shape.n_in)[first]
+    if shape.clock_period:
+        sign[-N_CLOCK:] = -1.0
+    return perm, sign
+
+
+def _mirrored(block: dict[str, np.ndarray], shape: PolicyShape) -> PolicyWeights:
+    """A symmetric policy's full weights from leg 1's halves. Leg 2's rows read the mirrored
+    inputs: W_2 = W_1 M (columns permuted and signed). With a hidden layer its units come in
+    pairs, unit j + h/2 the mirror of unit j, so the hidden state mirrors by swapping halves
+    (M_h), and leg 2's output rows are leg 1's with their columns swapped so: then a(M x) =
+    M_a a(x), M_a swapping the legs' actions."""
+    perm, sign = mirror_inputs(shape)
+    n_in, f = shape.n_in, shape.first_width // 2
+    w1 = block["W1"].reshape(f, n_in)
+    w1 = np.concatenate([w1, w1[:, perm] * sign])
+    b1 = np.concatenate([block["b1"], block["b1"]])
+    if shape.linear:
+        empty = b1[:0]
+        return PolicyWeights(w1, b1, empty.reshape(0, 0), empty)
+    h = shape.hidden
+    w2 = block["W2"].reshape(shape.n_out // 2, h)
+    swap = np.r_[h // 2:h, 0:h // 2]
+    return PolicyWeights(w1, b1, np.concatenate([w2, w2[:, swap]]),
+                         np.concatenate([block["b2"], block["b2"]]))
 
 
 def flatten(weights: PolicyWeights) -> np.ndarray:
@@ -262,7 +312,7 @@ def widened_linear(linear: np.ndarray, shape: PolicyShape, seed: int = 0) -> np.
     are its W and b, W2 = 0. W1 is drawn N(0, 1 / n_in) (b1 = 0) so that the hidden units start
     in tanh's working range: then a sample's change of W2 moves the actions at first order,
     where a zero W1 would leave the hidden layer constant and give W2 no signal."""
-    if not shape.skip:
+    if not shape.skip:  # (a skip shape is never symmetric: PolicyShape refuses it)
         raise ValueError("widened_linear needs a skip shape (PolicyConfig.skip)")
     lin = unflatten(linear, dataclasses.replace(shape, hidden=0, skip=False))
     rng = np.random.default_rng(seed)
@@ -307,6 +357,8 @@ def with_clock(params: np.ndarray, shape: PolicyShape) -> np.ndarray:
 def _with_zero_inputs(params: np.ndarray, narrow: PolicyShape, at: int, n_new: int) -> np.ndarray:
     """``params`` of ``narrow`` with ``n_new`` zero input columns inserted before column ``at``
     of every matrix that reads the inputs (W1, Ws, Wg)."""
+    if narrow.symmetric:  # flatten writes full layers, which a symmetric vector does not hold
+        raise ValueError("new inputs for a symmetric policy are not supported")
     w = unflatten(params, narrow)
 
     def wider(m: np.ndarray) -> np.ndarray:

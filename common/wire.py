@@ -48,7 +48,7 @@ from dualm.common.config import (
 )
 from dualm.common.errors import InvalidInput
 
-SCHEMA_VERSION = 13
+SCHEMA_VERSION = 14
 """2: tasks carry their start and full-episode flag, results whether the walker fell and how far
 it got, the run info the input standardisation, summaries the held-out curve. 3: every task
 carries its lease token and every result echoes it; task and result batches name the
@@ -63,7 +63,9 @@ episode's motor effort (a version-9 worker's results would read as effortless, w
 ``train_torque_cost`` would rank above every honest one; it now hears a version mismatch). 11:
 the run info names the expert gate. 12: and the policy's clock period (a version-11 worker would
 run such a policy without its clock inputs). 13: tasks carry their courses' obstacle scale (a
-version-12 worker would run a curriculum's lowered courses at full height)."""
+version-12 worker would run a curriculum's lowered courses at full height). 14: the run info says
+whether the policy is mirror-symmetric (a version-13 worker would read its half-size vector as
+another policy's)."""
 MAX_TOKEN = (1 << 62) - 1
 """Lease tokens are random integers in [1, MAX_TOKEN]; 0 is "no token"."""
 PREFIX = "dualm"
@@ -352,6 +354,9 @@ class RunInfo:
     policy_clock_period: int = 0
     """Env steps per cycle of the policy's clock inputs (``PolicyConfig.clock_period``; 0: no
     clock; since schema 12)."""
+    policy_symmetric: bool = False
+    """The policy is mirror-symmetric between the legs (``PolicyConfig.symmetric``; since schema
+    14)."""
     max_episode_steps: int | None = None
     """Episode length cap for this run (None: the bundle preset's limit)."""
     early_stop_steps: int | None = None
@@ -389,6 +394,7 @@ class RunInfo:
             policy_action_repeat=_int(d, "policy_action_repeat", 1, MAX_ACTION_REPEAT),
             policy_expert_gate=_int(d, "policy_expert_gate", 0, 1 << 12),
             policy_clock_period=_clock_period(d),
+            policy_symmetric=_bool(d, "policy_symmetric"),
             max_episode_steps=_opt_int(d, "max_episode_steps", 1, MAX_STEPS),
             early_stop_steps=_opt_int(d, "early_stop_steps", 1, MAX_STEPS),
             stall_progress=_stall_progress(d),

@@ -93,6 +93,7 @@ class RunIdentity:
     policy_action_repeat: int = 1
     policy_expert_gate: int = 0
     policy_clock_period: int = 0
+    policy_symmetric: bool = False
     x0_sha256: str = ""
     """sha256 of the ``--x0`` file the search started from ("": zeros)."""
 

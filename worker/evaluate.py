@@ -427,7 +427,8 @@ def _check_lengths(policies, policy: PolicyConfig, bundle: str) -> None:
         if len(p.params) != n:
             raise InvalidInput(f"{p.name}: {len(p.params)} parameters, but the {policy.kind} policy "
                                f"of this bundle has {n} (another bundle, --policy, --policy-hidden, "
-                               "--policy-skip, --base-gait gated, --lidar or --clock-period?)")
+                               "--policy-skip, --base-gait gated, --lidar, --clock-period or "
+                               "--policy-symmetric?)")
 
 
 def _sb3_spec(spec: str) -> tuple[str, str]:

@@ -350,7 +350,8 @@ def _policy_of(info: RunInfo):
                         lidar=info.policy_lidar, skip=info.policy_skip,
                         action_repeat=info.policy_action_repeat,
                         expert_gate=info.policy_expert_gate,
-                        clock_period=info.policy_clock_period)
+                        clock_period=info.policy_clock_period,
+                        symmetric=info.policy_symmetric)
 
 
 class _RunLoop:
