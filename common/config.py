@@ -234,7 +234,8 @@ class PolicyConfig:
     are one set of weights. Half the parameters for CMA-ES to search (the symmetric network of
     Abdolhosseini et al. 2019, "On learning symmetric locomotion"; a deviation from the paper's
     unconstrained policy). Needs an even ``hidden`` (mirror pairs of units), no skip path, base
-    gait or expert gate."""
+    gait or expert gate. With ``standardise_inputs`` the mirror swaps the standardised values,
+    each leg's standardised by its own measured mean and std."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("dualm", "so"):
