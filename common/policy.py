@@ -274,9 +274,10 @@ def mirror_inputs(shape: PolicyShape) -> tuple[np.ndarray, np.ndarray]:
     """(perm, sign) of the input mirror M: (M x)[i] = sign[i] x[perm[i]]. It swaps the legs'
     state values and moves the clock half a period on (sin, cos -> -sin, -cos); the hull, the
     latents, the hidden states and the lidar are their own mirror. M M = I."""
-    perm, sign = np.arange(shape.n_in), np.ones(shape.n_in, np.float32)
+    index = np.arange(shape.n_in)
+    perm, sign = index.copy(), np.ones(shape.n_in, np.float32)
     first, second = LEG_STATE
-    perm[first], perm[second] = np.arange(shape.n_in)[second], np.arange(shape.n_in)[first]
+    perm[first], perm[second] = index[second], index[first]
     if shape.clock_period:
         sign[-N_CLOCK:] = -1.0
     return perm, sign
