@@ -28,6 +28,8 @@ ENCODER_RUNTIMES = ("torch", "onnxruntime")
 COLLECT_POLICIES = ("uniform", "ou", "net")
 """The random policies data collection can mix (see CollectConfig.policies)."""
 BASE_GAITS = ("none", "heuristic", "gated")
+ACTION_SPACES = ("torque", "pd")
+"""What the policy's four outputs are (``PolicyConfig.action_space``)."""
 """``none``: the paper's policy alone; ``heuristic``: a correction to gymnasium's gait;
 ``gated``: a learned switch between the policy and gymnasium's gait."""
 STALL_PROGRESS_1CM = 0.01
@@ -237,6 +239,17 @@ class PolicyConfig:
     gait or expert gate. With ``standardise_inputs`` the mirror swaps the standardised values,
     each leg's standardised by its own measured mean and std."""
 
+    action_space: str = "torque"
+    """``torque``: the policy's outputs are the motors' torque commands, as in the paper.
+    ``pd``: they are target joint angles, each mapped onto its joint's range, and a fixed PD loop
+    on the state's joint angles and speeds turns them into the torque commands every step
+    (``common/policy.py`` ``pd_torques``): position control, which makes a zero policy hold a
+    crouch instead of folding up and a small change of the weights a small change of the pose
+    (Peng & van de Panne 2017, "Learning locomotion skills using DeepRL: does the choice of action
+    space matter?"; a deviation). The dual models and the motor effort see the torques the env
+    gets. Needs ``action_repeat`` 1 (the loop acts every step), no base gait and no symmetry (the
+    zero output's pose has one leg forward, one back)."""
+
     def __post_init__(self) -> None:
         if self.kind not in ("dualm", "so"):
             raise ConfigError(f"policy.kind must be 'dualm' or 'so', got {self.kind!r}")
@@ -277,6 +290,16 @@ class PolicyConfig:
             # the bundle's input statistics were measured without the clock
             raise ConfigError("policy.clock_period and policy.standardise_inputs "
                               "(--clock-period, --standardise-inputs) cannot be combined")
+        if self.action_space not in ACTION_SPACES:
+            raise ConfigError(f"policy.action_space (--action-space) must be one of {ACTION_SPACES}, "
+                              f"got {self.action_space!r}")
+        if self.action_space == "pd" and (self.action_repeat > 1 or self.base_gait != "none"
+                                          or self.symmetric):
+            # the PD loop reads every step's joint state; the gait's actions are torques; the
+            # mid pose has one leg forward and one back, so it is not its own mirror image
+            raise ConfigError("policy.action_space 'pd' (--action-space pd) needs "
+                              "policy.action_repeat 1, policy.base_gait 'none' and "
+                              "policy.symmetric off")
         if self.symmetric and self.hidden % 2:
             raise ConfigError(f"policy.symmetric (--policy-symmetric) needs an even policy.hidden "
                               f"(its units come in mirror pairs), got {self.hidden}")

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Any
 
-from dualm.common.config import BASE_GAITS, PolicyConfig
+from dualm.common.config import ACTION_SPACES, BASE_GAITS, PolicyConfig
 
 
 @dataclass(frozen=True)
@@ -122,8 +122,10 @@ def to_argv(args: argparse.Namespace, flags: tuple[Flag, ...]) -> list[str]:
 
 POLICY_FLAGS = flags_of(PolicyConfig, "policy", ("kind", "hidden", "standardise_inputs", "base_gait",
                                                   "lidar", "skip", "action_repeat",
-                                                  "expert_gate", "clock_period", "symmetric"),
-                        choices={"kind": ("dualm", "so"), "base_gait": BASE_GAITS},
+                                                  "expert_gate", "clock_period", "symmetric",
+                                                  "action_space"),
+                        choices={"kind": ("dualm", "so"), "base_gait": BASE_GAITS,
+                                 "action_space": ACTION_SPACES},
                         rename={"kind": "policy", "hidden": "policy_hidden", "skip": "policy_skip",
                                 "symmetric": "policy_symmetric"})
 """The evolved network's flags: ``dualm coordinator``/``up``'s, and those of ``dualm evaluate

@@ -64,6 +64,9 @@ class PolicyShape:
     symmetric: bool = False
     """Mirror-symmetric between the legs (``PolicyConfig.symmetric``): the flat vector holds
     leg 1's half of each layer and ``unflatten`` mirrors it into leg 2's."""
+    pd: bool = False
+    """The outputs are target joint angles, turned into torques by ``pd_torques``
+    (``PolicyConfig.action_space = "pd"``)."""
 
     def __post_init__(self) -> None:
         if self.skip and self.hidden == 0:
@@ -110,7 +113,42 @@ def policy_shape(policy: PolicyConfig, preset: Preset) -> PolicyShape:
     return PolicyShape(kind=policy.kind, n_in=n_in, hidden=policy.hidden, lidar=policy.lidar,
                        skip=policy.skip, gate=policy.base_gait == "gated",
                        expert_gate=policy.expert_gate, n_z=preset.vae.n_z,
-                       clock_period=policy.clock_period, symmetric=policy.symmetric)
+                       clock_period=policy.clock_period, symmetric=policy.symmetric,
+                       pd=policy.action_space == "pd")
+
+
+PD_ANGLES = np.array([4, 6, 9, 11])
+"""The state's joint angles, in the actions' order (hip 1, knee 1, hip 2, knee 2); each joint's
+normalised speed follows its angle."""
+PD_MID = np.array([0.4, 0.6, -0.4, 0.6], np.float32)
+"""The pose of a zero output, in the state's units (gymnasium's hips move in [-0.8, 1.1] rad, its
+knees in [-1.6, -0.1] rad, which the state reports 1.0 higher): one leg forward, one back, knees
+bent. The walker stands in it (a pose with the legs together tips over within 80-240 steps on
+flat ground, under every gain tried), so CMA-ES starts from a walker that stands, not one that
+folds up."""
+PD_HALF = np.asarray(1.2, np.float32)
+"""Target angle per unit of output: every joint's whole range is within reach of the mid pose
+(targets past a limit press the joint against it)."""
+PD_KP = np.asarray(4.0, np.float32)
+"""Torque command per radian short of the target: a quarter radian off asks for full torque."""
+PD_KD = np.asarray(0.5, np.float32)
+"""Torque command per unit of normalised joint speed (the state's speed: 1 is the motor's
+top speed), against the motion: it damps the overshoot a pure P loop would swing through."""
+
+
+def pd_torques(targets, s):
+    """The torque commands, in [-1, 1], of the PD loop that drives each joint towards
+    ``PD_MID + PD_HALF * target`` (``targets``: the policy's outputs, in [-1, 1]) from the joint
+    angles and speeds in the state ``s`` (rows of N_STATE values). numpy arrays or torch tensors,
+    float32; elementwise and one operation at a time, so a row's torques are the same bits in any
+    batch, from either library."""
+    lib = torch if isinstance(targets, torch.Tensor) else np
+    const = torch.from_numpy if lib is torch else np.asarray
+    idx = const(PD_ANGLES)
+    angle, speed = s[..., idx], s[..., idx + 1]
+    goal = const(PD_MID) + const(PD_HALF) * targets
+    u = const(PD_KP) * (goal - angle) - const(PD_KD) * speed
+    return lib.clip(u, -1.0, 1.0)
 
 
 def clock_inputs(t: int, period: int) -> tuple[float, float]:
@@ -431,8 +469,10 @@ class DualMPolicy:
             x = np.concatenate([x, np.asarray(clock_inputs(t, period), np.float32)])
         gate = self.expert_gate
         if self.second is not None and gate is not None and gate.logit(np.asarray(z, np.float32)) > 0:
-            return self.second.act_on(x)
-        return self.act_on(x)
+            a = self.second.act_on(x)
+        else:
+            a = self.act_on(x)
+        return pd_torques(a, np.asarray(s, np.float32)) if self.shape.pd else a
 
     def act_on(self, x: np.ndarray) -> np.ndarray:
         """The action for the whole input vector x (``inputs``, then the lidar, then the clock)."""

@@ -39,6 +39,7 @@ import msgpack
 import numpy as np
 
 from dualm.common.config import (
+    ACTION_SPACES,
     BASE_GAITS,
     MAX_ACTION_REPEAT,
     MAX_CLOCK_PERIOD,
@@ -48,7 +49,7 @@ from dualm.common.config import (
 )
 from dualm.common.errors import InvalidInput
 
-SCHEMA_VERSION = 14
+SCHEMA_VERSION = 15
 """2: tasks carry their start and full-episode flag, results whether the walker fell and how far
 it got, the run info the input standardisation, summaries the held-out curve. 3: every task
 carries its lease token and every result echoes it; task and result batches name the
@@ -65,7 +66,8 @@ the run info names the expert gate. 12: and the policy's clock period (a version
 run such a policy without its clock inputs). 13: tasks carry their courses' obstacle scale (a
 version-12 worker would run a curriculum's lowered courses at full height). 14: the run info says
 whether the policy is mirror-symmetric (a version-13 worker would read its half-size vector as
-another policy's)."""
+another policy's). 15: and the policy's action space (a version-14 worker would send a PD policy's
+target angles to the motors as torques)."""
 MAX_TOKEN = (1 << 62) - 1
 """Lease tokens are random integers in [1, MAX_TOKEN]; 0 is "no token"."""
 PREFIX = "dualm"
@@ -272,6 +274,13 @@ def _base_gait(d: dict) -> str:
     return v
 
 
+def _action_space(d: dict) -> str:
+    v = _str(d, "policy_action_space", 16)
+    if v not in ACTION_SPACES:
+        raise WireError("malformed", f"policy_action_space {v!r}")
+    return v
+
+
 def _bool(d: dict, key: str) -> bool:
     v = d.get(key)
     if not isinstance(v, bool):
@@ -357,6 +366,8 @@ class RunInfo:
     policy_symmetric: bool = False
     """The policy is mirror-symmetric between the legs (``PolicyConfig.symmetric``; since schema
     14)."""
+    policy_action_space: str = "torque"
+    """What the policy's outputs are (``PolicyConfig.action_space``; since schema 15)."""
     max_episode_steps: int | None = None
     """Episode length cap for this run (None: the bundle preset's limit)."""
     early_stop_steps: int | None = None
@@ -395,6 +406,7 @@ class RunInfo:
             policy_expert_gate=_int(d, "policy_expert_gate", 0, 1 << 12),
             policy_clock_period=_clock_period(d),
             policy_symmetric=_bool(d, "policy_symmetric"),
+            policy_action_space=_action_space(d),
             max_episode_steps=_opt_int(d, "max_episode_steps", 1, MAX_STEPS),
             early_stop_steps=_opt_int(d, "early_stop_steps", 1, MAX_STEPS),
             stall_progress=_stall_progress(d),

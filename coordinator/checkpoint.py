@@ -94,6 +94,7 @@ class RunIdentity:
     policy_expert_gate: int = 0
     policy_clock_period: int = 0
     policy_symmetric: bool = False
+    policy_action_space: str = "torque"
     x0_sha256: str = ""
     """sha256 of the ``--x0`` file the search started from ("": zeros)."""
 

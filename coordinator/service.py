@@ -219,6 +219,7 @@ class Coordinator:
             policy_expert_gate=cfg.policy.expert_gate,
             policy_clock_period=cfg.policy.clock_period,
             policy_symmetric=cfg.policy.symmetric,
+            policy_action_space=cfg.policy.action_space,
             max_episode_steps=cfg.max_episode_steps,
             early_stop_steps=cfg.early_stop_steps,
             stall_progress=float(cfg.evolution.stall_progress),
@@ -619,6 +620,7 @@ def _identity(cfg: CoordinatorConfig, sha: str, n_params: int) -> RunIdentity:
         policy_expert_gate=cfg.policy.expert_gate,
         policy_clock_period=cfg.policy.clock_period,
         policy_symmetric=cfg.policy.symmetric,
+        policy_action_space=cfg.policy.action_space,
         x0_sha256="" if cfg.x0 is None else file_sha256(cfg.x0),
     )
 

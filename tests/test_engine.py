@@ -9,7 +9,7 @@ import torch
 from dualm.common.bundle import load_bundle
 from dualm.common.config import PolicyConfig
 from dualm.common.env import make_env
-from dualm.common.policy import BatchedWeights, policy_shape
+from dualm.common.policy import BatchedWeights, pd_torques, policy_shape
 from dualm.worker.engine import KERNEL_BATCH, EpisodeTask, RolloutEngine, evaluate
 
 STEPS = 120  # short episodes keep the suite fast; long enough for chaos to show any mismatch
@@ -142,6 +142,8 @@ def reference_return(bundle, params: np.ndarray, seed: int, policy: PolicyConfig
             z = bundle.vae.encode_mean(rows(obs["image"]), runtime=runtime)
             inputs = [s, z, hc_sm[0], hc_om[0]] if shape.uses_hidden_states else [s, z]
             a = net.forward(torch.cat(inputs, dim=1), block)
+            if shape.pd:  # the numpy form of the PD loop, which the single policy runs
+                a = torch.from_numpy(pd_torques(a.numpy(), s.numpy()))
             if shape.uses_hidden_states:
                 _, hc_sm = sm.step(s, a, hc_sm)
                 _, hc_om = om.step(z, a, hc_om)
@@ -156,12 +158,15 @@ def reference_return(bundle, params: np.ndarray, seed: int, policy: PolicyConfig
     return total, steps, effort
 
 
-@pytest.mark.parametrize("kind,hidden,repeat,runtime", [
-    ("dualm", None, 1, None), ("so", None, 1, None), ("dualm", 0, 1, None), ("dualm", None, 3, None),
-    ("dualm", 0, 2, None), ("dualm", None, 1, "torch"), ("dualm", None, 1, "onnxruntime")])
-def test_engine_matches_a_plain_one_episode_loop(bundle, kind, hidden, repeat, runtime):
+@pytest.mark.parametrize("kind,hidden,repeat,runtime,space", [
+    ("dualm", None, 1, None, "torque"), ("so", None, 1, None, "torque"),
+    ("dualm", 0, 1, None, "torque"), ("dualm", None, 3, None, "torque"),
+    ("dualm", 0, 2, None, "torque"), ("dualm", None, 1, "torch", "torque"),
+    ("dualm", None, 1, "onnxruntime", "torque"), ("dualm", None, 1, None, "pd"),
+    ("dualm", 0, 1, None, "pd")])
+def test_engine_matches_a_plain_one_episode_loop(bundle, kind, hidden, repeat, runtime, space):
     policy = PolicyConfig(kind=kind, hidden=bundle.preset.policy.hidden if hidden is None else hidden,
-                          action_repeat=repeat)
+                          action_repeat=repeat, action_space=space)
     params = candidates(bundle, 3, seed=3, policy=policy)
     engine = RolloutEngine(bundle, policy, slots=4, max_episode_steps=STEPS, encoder_runtime=runtime)
     runtime = engine.encoder_runtime  # None: the bundle's

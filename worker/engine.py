@@ -6,6 +6,7 @@ The closed loop per environment step t, for every live slot at once:
     a_t = policy(s_t, z_t, h_sm_t, h_om_t)                      (one batched matmul per layer)
           [+ gait(s_t), clipped, with ``policy.base_gait``]     (one controller per slot)
           [or g gait(s_t) + (1 - g) a_t, g = sigmoid(Wg x + bg): ``gated``]
+          [a_t = pd(a_t, s_t): targets -> torques, ``policy.action_space = "pd"``]
           [inputs + lidar_t, with ``policy.lidar``]             (ten ray casts per slot)
           [inputs + (sin, cos)(2 pi t / T), ``policy.clock_period``]  (the episode's phase)
     h_sm_{t+1} = StateModel.advance(s_t, a_t, h_sm_t)           (one batched LSTM step)
@@ -43,7 +44,7 @@ import torch
 from dualm.common.config import ENCODER_RUNTIMES, STALL_PROGRESS_1CM, PolicyConfig
 from dualm.common.env import N_STATE, DualMWalker, make_env, motor_effort
 from dualm.common.gait import HeuristicGait
-from dualm.common.policy import BatchedWeights, check_params, clock_inputs, policy_shape
+from dualm.common.policy import BatchedWeights, check_params, clock_inputs, pd_torques, policy_shape
 from dualm.common.spaces import N_ACTION, N_CLOCK, N_LIDAR
 from dualm.common.vae import live_rows
 from dualm.common.wire import Result, Task, TaskKey
@@ -352,6 +353,8 @@ class RolloutEngine:
             if self._gaits is not None:
                 gate = self._weights.gate(x, rows) if self.shape.gate else None
                 a = self._with_gait(a, rows.start, live, gate)
+            if self.shape.pd:  # target joint angles -> the torques the env and the LSTMs get
+                a = pd_torques(a, s)
             if self.shape.uses_hidden_states:
                 # The hidden states the policy sees at t+1 summarise (s, z, a) up to t (Fig. 2).
                 sm = self._sm_advance(s, a, (self._h_sm[rows], self._c_sm[rows]))

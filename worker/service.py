@@ -351,7 +351,8 @@ def _policy_of(info: RunInfo):
                         action_repeat=info.policy_action_repeat,
                         expert_gate=info.policy_expert_gate,
                         clock_period=info.policy_clock_period,
-                        symmetric=info.policy_symmetric)
+                        symmetric=info.policy_symmetric,
+                        action_space=info.policy_action_space)
 
 
 class _RunLoop:
