@@ -28,10 +28,10 @@ ENCODER_RUNTIMES = ("torch", "onnxruntime")
 COLLECT_POLICIES = ("uniform", "ou", "net")
 """The random policies data collection can mix (see CollectConfig.policies)."""
 BASE_GAITS = ("none", "heuristic", "gated")
-ACTION_SPACES = ("torque", "pd")
-"""What the policy's four outputs are (``PolicyConfig.action_space``)."""
 """``none``: the paper's policy alone; ``heuristic``: a correction to gymnasium's gait;
 ``gated``: a learned switch between the policy and gymnasium's gait."""
+ACTION_SPACES = ("torque", "pd")
+"""What the policy's four outputs are (``PolicyConfig.action_space``)."""
 STALL_PROGRESS_1CM = 0.01
 """The early-stop rule's default progress (world units): 1 cm, so only a walker that stands stalls."""
 STALL_PROGRESS_MAX = 10.0
@@ -243,10 +243,10 @@ class PolicyConfig:
     """``torque``: the policy's outputs are the motors' torque commands, as in the paper.
     ``pd``: they are target joint angles, each mapped onto its joint's range, and a fixed PD loop
     on the state's joint angles and speeds turns them into the torque commands every step
-    (``common/policy.py`` ``pd_torques``): position control, which makes a zero policy hold a
-    crouch instead of folding up and a small change of the weights a small change of the pose
-    (Peng & van de Panne 2017, "Learning locomotion skills using DeepRL: does the choice of action
-    space matter?"; a deviation). The dual models and the motor effort see the torques the env
+    (``common/policy.py`` ``pd_torques``): position control, which makes a zero policy stand (one
+    leg forward, one back, knees bent) instead of folding up, and a small change of the weights a
+    small change of the pose (Peng & van de Panne 2017, "Learning locomotion skills using DeepRL:
+    does the choice of action space matter?"; a deviation). The dual models and the motor effort see the torques the env
     gets. Needs ``action_repeat`` 1 (the loop acts every step), no base gait and no symmetry (the
     zero output's pose has one leg forward, one back)."""
 
