@@ -118,8 +118,8 @@ def policy_shape(policy: PolicyConfig, preset: Preset) -> PolicyShape:
 
 
 PD_ANGLES = np.array([4, 6, 9, 11])
-"""The state's joint angles, in the actions' order (hip 1, knee 1, hip 2, knee 2); each joint's
-normalised speed follows its angle."""
+"""The state's joint angles, in the actions' order (hip 1, knee 1, hip 2, knee 2; each leg's
+first and third value, ``LEG_STATE``); each joint's normalised speed follows its angle."""
 PD_MID = np.array([0.4, 0.6, -0.4, 0.6], np.float32)
 """The pose of a zero output, in the state's units (gymnasium's hips move in [-0.8, 1.1] rad, its
 knees in [-1.6, -0.1] rad, which the state reports 1.0 higher): one leg forward, one back, knees
@@ -127,8 +127,10 @@ bent. The walker stands in it (a pose with the legs together tips over within 80
 flat ground, under every gain tried), so CMA-ES starts from a walker that stands, not one that
 folds up."""
 PD_HALF = np.asarray(1.2, np.float32)
-"""Target angle per unit of output: every joint's whole range is within reach of the mid pose
-(targets past a limit press the joint against it)."""
+"""Target angle per unit of output, the same for every joint: the targets span mid +- 1.2 rad,
+which covers the whole range of hip 1 and both knees (a target past a limit presses the joint
+against it) and hip 2's from its back limit to 0.8 of its forward 1.1 rad (its mid is the
+back-leg pose, -0.4)."""
 PD_KP = np.asarray(2.0, np.float32)
 """Torque command per radian short of the target: half a radian off asks for full torque."""
 PD_KD = np.asarray(0.5, np.float32)
@@ -136,23 +138,30 @@ PD_KD = np.asarray(0.5, np.float32)
 top speed), against the motion: it damps the overshoot a pure P loop would swing through.
 These two are the quiet pair of those tried on the mid pose (P 2-8, D 0.5-1, gymnasium's flat
 course): with them a zero policy stands on all 64 test terrains, 0 falls, 0.8 units of creep
-in 2,000 steps. With P 4 it drifts and falls on half the courses, and D 1 makes the motors
-chatter, which shuffles the walker 7-19 units forward: a gait of the loop, not the policy."""
+in 2,000 steps. With P 4 it drifts and falls in 47% of the 64 test episodes (2 of 4 flat
+courses), and D 1 makes the motors chatter, which shuffles the walker 7-19 units forward: a
+gait of the loop, not the policy."""
 
 
-def pd_torques(targets, s):
-    """The torque commands, in [-1, 1], of the PD loop that drives each joint towards
-    ``PD_MID + PD_HALF * target`` (``targets``: the policy's outputs, in [-1, 1]) from the joint
-    angles and speeds in the state ``s`` (rows of N_STATE values). numpy arrays or torch tensors,
-    float32; elementwise and one operation at a time, so a row's torques are the same bits in any
-    batch, from either library."""
+def pd_torques(targets: np.ndarray | torch.Tensor, s: np.ndarray | torch.Tensor):
+    """(..., 4) torque commands, in [-1, 1], of the PD loop that drives each joint towards
+    ``PD_MID + PD_HALF * target`` (``targets``: (..., 4), the policy's outputs, in [-1, 1]) from
+    the joint angles and speeds in the state ``s`` (..., N_STATE). Both numpy arrays or both
+    torch tensors, float32 (the result's dtype); elementwise and one operation at a time, so a
+    row's torques are the same bits in any batch, from either library."""
+    if isinstance(targets, torch.Tensor) != isinstance(s, torch.Tensor):
+        raise TypeError("pd_torques needs targets and state from the same library")
     lib = torch if isinstance(targets, torch.Tensor) else np
-    const = torch.from_numpy if lib is torch else np.asarray
-    idx = const(PD_ANGLES)
+    idx, mid, half, kp, kd = _PD_TORCH if lib is torch else _PD_NUMPY
     angle, speed = s[..., idx], s[..., idx + 1]
-    goal = const(PD_MID) + const(PD_HALF) * targets
-    u = const(PD_KP) * (goal - angle) - const(PD_KD) * speed
+    goal = mid + half * targets
+    u = kp * (goal - angle) - kd * speed
     return lib.clip(u, -1.0, 1.0)
+
+
+_PD_NUMPY = (PD_ANGLES, PD_MID, PD_HALF, PD_KP, PD_KD)
+_PD_TORCH = tuple(torch.from_numpy(a) for a in _PD_NUMPY)
+"""The loop's constants for each library, made once (the engine calls it every step)."""
 
 
 def clock_inputs(t: int, period: int) -> tuple[float, float]:

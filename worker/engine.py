@@ -6,9 +6,9 @@ The closed loop per environment step t, for every live slot at once:
     a_t = policy(s_t, z_t, h_sm_t, h_om_t)                      (one batched matmul per layer)
           [+ gait(s_t), clipped, with ``policy.base_gait``]     (one controller per slot)
           [or g gait(s_t) + (1 - g) a_t, g = sigmoid(Wg x + bg): ``gated``]
-          [a_t = pd(a_t, s_t): targets -> torques, ``policy.action_space = "pd"``]
           [inputs + lidar_t, with ``policy.lidar``]             (ten ray casts per slot)
           [inputs + (sin, cos)(2 pi t / T), ``policy.clock_period``]  (the episode's phase)
+          [a_t = pd(a_t, s_t): targets -> torques, ``policy.action_space = "pd"``]
     h_sm_{t+1} = StateModel.advance(s_t, a_t, h_sm_t)           (one batched LSTM step)
     h_om_{t+1} = ObservationModel.advance(z_t, a_t, h_om_t)     (one batched LSTM step)
     s_{t+1}, o_{t+1}, r_t = env.step(a_t)                       (one env per slot)

@@ -76,7 +76,8 @@ class EvaluateConfig:
     """Episodes in lockstep per process."""
     baselines: bool = False
     """Also score the random policy (uniform actions) and the zero policy (CMA-ES's x0, which
-    applies no torque: the walker folds up and falls). Standing still would score exactly 0."""
+    applies no torque: the walker folds up and falls; with ``action_space = "pd"`` it holds the
+    PD loop's mid pose and stands). Standing still would score exactly 0."""
     sb3: tuple[tuple[str, str], ...] = ()
     """stable-baselines3 models to score too: (algorithm ``ppo``/``td3``, path to the .zip)."""
 
