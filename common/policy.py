@@ -139,8 +139,8 @@ top speed), against the motion: it damps the overshoot a pure P loop would swing
 These two are the quiet pair of those tried on the mid pose (P 2-8, D 0.5-1, gymnasium's flat
 course): with them a zero policy stands on all 64 test terrains, 0 falls, 0.8 units of creep
 in 2,000 steps. With P 4 it drifts and falls in 47% of the 64 test episodes (2 of 4 flat
-courses), and D 1 makes the motors chatter, which shuffles the walker 7-19 units forward: a
-gait of the loop, not the policy."""
+courses), and P 4 / D 1 makes the motors chatter, which shuffles the walker 7-12 units forward
+in 2,000 steps: a gait of the loop, not the policy."""
 
 
 def pd_torques(targets: np.ndarray | torch.Tensor, s: np.ndarray | torch.Tensor):
