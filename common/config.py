@@ -247,9 +247,10 @@ class PolicyConfig:
     leg forward, one back, knees bent) instead of folding up, and a small change of the weights a
     small change of the pose (Peng & van de Panne 2017, "Learning locomotion skills using DeepRL:
     does the choice of action space matter?"; a deviation). The dual models and the motor effort
-    see the torques the env gets. Needs ``action_repeat`` 1 (the loop acts every step), no base gait and no symmetry (the
-    zero output's pose has one leg forward, one back). A PD vector has the torque policy's length,
-    so ``dualm evaluate --params`` cannot tell the two apart: give it the flag."""
+    see the torques the env gets. Needs ``action_repeat`` 1 (the loop acts every step), no base
+    gait and no symmetry (the zero output's pose has one leg forward, one back). A PD vector has
+    the torque policy's length, so ``dualm evaluate --params`` cannot tell the two apart: give it
+    the flag."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("dualm", "so"):

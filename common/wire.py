@@ -267,17 +267,11 @@ def _clock_period(d: dict) -> int:
     return v
 
 
-def _base_gait(d: dict) -> str:
-    v = _str(d, "policy_base_gait", 16)
-    if v not in BASE_GAITS:
-        raise WireError("malformed", f"policy_base_gait {v!r}")
-    return v
-
-
-def _action_space(d: dict) -> str:
-    v = _str(d, "policy_action_space", 16)
-    if v not in ACTION_SPACES:
-        raise WireError("malformed", f"policy_action_space {v!r}")
+def _choice(d: dict, key: str, choices: tuple[str, ...]) -> str:
+    """A short string field that must be one of ``choices`` (a config's enumerated setting)."""
+    v = _str(d, key, 16)
+    if v not in choices:
+        raise WireError("malformed", f"{key} {v!r}")
     return v
 
 
@@ -399,14 +393,14 @@ class RunInfo:
             popsize=_int(d, "popsize", 1, 1 << 20),
             episodes=_int(d, "episodes", 1, 1 << 16),
             policy_standardise=_bool(d, "policy_standardise"),
-            policy_base_gait=_base_gait(d),
+            policy_base_gait=_choice(d, "policy_base_gait", BASE_GAITS),
             policy_lidar=_bool(d, "policy_lidar"),
             policy_skip=_bool(d, "policy_skip"),
             policy_action_repeat=_int(d, "policy_action_repeat", 1, MAX_ACTION_REPEAT),
             policy_expert_gate=_int(d, "policy_expert_gate", 0, 1 << 12),
             policy_clock_period=_clock_period(d),
             policy_symmetric=_bool(d, "policy_symmetric"),
-            policy_action_space=_action_space(d),
+            policy_action_space=_choice(d, "policy_action_space", ACTION_SPACES),
             max_episode_steps=_opt_int(d, "max_episode_steps", 1, MAX_STEPS),
             early_stop_steps=_opt_int(d, "early_stop_steps", 1, MAX_STEPS),
             stall_progress=_stall_progress(d),

@@ -68,7 +68,7 @@ def test_a_zero_policy_holds_the_mid_pose_on_flat_ground():
     env = make_env(load_preset("fast").env)
     obs, _ = env.reset(seed=3, options={"start": "flat"})  # grass only
     for _ in range(300):
-        obs, _, terminated, _, info = env.step(pd_torques(np.zeros(4, np.float32), obs["state"]))
+        obs, _, terminated, _, _ = env.step(pd_torques(np.zeros(4, np.float32), obs["state"]))
         assert not terminated
     np.testing.assert_allclose(obs["state"][PD_ANGLES], PD_MID, atol=0.1)
 
