@@ -76,11 +76,41 @@ def onnx_convs(vae: VAE) -> Callable[[np.ndarray], np.ndarray]:
     session = ort.InferenceSession(encoder_graph(vae), session_options(),
                                    providers=["CPUExecutionProvider"])
     outputs = ["features"]
+    chunk = cache_chunk(vae)
 
-    def convs(images: np.ndarray) -> np.ndarray:
+    def run(images: np.ndarray) -> np.ndarray:
         return session.run(outputs, {"images": images})[0]
 
+    def convs(images: np.ndarray) -> np.ndarray:
+        if len(images) <= chunk:
+            return run(images)
+        # Every image gets the same bits at every batch size, so the chunks change no bit
+        # (tests/test_vae.py); they change where each stage's maps live between stages.
+        return np.concatenate([run(images[i:i + chunk]) for i in range(0, len(images), chunk)])
+
     return convs
+
+
+CHUNK_BYTES = 640 * 1024
+"""How much of one stage's output a chunk of images may make: about the L2 cache of one core
+(1-2 MB on the CPUs measured) less room for its input and weights."""
+
+
+def cache_chunk(vae: VAE) -> int:
+    """How many images the session convolves at a time: a power of two whose largest stage
+    output fits in ``CHUNK_BYTES``. MLAS runs each stage over the whole batch before the next, so
+    at 250x600 a batch of 32 sends its 8x63x150 first maps (300 kB an image) out to the L3 and
+    back; in chunks of 2 they stay in the L2 and the encoder runs 1.2-1.8x faster at 8-32 images
+    (docs/SPEED.md). At 64x160 (41 kB an image) the chunk is 8."""
+    from dualm.common.vae import stage_sizes
+
+    sizes = stage_sizes(vae.image_shape, [(c.out_channels, c.kernel_size[0], c.stride[0])
+                                         for c in vae.enc])
+    largest = max(4 * c.out_channels * h * w for c, (h, w) in zip(vae.enc, sizes, strict=True))
+    chunk = 1
+    while 2 * chunk * largest <= CHUNK_BYTES:
+        chunk *= 2
+    return chunk
 
 
 def session_options():

@@ -157,6 +157,26 @@ def test_the_onnxruntime_input_stage_keeps_the_bits_of_cast_then_mul(name):
     assert np.array_equal(onnx_convs(vae)(images), expected)
 
 
+@pytest.mark.parametrize("name, chunk", [("fast", 16), ("paper", 2)])
+def test_the_onnxruntime_encoder_runs_a_block_in_cache_sized_chunks_with_the_whole_blocks_bits(
+        name, chunk):
+    """At 250x600 a block is convolved two images at a time (its first maps then stay in the
+    L2 cache); that must give every image the bits of the block run whole."""
+    import onnxruntime as ort
+
+    from dualm.common.encoder_runtime import cache_chunk, encoder_graph, onnx_convs, session_options
+
+    preset = load_preset(name)
+    torch.manual_seed(0)
+    vae = VAE(preset.env.image_shape, preset.vae).eval()
+    assert cache_chunk(vae) == chunk
+    images = np.random.default_rng(1).integers(0, 256, (2 * chunk + 1, *preset.env.image_shape),
+                                               dtype=np.uint8)
+    whole = ort.InferenceSession(encoder_graph(vae), session_options(),
+                                 providers=["CPUExecutionProvider"])
+    assert np.array_equal(onnx_convs(vae)(images), whole.run(["features"], {"images": images})[0])
+
+
 def test_the_onnxruntime_encoder_follows_changed_weights_and_refuses_gradients():
     torch.manual_seed(0)
     vae = VAE((64, 160), VAEConfig()).eval()
