@@ -91,17 +91,19 @@ def onnx_convs(vae: VAE) -> Callable[[np.ndarray], np.ndarray]:
     return convs
 
 
-CHUNK_BYTES = 640 * 1024
-"""How much of one stage's output a chunk of images may make: about the L2 cache of one core
-(1-2 MB on the CPUs measured) less room for its input and weights."""
+CHUNK_BYTES = 3 << 19
+"""How much of one stage's output a chunk of images may make (1.5 MB), chosen by measurement: at
+250x600, chunks of 1, 2 and 4 images all beat whole blocks of 8 and 4 by the most (1.2 MB of
+first maps, about one core's L2 cache on the CPUs measured)."""
 
 
 def cache_chunk(vae: VAE) -> int:
-    """How many images the session convolves at a time: a power of two whose largest stage
-    output fits in ``CHUNK_BYTES``. MLAS runs each stage over the whole batch before the next, so
-    at 250x600 a batch of 32 sends its 8x63x150 first maps (300 kB an image) out to the L3 and
-    back; in chunks of 2 they stay in the L2 and the encoder runs 1.2-1.8x faster at 8-32 images
-    (docs/SPEED.md). At 64x160 (41 kB an image) the chunk is 8."""
+    """How many images the session convolves at a time: the largest power of two whose largest
+    stage output fits in ``CHUNK_BYTES``. MLAS runs each stage over the whole batch before the
+    next, so at 250x600 a block of 8 sends its 8x63x150 first maps (300 kB an image) out to the
+    L3 and back; in chunks of 4 they stay near the core, and the `paper` closed loop runs
+    1.1-1.3x faster (``benchmarks/encoder_chunk_ab.py``). At 64x160 (41 kB an image) the chunk is
+    32: a `fast` engine's blocks (8, or 32 at once) run whole, as before."""
     from dualm.common.vae import stage_sizes
 
     sizes = stage_sizes(vae.image_shape, [(c.out_channels, c.kernel_size[0], c.stride[0])

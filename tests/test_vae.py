@@ -157,10 +157,10 @@ def test_the_onnxruntime_input_stage_keeps_the_bits_of_cast_then_mul(name):
     assert np.array_equal(onnx_convs(vae)(images), expected)
 
 
-@pytest.mark.parametrize("name, chunk", [("fast", 16), ("paper", 2)])
+@pytest.mark.parametrize("name, chunk", [("fast", 32), ("paper", 4)])
 def test_the_onnxruntime_encoder_runs_a_block_in_cache_sized_chunks_with_the_whole_blocks_bits(
         name, chunk):
-    """At 250x600 a block is convolved two images at a time (its first maps then stay in the
+    """At 250x600 a block is convolved four images at a time (its first maps then stay in the
     L2 cache); that must give every image the bits of the block run whole."""
     import onnxruntime as ort
 
