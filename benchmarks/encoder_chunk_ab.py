@@ -7,7 +7,7 @@
 at a time. Every image gets the same bits at every batch size, so the chunks change no bit
 (checked here on every block before timing); only where each stage's maps live between stages.
 Both variants run interleaved in one process (``rollout_throughput.interleaved_ab``, alternating
-which goes first), on untrained bundles of each preset (or ``--bundle``), random candidates;
+which goes first; the encoder on ONNX Runtime whatever the bundle's own runtime), on untrained bundles of each preset (or ``--bundle``), random candidates;
 printed: each variant's median env-steps/s, the physics-only ceiling, and the paired ratio
 chunked / whole of each round with their median (above 1: the chunks are faster).
 """
@@ -65,7 +65,11 @@ def main() -> None:
             if not same_bits(bundle, slots):
                 raise SystemExit(f"{name} B={slots}: the chunks changed the bits; nothing timed")
             ceiling = [rt.ceiling(a.steps)]
-            rates = interleaved(bundle, slots, a.steps, a.rounds)
+            # the encoder on ONNX Runtime whatever the bundle's own runtime (a committed bundle
+            # may predate the setting)
+            rates = rt.interleaved_ab(bundle, slots, a.steps, a.rounds,
+                                      lambda chunked, b=bundle: use_chunks(b, chunked),
+                                      runtime="onnxruntime")
             ceiling.append(rt.ceiling(a.steps))
             ratios = [c / w for c, w in zip(rates[True], rates[False], strict=True)]
             top = float(np.mean(ceiling))
@@ -74,18 +78,6 @@ def main() -> None:
                   f"{statistics.median(rates[False]):6.0f} ({statistics.median(rates[False]) / top:.2f}x)  "
                   f"ceiling {top:.0f}  paired chunked / whole {statistics.median(ratios):.3f} "
                   f"(range {min(ratios):.3f}-{max(ratios):.3f})", flush=True)
-
-
-def interleaved(bundle, slots: int, steps: int, rounds: int) -> dict[bool, list[float]]:
-    """Env-steps/s of the closed loop, chunked (True) and whole (False), alternating which runs
-    first in each round; the encoder on ONNX Runtime whatever the bundle's own runtime (a
-    committed bundle may predate the setting)."""
-    rates: dict[bool, list[float]] = {True: [], False: []}
-    for r in range(rounds):
-        for chunked in ((True, False) if r % 2 == 0 else (False, True)):
-            use_chunks(bundle, chunked)
-            rates[chunked].append(rt.closed_loop(bundle, slots, steps, runtime="onnxruntime")[0])
-    return rates
 
 
 if __name__ == "__main__":

@@ -90,15 +90,17 @@ def candidate(rng: np.random.Generator, shape: PolicyShape, long: bool = False) 
     return params
 
 
-def interleaved_ab(bundle, slots: int, steps: int, rounds: int, use) -> dict[bool, list[float]]:
+def interleaved_ab(bundle, slots: int, steps: int, rounds: int, use,
+                   runtime: str | None = None) -> dict[bool, list[float]]:
     """Env-steps/s of the closed loop under two variants of the code, ``use(True)`` and
     ``use(False)`` switching between them, alternating which runs first in each round (one
-    process, so both see the same machine); the rates of each variant, round by round."""
+    process, so both see the same machine); the rates of each variant, round by round.
+    ``runtime``: the encoder's (None: the bundle's)."""
     rates: dict[bool, list[float]] = {True: [], False: []}
     for r in range(rounds):
         for variant in ((True, False) if r % 2 == 0 else (False, True)):
             use(variant)
-            rates[variant].append(closed_loop(bundle, slots, steps)[0])
+            rates[variant].append(closed_loop(bundle, slots, steps, runtime=runtime)[0])
     return rates
 
 

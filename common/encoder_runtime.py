@@ -93,7 +93,7 @@ def onnx_convs(vae: VAE) -> Callable[[np.ndarray], np.ndarray]:
 
 CHUNK_BYTES = 3 << 19
 """How much of one stage's output a chunk of images may make (1.5 MB), chosen by measurement: at
-250x600, chunks of 1, 2 and 4 images all beat whole blocks of 8 and 4 by the most (1.2 MB of
+250x600, chunks of 1, 2 and 4 images all beat whole blocks of 8, and 4 by the most (1.2 MB of
 first maps, about one core's L2 cache on the CPUs measured)."""
 
 
