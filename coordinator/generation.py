@@ -85,11 +85,13 @@ class Generation:
             return e < len(self.held_out)
         return 0 <= c < self.cfg.popsize and 0 <= e < self.cfg.episodes
 
-    def task(self, key: TaskKey) -> Task:
+    def task(self, key: TaskKey, token: int = 0) -> Task:
+        """The task of ``key``, carrying lease ``token`` (built with it: a frozen copy per reply
+        would cost three times as much, on the coordinator's loop)."""
         g, c, e = key
         if c == self.cfg.popsize:
-            return Task(g, c, e, self.held_out[e], self.cma_mean, "pad", full=True)
-        return Task(g, c, e, self.seeds[e], self.population[c], self.starts[e],
+            return Task(g, c, e, self.held_out[e], self.cma_mean, "pad", full=True, token=token)
+        return Task(g, c, e, self.seeds[e], self.population[c], self.starts[e], token=token,
                     obstacle_scale=self.obstacle_scale)
 
     # -- results ----------------------------------------------------------------------------------

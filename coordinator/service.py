@@ -405,7 +405,7 @@ class Coordinator:
                finished: bool = False) -> None:
         gen = self.run.current
         assert gen is not None  # queries are answered from the first generation on
-        tasks = tuple(replace(gen.task(k), token=self.dispatcher.token_of(k, worker)) for k in keys)
+        tasks = tuple(gen.task(k, self.dispatcher.token_of(k, worker)) for k in keys)
         batch = TaskBatch(run=self.cfg.run, generation=self.evo.generation, n_params=self.n_params,
                           tasks=tasks, cancel=tuple(cancel), finished=finished,
                           queued=self.dispatcher.queued, coordinator_id=self.coordinator_id)
