@@ -6,7 +6,10 @@ GIL after a Zenoh call that released it, or inside Zenoh's send path. This runs 
 generations as ``coordinator_capacity.py`` (2 worker processes, popsize 64 x 2, <= 200 steps,
 sep-CMA over 3,044 parameters) with the loop's handlers and the two Zenoh calls of a task reply
 (``Query.reply``, ``Query.drop``) timed both ways, and prints per generation: wall ms, loop-thread
-CPU ms and calls. Variants, interleaved so that the host's drift falls on all of them:
+CPU ms and calls. The handlers nest (``_handle`` holds ``_on_task_request``, which holds
+``_reply``; ``_close_generation`` holds ``_begin_generation``, which holds ``_serve_parked``), so
+their rows do not add up. Variants, run in the order given (list them interleaved, as below, so
+that the host's drift falls on all of them):
 
 - ``base``: as shipped;
 - ``nice``: the workers at ``nice 5`` (does the coordinator wait for a core?);

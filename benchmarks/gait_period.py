@@ -8,9 +8,10 @@ held-out test episode runs in the engine, which records the walker's x and its h
 angles at every step. The walk is the stretch up to the furthest point (standing at the end is
 left out; at least ``--min-steps`` steps; the obstacles stay in, since the first one comes 4.6
 units after the start). The stride period is the lag of the highest peak, between 10 and 200
-steps, of the four angles' pooled autocorrelation (a peak under 0.2 counts as no rhythm); the
-stride length is the distance walked over the stretch divided by its strides. Printed: per
-episode, and the median over the episodes measured, beside the clock's period. A gait locked
+steps (and at most half the walk), of the four angles' pooled autocorrelation (a peak under 0.2
+counts as no rhythm); the stride length is the distance walked over the stretch divided by its
+strides. Printed: per episode, and over the episodes measured the median period, the median
+stride and the median of stride / period (the pace over the walk), beside the clock's period. A gait locked
 to the clock has a period of T (or a multiple of it).
 """
 
