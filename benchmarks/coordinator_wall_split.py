@@ -40,7 +40,7 @@ SKIP = 2  # start-up generations left out
 
 
 class _Clock:
-    """Wall and thread-CPU seconds per name, counted once ``ready()`` says so."""
+    """Wall and thread-CPU seconds and calls per name (the caller decides what to time)."""
 
     def __init__(self):
         self.acc: dict[str, list[float]] = collections.defaultdict(lambda: [0.0, 0.0, 0])

@@ -7,7 +7,8 @@
 at a time. Every image gets the same bits at every batch size, so the chunks change no bit
 (checked here on every block before timing); only where each stage's maps live between stages.
 Both variants run interleaved in one process (``rollout_throughput.interleaved_ab``, alternating
-which goes first; the encoder on ONNX Runtime whatever the bundle's own runtime), on untrained bundles of each preset (or ``--bundle``), random candidates;
+which goes first; the encoder on ONNX Runtime whatever the bundle's own runtime), on untrained
+bundles of each preset (or ``--bundle``), random candidates;
 printed: each variant's median env-steps/s, the physics-only ceiling, and the paired ratio
 chunked / whole of each round with their median (above 1: the chunks are faster).
 """

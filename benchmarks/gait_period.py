@@ -11,8 +11,8 @@ units after the start). The stride period is the lag of the highest peak, betwee
 steps (and at most half the walk), of the four angles' pooled autocorrelation (a peak under 0.2
 counts as no rhythm); the stride length is the distance walked over the stretch divided by its
 strides. Printed: per episode, and over the episodes measured the median period, the median
-stride and the median of stride / period (the pace over the walk), beside the clock's period. A gait locked
-to the clock has a period of T (or a multiple of it).
+stride and the median of stride / period (the pace over the walk), beside the clock's period.
+A gait locked to the clock has a period of T (or a multiple of it).
 """
 
 from __future__ import annotations
